@@ -32,7 +32,7 @@ from ..utils import atomic_path
 MAX_MAT_BYTES = 4 << 30  # refuse larger annotation files before reading them
 
 __all__ = ["ImageAnnotation", "SfmAnnotations", "read_annotations", "write_annotations",
-           "read_sfm", "write_sfm", "load_mat"]
+           "read_sfm", "write_sfm", "load_mat", "read_images_array", "parse_image"]
 
 
 @dataclass
@@ -46,6 +46,8 @@ class ImageAnnotation:
         mask: ``(H, W)`` uint8 0/1 full-image mask, or ``None`` when the file has none.
         width, height: image size in pixels (0 when unknown).
         id, class_id, train, test: the release's bookkeeping fields.
+        mask_shape: ``(H, W)`` of the file's mask even when it was read without masks
+            (``with_masks=False``); ``None`` when the file has no mask. Not written.
     """
 
     rel_path: str
@@ -58,6 +60,11 @@ class ImageAnnotation:
     class_id: int = 0
     train: int = 1
     test: int = 0
+    mask_shape: tuple[int, int] | None = None
+
+    def __post_init__(self):
+        if self.mask_shape is None and self.mask is not None:
+            self.mask_shape = (int(self.mask.shape[0]), int(self.mask.shape[1]))
 
     @property
     def num_keypoints(self) -> int:
@@ -158,6 +165,13 @@ def read_annotations(path: str | os.PathLike, num_keypoints: int | None = None,
     Raises:
         CmrError / DataError naming the file and the image index on any malformed entry.
     """
+    els = read_images_array(path)
+    return [parse_image(el, path, i, num_keypoints, with_masks) for i, el in enumerate(els)]
+
+
+def read_images_array(path: str | os.PathLike) -> list:
+    """The raw elements of a file's ``images`` struct array (``mat_struct`` objects), as the
+    release's reader sees them; parse each with :func:`parse_image`."""
     data = load_mat(path, "annotation file")
     if "images" not in data:
         keys = sorted(k for k in data if not k.startswith("__"))
@@ -165,49 +179,59 @@ def read_annotations(path: str | os.PathLike, num_keypoints: int | None = None,
     els = _as_list(data["images"])
     if not els:
         raise CmrError("the 'images' array is empty", path)
-    out: list[ImageAnnotation] = []
-    for i, el in enumerate(els):
-        if not hasattr(el, "_fieldnames"):
-            raise DataError("is not a struct", path, i)
-        rel = _get(el, "rel_path", path, i)
-        if not isinstance(rel, str) or not rel:
-            raise DataError("field 'rel_path' must be a non-empty string", path, i)
-        rel = rel.replace("\\", "/")
-        bb = _get(el, "bbox", path, i, rel)
-        bbox = np.array([_num(_get(bb, k, path, i, rel), f"bbox.{k}", path, i, rel)
-                         for k in ("x1", "y1", "x2", "y2")])
-        if bbox[2] < bbox[0] or bbox[3] < bbox[1]:
-            raise DataError(f"bbox {bbox.tolist()} has x2 < x1 or y2 < y1", path, i, rel)
-        try:
-            parts = np.asarray(_get(el, "parts", path, i, rel), dtype=np.float64)
-        except (TypeError, ValueError) as e:
-            raise DataError("field 'parts' is not numeric", path, i, rel) from e
-        if parts.ndim == 1 and parts.size == 3:
-            parts = parts.reshape(3, 1)
-        if parts.ndim != 2 or parts.shape[0] != 3:
-            raise DataError(f"field 'parts' must be 3 x K, got shape {parts.shape}", path, i, rel)
-        if not np.all(np.isfinite(parts)):
-            raise DataError("field 'parts' has NaN or infinite values", path, i, rel)
-        if num_keypoints is not None and parts.shape[1] != num_keypoints:
-            raise DataError(f"has {parts.shape[1]} keypoints but the category has {num_keypoints}", path, i, rel)
-        mask = None
-        if with_masks and hasattr(el, "mask"):
-            m = np.asarray(el.mask)
-            if m.size:
-                if m.ndim != 2:
-                    raise DataError(f"field 'mask' must be H x W, got shape {m.shape}", path, i, rel)
+    return els
+
+
+def parse_image(el, path, i: int, num_keypoints: int | None = None,
+                with_masks: bool = True) -> ImageAnnotation:
+    """One element of the ``images`` array as an :class:`ImageAnnotation`.
+
+    Raises:
+        DataError naming ``path``, the index ``i`` and (once known) the ``rel_path``.
+    """
+    if not hasattr(el, "_fieldnames"):
+        raise DataError("is not a struct", path, i)
+    rel = _get(el, "rel_path", path, i)
+    if not isinstance(rel, str) or not rel:
+        raise DataError("field 'rel_path' must be a non-empty string", path, i)
+    rel = rel.replace("\\", "/")
+    bb = _get(el, "bbox", path, i, rel)
+    bbox = np.array([_num(_get(bb, k, path, i, rel), f"bbox.{k}", path, i, rel)
+                     for k in ("x1", "y1", "x2", "y2")])
+    if bbox[2] < bbox[0] or bbox[3] < bbox[1]:
+        raise DataError(f"bbox {bbox.tolist()} has x2 < x1 or y2 < y1", path, i, rel)
+    try:
+        parts = np.asarray(_get(el, "parts", path, i, rel), dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise DataError("field 'parts' is not numeric", path, i, rel) from e
+    if parts.ndim == 1 and parts.size == 3:
+        parts = parts.reshape(3, 1)
+    if parts.ndim != 2 or parts.shape[0] != 3:
+        raise DataError(f"field 'parts' must be 3 x K, got shape {parts.shape}", path, i, rel)
+    if not np.all(np.isfinite(parts)):
+        raise DataError("field 'parts' has NaN or infinite values", path, i, rel)
+    if num_keypoints is not None and parts.shape[1] != num_keypoints:
+        raise DataError(f"has {parts.shape[1]} keypoints but the category has {num_keypoints}", path, i, rel)
+    mask = None
+    mask_shape = None
+    if hasattr(el, "mask"):
+        m = np.asarray(el.mask)
+        if m.size:
+            if m.ndim != 2:
+                raise DataError(f"field 'mask' must be H x W, got shape {m.shape}", path, i, rel)
+            mask_shape = (int(m.shape[0]), int(m.shape[1]))
+            if with_masks:
                 mask = (m > 0).astype(np.uint8)
-        rec = ImageAnnotation(rel_path=rel, bbox=bbox, parts=parts, mask=mask)
-        for k in ("width", "height", "id", "class_id", "train", "test"):
-            if hasattr(el, k):
-                v = np.asarray(getattr(el, k)).ravel()
-                if v.size == 1:
-                    try:
-                        setattr(rec, k, int(v[0]))
-                    except (TypeError, ValueError):
-                        raise DataError(f"field '{k}' is not a number", path, i, rel) from None
-        out.append(rec)
-    return out
+    rec = ImageAnnotation(rel_path=rel, bbox=bbox, parts=parts, mask=mask, mask_shape=mask_shape)
+    for k in ("width", "height", "id", "class_id", "train", "test"):
+        if hasattr(el, k):
+            v = np.asarray(getattr(el, k)).ravel()
+            if v.size == 1:
+                try:
+                    setattr(rec, k, int(v[0]))
+                except (TypeError, ValueError):
+                    raise DataError(f"field '{k}' is not a number", path, i, rel) from None
+    return rec
 
 
 def _struct_array(rows: list[dict], fields: list[str]) -> np.ndarray:
