@@ -1,0 +1,11 @@
+"""The CMR model: encoder, heads, learned mean shape and keypoint assignment."""
+
+from .net import (CameraPredictor, CMRNet, Encoder, MeshTopology, ModelConfig, ModelOutput,
+                  ShapePredictor, TextureFlowPredictor, mirror_uv_half, sample_texture_from_flow)
+from .resnet import (IMAGENET_MEAN, IMAGENET_STD, BackboneLoad, ResNet18Trunk, load_backbone_weights,
+                     trunk_output_size)
+
+__all__ = ["CameraPredictor", "CMRNet", "Encoder", "MeshTopology", "ModelConfig", "ModelOutput",
+           "ShapePredictor", "TextureFlowPredictor", "mirror_uv_half", "sample_texture_from_flow",
+           "IMAGENET_MEAN", "IMAGENET_STD", "BackboneLoad", "ResNet18Trunk", "load_backbone_weights",
+           "trunk_output_size"]

@@ -1,0 +1,417 @@
+"""The CMR network: ResNet-18 encoder, shape / camera / texture-flow heads, learned mean
+shape and keypoint assignment (Kanazawa et al. 2018, section 3; the release's sizes).
+
+Conventions:
+
+- Input images ``(B, 3, S, S)`` float in [0, 1], RGB; the model normalises them with the
+  ImageNet mean / std itself (the texture is sampled from the *unnormalised* image).
+- Vertices are in the canonical object frame, symmetric about x = 0, in the order of
+  :class:`cmr_cli.mesh.SymmetricMesh`: ``[independent | left (x > 0) | right]``; shape
+  parameters (mean shape, deformation) exist for the ``num_free = num_indep + num_sym``
+  free vertices only and :func:`cmr_cli.mesh.expand_free` mirrors them.
+- A camera is ``(B, 7)`` ``[s, tx, ty, qw, qx, qy, qz]`` (see :mod:`cmr_cli.camera`).
+- UV image ``(B, C, Huv, Wuv)``: ``u = atan2(y, x) / pi`` along the width and ``v`` along
+  the height, both in [-1, 1] with ``align_corners=False`` texel centres (the spherical map
+  of :mod:`cmr_cli.mesh`). Mirroring the object (x -> -x, phi -> pi - phi) acts on the UV
+  image as the reflection ``u -> 1 - u (mod 2)``, which fixes the columns at
+  ``u = +-1/2`` (the plane x = 0). The texture flow is predicted for the half
+  ``u in [-1/2, 1/2]`` (the x > 0 side, where the free vertices are), ``Wuv / 2`` texels
+  wide, and :func:`mirror_uv_half` fills the outer quarters by that reflection, so
+  mirrored faces read the same texels as their twins.
+- Texture flow ``(B, Huv, Wuv, 2)`` in [-1, 1]: for each texel, the ``(x, y)`` position
+  in the input image (``grid_sample`` order and ``align_corners=False``) whose colour it
+  copies.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Mapping, NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..errors import CmrError
+from ..mesh import expand_free
+from .resnet import IMAGENET_MEAN, IMAGENET_STD, ResNet18Trunk, trunk_output_size
+
+__all__ = ["MeshTopology", "ModelConfig", "ModelOutput", "Encoder", "ShapePredictor",
+           "CameraPredictor", "TextureFlowPredictor", "CMRNet", "mirror_uv_half",
+           "sample_texture_from_flow"]
+
+
+# --------------------------------------------------------------------------- topology
+
+@dataclass(frozen=True)
+class MeshTopology:
+    """The fixed mesh of a model: template vertices, faces, symmetry and UVs.
+
+    Attributes:
+        verts: ``(V, 3)`` float32 vertices the mean shape starts from (the mean-shape npz).
+        faces: ``(F, 3)`` int64 faces, outward winding.
+        num_indep: vertices on the plane x = 0 (first in the order).
+        num_sym: mirror pairs (left ones next, then their mirrors in the same order).
+        face_uvs: ``(F, 3, 2)`` float32 per-corner UVs in [-1, 1] (``u`` may pass 1 on seam
+            faces; sample with :func:`cmr_cli.mesh.sample_uv_texture`, which wraps).
+        mirror: ``(V,)`` int64 index of each vertex's mirror.
+        subdivisions: icosphere subdivision level of the topology.
+    """
+
+    verts: np.ndarray
+    faces: np.ndarray
+    num_indep: int
+    num_sym: int
+    face_uvs: np.ndarray
+    mirror: np.ndarray
+    subdivisions: int = 3
+
+    def __post_init__(self):
+        V = self.verts.shape[0]
+        if self.verts.ndim != 2 or self.verts.shape[1] != 3:
+            raise CmrError(f"mesh verts must be V x 3, got shape {self.verts.shape}")
+        if self.num_indep + 2 * self.num_sym != V:
+            raise CmrError(f"mesh has {V} vertices but num_indep + 2 * num_sym = "
+                           f"{self.num_indep + 2 * self.num_sym}")
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3 or self.faces.min() < 0 or self.faces.max() >= V:
+            raise CmrError("mesh faces must be F x 3 indices of its vertices")
+        if self.face_uvs.shape != (self.faces.shape[0], 3, 2):
+            raise CmrError(f"mesh face_uvs must be {(self.faces.shape[0], 3, 2)}, got {self.face_uvs.shape}")
+        if self.mirror.shape != (V,):
+            raise CmrError(f"mesh mirror must have {V} entries, got {self.mirror.shape}")
+
+    @property
+    def num_verts(self) -> int:
+        return int(self.verts.shape[0])
+
+    @property
+    def num_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    @property
+    def num_free(self) -> int:
+        return self.num_indep + self.num_sym
+
+    @staticmethod
+    def from_any(obj: Any, subdivisions: int | None = None) -> "MeshTopology":
+        """From a mapping (an ``np.load`` npz, a checkpoint dict) or an object with the
+        attributes ``verts, faces, num_indep, num_sym, face_uvs, mirror`` and optionally
+        ``subdivisions`` (a :class:`cmr_cli.mesh.SymmetricMesh`, the mean-shape record)."""
+        def get(name, default=None):
+            if isinstance(obj, Mapping) or hasattr(obj, "files"):
+                return obj[name] if name in obj else default
+            return getattr(obj, name, default)
+
+        missing = [n for n in ("verts", "faces", "num_indep", "num_sym", "face_uvs", "mirror") if get(n) is None]
+        if missing:
+            raise CmrError(f"mean shape lacks {', '.join(missing)}")
+        sub = subdivisions if subdivisions is not None else get("subdivisions", None)
+        if sub is None:
+            V = int(np.asarray(get("verts")).shape[0])
+            sub = int(round(math.log((V - 2) / 10, 4))) if V > 2 else 0
+        return MeshTopology(
+            verts=np.asarray(get("verts"), dtype=np.float32).copy(),
+            faces=np.asarray(get("faces"), dtype=np.int64).copy(),
+            num_indep=int(np.asarray(get("num_indep"))),
+            num_sym=int(np.asarray(get("num_sym"))),
+            face_uvs=np.asarray(get("face_uvs"), dtype=np.float32).copy(),
+            mirror=np.asarray(get("mirror"), dtype=np.int64).copy(),
+            subdivisions=int(np.asarray(sub)),
+        )
+
+    def to_dict(self) -> dict:
+        """Plain tensors and ints (for checkpoints)."""
+        return {"verts": torch.from_numpy(np.asarray(self.verts, np.float32)),
+                "faces": torch.from_numpy(np.asarray(self.faces, np.int64)),
+                "face_uvs": torch.from_numpy(np.asarray(self.face_uvs, np.float32)),
+                "mirror": torch.from_numpy(np.asarray(self.mirror, np.int64)),
+                "num_indep": int(self.num_indep), "num_sym": int(self.num_sym),
+                "subdivisions": int(self.subdivisions)}
+
+    @staticmethod
+    def from_dict(d: Mapping) -> "MeshTopology":
+        return MeshTopology(
+            verts=np.asarray(d["verts"].numpy() if isinstance(d["verts"], Tensor) else d["verts"], np.float32),
+            faces=np.asarray(d["faces"].numpy() if isinstance(d["faces"], Tensor) else d["faces"], np.int64),
+            num_indep=int(d["num_indep"]), num_sym=int(d["num_sym"]),
+            face_uvs=np.asarray(d["face_uvs"].numpy() if isinstance(d["face_uvs"], Tensor) else d["face_uvs"],
+                                np.float32),
+            mirror=np.asarray(d["mirror"].numpy() if isinstance(d["mirror"], Tensor) else d["mirror"], np.int64),
+            subdivisions=int(d["subdivisions"]))
+
+
+# --------------------------------------------------------------------------- config
+
+@dataclass
+class ModelConfig:
+    """Sizes of :class:`CMRNet` (defaults: the release).
+
+    Attributes:
+        image_size: input crop side ``S`` (any size >= 48; the release uses 256).
+        uv_height, uv_width: UV texture size ``Huv x Wuv`` (release 128 x 256); ``Wuv`` must
+            be a multiple of 4 and ``Huv`` / ``Wuv / 2`` multiples of ``2**tex_upconv``.
+        nz_feat: latent size (200).
+        num_keypoints: K, rows of the keypoint assignment.
+        texture: build the texture-flow head.
+        tex_upconv: upsampling blocks of the texture decoder (5).
+        tex_channels: channels of the decoder's first feature map (256).
+        tex_min_channels: the decoder halves channels per block down to this (8).
+        tex_fc_layers: FC layers from the latent to the first feature map (2).
+        tex_convs: 3x3 convs per upsampling block (2).
+    """
+
+    image_size: int = 256
+    uv_height: int = 128
+    uv_width: int = 256
+    nz_feat: int = 200
+    num_keypoints: int = 15
+    texture: bool = True
+    tex_upconv: int = 5
+    tex_channels: int = 256
+    tex_min_channels: int = 8
+    tex_fc_layers: int = 2
+    tex_convs: int = 2
+
+    def validate(self) -> "ModelConfig":
+        if self.image_size < 48:
+            raise CmrError(f"image size must be at least 48 pixels, got {self.image_size}")
+        if self.num_keypoints < 1:
+            raise CmrError("a model needs at least one keypoint")
+        if self.texture:
+            f = 2 ** self.tex_upconv
+            if self.uv_width % 4 or self.uv_height % f or (self.uv_width // 2) % f:
+                raise CmrError(f"UV size {self.uv_height} x {self.uv_width} does not fit {self.tex_upconv} "
+                               f"upsampling blocks: height and width / 2 must be multiples of {f}, "
+                               "width a multiple of 4")
+        return self
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: Mapping) -> "ModelConfig":
+        names = {f.name for f in fields(ModelConfig)}
+        return ModelConfig(**{k: v for k, v in d.items() if k in names})
+
+
+class ModelOutput(NamedTuple):
+    """What :meth:`CMRNet.forward` returns (B images, V vertices, K keypoints).
+
+    Attributes:
+        latent: ``(B, nz_feat)``.
+        delta: ``(B, V, 3)`` symmetric deformation of the mean shape.
+        verts: ``(B, V, 3)`` instance vertices ``mean + delta``, canonical frame.
+        mean_verts: ``(V, 3)`` the learned mean shape.
+        cam: ``(B, 7)`` predicted camera ``[s, tx, ty, q]`` (q unit, sign free).
+        vert2kp: ``(K, V)`` keypoint assignment, rows sum to 1.
+        kp3d: ``(B, K, 3)`` 3D keypoints ``vert2kp @ verts``.
+        tex_flow: ``(B, Huv, Wuv, 2)`` texture flow in [-1, 1] (full, mirrored), or None.
+        uv_image: ``(B, 3, Huv, Wuv)`` the input image sampled at the flow, or None.
+    """
+
+    latent: Tensor
+    delta: Tensor
+    verts: Tensor
+    mean_verts: Tensor
+    cam: Tensor
+    vert2kp: Tensor
+    kp3d: Tensor
+    tex_flow: Tensor | None
+    uv_image: Tensor | None
+
+
+# --------------------------------------------------------------------------- blocks
+
+def _conv_bn(cin: int, cout: int, k: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride=stride, padding=(k - 1) // 2, bias=False),
+                         nn.BatchNorm2d(cout), nn.LeakyReLU(0.2, inplace=True))
+
+
+def _fc_stack(nin: int, nout: int, n: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for _ in range(n):
+        layers += [nn.Linear(nin, nout), nn.BatchNorm1d(nout), nn.LeakyReLU(0.2, inplace=True)]
+        nin = nout
+    return nn.Sequential(*layers)
+
+
+class Encoder(nn.Module):
+    """ResNet-18 trunk, conv 4x4 stride 2 to 256 (BN, LeakyReLU 0.2), two FC (BN,
+    LeakyReLU 0.2) to the latent.
+
+    ``forward(x (B, 3, S, S) normalised) -> (B, nz_feat)``. At S = 256: 512 x 8 x 8 ->
+    256 x 4 x 4 = 4096 -> 200 -> 200.
+    """
+
+    def __init__(self, image_size: int = 256, nz_feat: int = 200):
+        super().__init__()
+        self.resnet = ResNet18Trunk()
+        n = trunk_output_size(image_size)
+        self.enc_conv = _conv_bn(512, 256, 4, stride=2)
+        m = (n + 2 * 1 - 4) // 2 + 1
+        if m < 1:
+            raise CmrError(f"image size {image_size} is too small for the encoder")
+        self.enc_fc = _fc_stack(256 * m * m, nz_feat, 2)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.enc_fc(self.enc_conv(self.resnet(x)).flatten(1))
+
+
+class ShapePredictor(nn.Module):
+    """``Linear(nz_feat, num_free * 3)`` deformation of the free vertices, weights N(0, 1e-4)
+    (std), bias 0. ``forward(latent) -> (B, num_free, 3)``."""
+
+    def __init__(self, nz_feat: int, num_free: int):
+        super().__init__()
+        self.pred_layer = nn.Linear(nz_feat, num_free * 3)
+        nn.init.normal_(self.pred_layer.weight, 0.0, 1e-4)
+        nn.init.zeros_(self.pred_layer.bias)
+        self.num_free = num_free
+
+    def forward(self, feat: Tensor) -> Tensor:
+        return self.pred_layer(feat).view(-1, self.num_free, 3)
+
+
+class CameraPredictor(nn.Module):
+    """Scale ``relu(Linear + 1) + 1e-12``, translation ``Linear(nz, 2)``, quaternion
+    ``normalize(Linear(nz, 4))``. ``forward(latent) -> (B, 7)``."""
+
+    def __init__(self, nz_feat: int):
+        super().__init__()
+        self.scale = nn.Linear(nz_feat, 1)
+        self.trans = nn.Linear(nz_feat, 2)
+        self.quat = nn.Linear(nz_feat, 4)
+
+    def forward(self, feat: Tensor) -> Tensor:
+        s = F.relu(self.scale(feat) + 1.0) + 1e-12
+        t = self.trans(feat)
+        q = F.normalize(self.quat(feat), dim=-1, eps=1e-12)
+        return torch.cat([s, t, q], dim=-1)
+
+
+def mirror_uv_half(half: Tensor) -> Tensor:
+    """Full UV image from its ``u in [-1/2, 1/2]`` half by the object's mirror symmetry.
+
+    Args:
+        half: ``(B, C, H, W/2)`` the texels of columns ``W/4 .. 3W/4 - 1`` of the full image
+            (``W/2`` even).
+
+    Returns:
+        ``(B, C, H, W)``: the reflection ``u -> 1 - u (mod 2)`` maps full column ``j`` to
+        ``3W/2 - 1 - j`` on the right and ``W/2 - 1 - j`` on the left (texel centre to
+        texel centre), so the right quarter is the flipped right half of ``half`` and the
+        left quarter the flipped left half.
+    """
+    w2 = half.shape[-1]
+    if w2 % 2:
+        raise ValueError(f"the UV half must have an even width, got {w2}")
+    q = w2 // 2
+    return torch.cat([half[..., :q].flip(-1), half, half[..., q:].flip(-1)], dim=-1)
+
+
+def sample_texture_from_flow(image: Tensor, flow: Tensor) -> Tensor:
+    """Bilinearly sample ``image (B, C, H, W)`` at ``flow (B, Huv, Wuv, 2)`` (``grid_sample``
+    order ``(x, y)`` in [-1, 1], ``align_corners=False``, border padding) ->
+    ``(B, C, Huv, Wuv)``."""
+    return F.grid_sample(image, flow, mode="bilinear", padding_mode="border", align_corners=False)
+
+
+class TextureFlowPredictor(nn.Module):
+    """Latent -> texture flow for the UV half, mirrored to the full UV image.
+
+    FC stack (BN, LeakyReLU 0.2) to ``(tex_channels, Huv / 2^n, (Wuv / 2) / 2^n)``, then ``n``
+    blocks of (bilinear x2 upsampling, ``tex_convs`` x conv 3x3 + BN + LeakyReLU 0.2,
+    channels halving down to ``tex_min_channels``), a final conv 3x3 to 2 channels and
+    ``tanh``. ``forward(latent) -> (B, Huv, Wuv, 2)``.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        n = cfg.tex_upconv
+        self.h0 = cfg.uv_height // 2 ** n
+        self.w0 = (cfg.uv_width // 2) // 2 ** n
+        self.c0 = cfg.tex_channels
+        self.fc = _fc_stack(cfg.nz_feat, self.c0 * self.h0 * self.w0, cfg.tex_fc_layers)
+        blocks: list[nn.Module] = []
+        c = self.c0
+        for _ in range(n):
+            cout = max(c // 2, cfg.tex_min_channels)
+            blocks.append(nn.Upsample(scale_factor=2, mode="bilinear", align_corners=False))
+            for k in range(cfg.tex_convs):
+                blocks.append(_conv_bn(c if k == 0 else cout, cout, 3))
+            c = cout
+        self.decoder = nn.Sequential(*blocks)
+        self.final = nn.Conv2d(c, 2, 3, padding=1)
+
+    def forward(self, feat: Tensor) -> Tensor:
+        x = self.fc(feat).view(-1, self.c0, self.h0, self.w0)
+        half = torch.tanh(self.final(self.decoder(x)))  # (B, 2, Huv, Wuv/2)
+        return mirror_uv_half(half).permute(0, 2, 3, 1)
+
+
+# --------------------------------------------------------------------------- the model
+
+class CMRNet(nn.Module):
+    """Image -> (shape, camera, texture) with the learned mean shape and keypoint
+    assignment.
+
+    Args:
+        cfg: sizes (:class:`ModelConfig`).
+        mesh: the topology; ``mesh.verts[:num_free]`` initialises the mean shape.
+
+    Parameters learned across the data set: ``mean_free`` ``(num_free, 3)`` and
+    ``vert2kp_logits`` ``(K, V)`` (zeros: uniform rows). Buffers ``faces`` ``(F, 3)`` and
+    ``face_uvs`` ``(F, 3, 2)`` travel with ``.to(device)``.
+    """
+
+    def __init__(self, cfg: ModelConfig, mesh: MeshTopology):
+        super().__init__()
+        self.cfg = cfg.validate()
+        self.mesh = mesh
+        self.encoder = Encoder(cfg.image_size, cfg.nz_feat)
+        self.shape_predictor = ShapePredictor(cfg.nz_feat, mesh.num_free)
+        self.cam_predictor = CameraPredictor(cfg.nz_feat)
+        self.texture_predictor = TextureFlowPredictor(cfg) if cfg.texture else None
+        self.mean_free = nn.Parameter(torch.from_numpy(np.asarray(mesh.verts[:mesh.num_free], np.float32)).clone())
+        self.vert2kp_logits = nn.Parameter(torch.zeros(cfg.num_keypoints, mesh.num_verts))
+        self.register_buffer("faces", torch.from_numpy(np.asarray(mesh.faces, np.int64)).clone(), persistent=False)
+        self.register_buffer("face_uvs", torch.from_numpy(np.asarray(mesh.face_uvs, np.float32)).clone(),
+                             persistent=False)
+        self.register_buffer("pix_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pix_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    @property
+    def num_indep(self) -> int:
+        return self.mesh.num_indep
+
+    def mean_shape(self) -> Tensor:
+        """``(V, 3)`` the learned mean shape, symmetric."""
+        return expand_free(self.mean_free, self.mesh.num_indep)
+
+    def vert2kp(self) -> Tensor:
+        """``(K, V)`` row-softmax keypoint assignment."""
+        return torch.softmax(self.vert2kp_logits, dim=-1)
+
+    def encode(self, image: Tensor) -> Tensor:
+        """``(B, 3, S, S)`` in [0, 1] -> latent ``(B, nz_feat)``."""
+        if image.dim() != 4 or image.shape[1] != 3:
+            raise CmrError(f"images must be B x 3 x H x W, got {tuple(image.shape)}")
+        return self.encoder((image - self.pix_mean) / self.pix_std)
+
+    def forward(self, image: Tensor, texture: bool = True) -> ModelOutput:
+        """Predict for ``image (B, 3, S, S)`` in [0, 1]; ``texture=False`` skips the
+        texture head (its outputs are None)."""
+        feat = self.encode(image)
+        delta = expand_free(self.shape_predictor(feat), self.mesh.num_indep)
+        mean = self.mean_shape()
+        verts = mean[None] + delta
+        cam = self.cam_predictor(feat)
+        A = self.vert2kp()
+        kp3d = torch.einsum("kv,bvc->bkc", A, verts)
+        flow = uv = None
+        if texture and self.texture_predictor is not None:
+            flow = self.texture_predictor(feat)
+            uv = sample_texture_from_flow(image, flow)
+        return ModelOutput(feat, delta, verts, mean, cam, A, kp3d, flow, uv)
