@@ -36,11 +36,25 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 
 from ..errors import DataError
 
-__all__ = ["MAX_PIXELS", "ImageInfo", "load_image", "load_mask", "image_size", "check_image",
+__all__ = ["MAX_PIXELS", "MissingImageError", "ImageDecodeError", "ImageTooLargeError", "ImageInfo", "load_image", "load_mask", "image_size", "check_image",
            "resolve_image_path", "to_rgb_array"]
 
 MAX_PIXELS = 100_000_000
 """Default bound on width * height; larger images are refused before decoding."""
+
+
+
+class MissingImageError(DataError):
+    """The image file does not exist (or is a folder, or is not readable)."""
+
+
+class ImageDecodeError(DataError):
+    """The image file exists but is not a decodable image (corrupt, truncated, unknown)."""
+
+
+class ImageTooLargeError(DataError):
+    """The image has more pixels than the decompression-bomb bound."""
+
 
 _EXIF_ORIENTATION = 0x0112
 _SWAPS_AXES = {5, 6, 7, 8}  # EXIF orientations that transpose the image
@@ -71,24 +85,25 @@ def _open(path, index, name, max_pixels: int) -> Image.Image:
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             im = Image.open(p)
     except FileNotFoundError as e:
-        raise DataError("no such image file", p, index, name) from e
+        raise MissingImageError("no such image file", p, index, name) from e
     except IsADirectoryError as e:
-        raise DataError("image path is a folder, not a file", p, index, name) from e
+        raise MissingImageError("image path is a folder, not a file", p, index, name) from e
     except PermissionError as e:
-        raise DataError("image file is not readable (permission denied)", p, index, name) from e
+        raise MissingImageError("image file is not readable (permission denied)", p, index, name) from e
     except Image.DecompressionBombError as e:
-        raise DataError(f"image is too large to decode safely ({e})", p, index, name) from e
+        raise ImageTooLargeError(f"image is too large to decode safely ({e})", p, index, name) from e
     except UnidentifiedImageError as e:
-        raise DataError("cannot decode image: not an image file or an unsupported format", p, index, name) from e
+        raise ImageDecodeError("cannot decode image: not an image file or an unsupported format",
+                               p, index, name) from e
     except (OSError, ValueError, SyntaxError) as e:
-        raise DataError(f"cannot decode image: {e}", p, index, name) from e
+        raise ImageDecodeError(f"cannot decode image: {e}", p, index, name) from e
     w, h = im.size
     if w <= 0 or h <= 0:
         im.close()
-        raise DataError(f"image has an empty size {w} x {h}", p, index, name)
+        raise ImageDecodeError(f"image has an empty size {w} x {h}", p, index, name)
     if max_pixels and w * h > max_pixels:
         im.close()
-        raise DataError(f"image is {w} x {h} = {w * h / 1e6:.0f} megapixels, more than the "
+        raise ImageTooLargeError(f"image is {w} x {h} = {w * h / 1e6:.0f} megapixels, more than the "
                         f"{max_pixels / 1e6:.0f} megapixel limit", p, index, name)
     return im
 
@@ -162,9 +177,9 @@ def load_image(path: str | os.PathLike, index: int | None = None, name: str | No
     except DataError:
         raise
     except MemoryError as e:
-        raise DataError("image is too large to decode (out of memory)", path, index, name) from e
+        raise ImageTooLargeError("image is too large to decode (out of memory)", path, index, name) from e
     except Exception as e:  # Pillow raises OSError, SyntaxError, ValueError, struct.error ...
-        raise DataError(f"cannot decode image: corrupt or truncated file ({e})", path, index, name) from e
+        raise ImageDecodeError(f"cannot decode image: corrupt or truncated file ({e})", path, index, name) from e
 
 
 def image_size(path: str | os.PathLike, index: int | None = None, name: str | None = None,
@@ -211,9 +226,9 @@ def check_image(path: str | os.PathLike, index: int | None = None, name: str | N
     except DataError:
         raise
     except MemoryError as e:
-        raise DataError("image is too large to decode (out of memory)", path, index, name) from e
+        raise ImageTooLargeError("image is too large to decode (out of memory)", path, index, name) from e
     except Exception as e:
-        raise DataError(f"cannot decode image: corrupt or truncated file ({e})", path, index, name) from e
+        raise ImageDecodeError(f"cannot decode image: corrupt or truncated file ({e})", path, index, name) from e
     if orient in _SWAPS_AXES:
         w, h = h, w
     return ImageInfo(int(w), int(h), orient, mode, fmt)
@@ -240,7 +255,7 @@ def load_mask(path: str | os.PathLike, index: int | None = None, name: str | Non
     except DataError:
         raise
     except Exception as e:
-        raise DataError(f"cannot decode mask: corrupt or truncated file ({e})", path, index, name) from e
+        raise ImageDecodeError(f"cannot decode mask: corrupt or truncated file ({e})", path, index, name) from e
     if a.size and a.max() <= 1:
         return (a > 0).astype(np.uint8)
     return (a > 127).astype(np.uint8)

@@ -1,0 +1,89 @@
+"""``cmr check``: validate an annotated image collection before training on it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich.table import Table
+
+from ..errors import CmrError
+from ..ui import console, err_console, progress
+
+
+def register(app: typer.Typer) -> None:
+    from ..data.validate import DEFAULT_MIN_VISIBLE, RELEASE_MIN_VISIBLE
+
+    @app.command("check")
+    def check(
+        annotations: Path = typer.Argument(..., help="CUB-layout annotation file (.mat, struct array 'images')."),
+        images: Path = typer.Option(..., "--images", help="Folder the images' rel_path is relative to."),
+        category: str | None = typer.Option(
+            None, "--category",
+            help="cub | aeroplane | car | SPEC.json (default: cub when the file has 15 keypoints)."),
+        skip_bad: bool = typer.Option(False, "--skip-bad",
+                                      help="Check every image and report the bad ones instead of stopping "
+                                           "at the first."),
+        min_visible: int = typer.Option(DEFAULT_MIN_VISIBLE, "--min-visible", min=0,
+                                        help=f"Least visible keypoints per image (the release dropped CUB "
+                                             f"images with fewer than {RELEASE_MIN_VISIBLE})."),
+    ):
+        """Check annotations against their images: files, decoding, keypoints, bboxes, masks."""
+        run_check(annotations, images, category, skip_bad, min_visible)
+
+
+def run_check(annotations: Path, images: Path, category: str | None, skip_bad: bool, min_visible: int):
+    """Validate and print the summary; raises CmrError (exit 1) on the first problem
+    without ``skip_bad``, or when no image is usable."""
+    from ..data.validate import REASONS, validate_file
+
+    if not Path(images).is_dir():
+        raise CmrError("no such images folder (--images)", images)
+    if err_console.is_terminal:
+        with progress() as bar:
+            task = bar.add_task("checking", total=None, info="")
+            records, result = validate_file(annotations, images, category, with_masks=False, skip_bad=skip_bad,
+                                            min_visible=min_visible,
+                                            progress=lambda k: bar.advance(task, k))
+    else:
+        records, result = validate_file(annotations, images, category, with_masks=False, skip_bad=skip_bad,
+                                        min_visible=min_visible)
+    spec = result.category
+
+    t = Table(title=f"cmr check: {annotations}", title_justify="left")
+    t.add_column("", style="bold")
+    t.add_column("value", justify="right")
+    t.add_row("category", f"{spec.name} ({spec.source}, {spec.num_keypoints} keypoints)")
+    t.add_row("images", str(result.num_images))
+    t.add_row("good", f"[green]{result.num_good}[/]")
+    t.add_row("bad", f"[red]{result.num_bad}[/]" if result.num_bad else "0")
+    for r, n in result.counts().items():
+        t.add_row(f"  {REASONS[r]}", str(n))
+    good = np.asarray(result.good, dtype=np.int64)
+    if good.size:
+        nv = result.num_visible[good]
+        t.add_row("visible keypoints / image",
+                  f"min {nv.min()}  median {np.median(nv):g}  mean {nv.mean():.2f}  max {nv.max()}")
+        wh = result.sizes[good]
+        t.add_row("image sizes (W x H)",
+                  f"{wh[:, 0].min()}-{wh[:, 0].max()} x {wh[:, 1].min()}-{wh[:, 1].max()}")
+    console.print(t)
+    if good.size:
+        kt = Table(title="keypoints visible in good images", title_justify="left")
+        kt.add_column("keypoint")
+        kt.add_column("visible", justify="right")
+        kt.add_column("%", justify="right")
+        for name, c in zip(spec.keypoints, result.visible_per_keypoint.tolist()):
+            kt.add_row(name, str(c), f"{100.0 * c / good.size:.1f}")
+        console.print(kt)
+    if result.bad:
+        shown = result.bad[:10]
+        for b in shown:
+            console.print(f"[yellow]skipped[/] {b.message}", highlight=False, markup=True, soft_wrap=True)
+        if len(result.bad) > len(shown):
+            console.print(f"[yellow]... and {len(result.bad) - len(shown)} more[/]")
+    console.print(result.summary(), highlight=False)
+    if not good.size:
+        raise CmrError(f"no usable images: {result.summary()}", annotations)
+    return result

@@ -1,0 +1,480 @@
+"""The release's crop pipeline as a ``torch.utils.data.Dataset``, with a decoded-crop cache.
+
+Per image (``shared/REFERENCE.md``, "Crop pipeline"), at any crop size ``S``:
+
+1. the bbox is made 0-indexed;
+2. each side grows by ``padding`` (5%) of the box size, and when training moves by a
+   uniform jitter of up to ``jitter`` (+-5%) of the box size: ``x1 -= pad*bw + jit*bw*u``
+   with ``u ~ U(-1, 1)`` drawn per side;
+3. the box is made square around its centre: side ``L = max(w, h)``, top-left corner
+   ``x0 = cx - (L - 1) / 2`` (not rounded to whole pixels: the crop is an affine warp);
+4. pixels outside the image are white in the image and 0 in the mask;
+5. the box is resized (bilinear) to ``S x S``: an original 0-indexed pixel ``x`` lands on
+   ``x' = (x - x0) * S / L``;
+6. keypoints and the SfM camera get the same scale and offset;
+7. when training, with probability ``flip_prob`` (0.5) the crop is mirrored:
+   ``x -> S - x - 1``, keypoints permuted by the category's ``flip_permutation()``,
+   ``R -> D R D`` with ``D = diag(-1, 1, 1)``, ``tx -> S - tx - 1``;
+8. normalisation: keypoints ``x_n = 2 x / S - 1`` (same for y); the SfM scale times
+   ``1/S + 1/S``; the translation ``2 t / S - 1``.
+
+**SfM convention.** An SfM file's ``trans`` and ``scale`` are in 0-indexed pixels of the
+original image: ``x_pix0 = scale * (rot @ X)[:2] + trans`` where ``x_pix0 = parts[:2] - 1``.
+After the pipeline, ``cmr_cli.camera.project(X, sample.camera)`` lands on
+``sample.keypoints[:, :2]`` (for a flipped sample, project the mirrored and permuted 3D
+keypoints ``D X[perm]``).
+
+Note: with this normalisation a mirror is ``x_n -> -x_n - 2/S`` (the release's), while
+``cmr_cli.camera.flip_camera`` negates ``tx`` exactly; the two differ by ``2/S`` (under a
+pixel). The dataset mirrors in pixels, so its samples are self-consistent.
+
+**Cache.** Decoding a JPEG costs milliseconds; a crop from memory costs tens of
+microseconds. The first time an image is needed (or in :meth:`CropDataset.build_cache`,
+which uses threads), the region that any jittered square box can reach is cut out (white
+/ 0 fill), resized with area averaging to about the crop resolution, and kept as uint8
+(about ``4 * (1.2 S)^2`` bytes per image: 110 KB at 128 px, 450 KB at 256 px). A
+sample is then one ``cv2.warpAffine`` of that region (the mirror is folded into the same
+warp). ``cache_bytes`` bounds the memory; images beyond it are decoded each time.
+With ``DataLoader(num_workers > 0)`` call :meth:`build_cache` first, so the forked
+workers share the filled cache instead of each building its own.
+
+**Masks.** From the annotation's full-image mask (``ImageAnnotation.mask``, so read the
+file with ``with_masks=True``). An image without one is an error unless
+``require_masks=False``, in which case its sample has an all-zero mask and
+``has_mask=False`` (losses must skip it).
+
+**Randomness.** Jitter and flip come from a generator seeded by ``(seed, epoch, index)``:
+the same seed and epoch give the same samples in any order and in any worker. Call
+:meth:`CropDataset.set_epoch` once per epoch to get new augmentations (as with
+``DistributedSampler``). ``seed=None`` draws one from torch's generator at construction,
+so ``torch.manual_seed`` fixes it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Callable, NamedTuple, Sequence
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..camera import rotmat_to_quat
+from ..errors import CmrError, DataError
+from .annotations import ImageAnnotation, SfmAnnotations
+from .category import CategorySpec, load_category
+from .images import MAX_PIXELS, load_image, resolve_image_path
+
+__all__ = ["CropSample", "CropBatch", "CropDataset", "collate_crops", "crop_geometry"]
+
+cv2.setNumThreads(1)  # per-sample warps are small; threads only add overhead
+
+
+class CropSample(NamedTuple):
+    """One crop.
+
+    Attributes:
+        image: ``(3, S, S)`` float32 RGB in [0, 1] (white outside the original image).
+        mask: ``(S, S)`` float32 in [0, 1] (bilinear, so soft at the edges).
+        keypoints: ``(K, 3)`` float32: x, y in normalised crop coordinates [-1, 1]
+            (x right, y down) and visibility 0/1; invisible rows are all zero.
+        camera: ``(7,)`` float32 SfM camera ``[s, tx, ty, qw, qx, qy, qz]`` in normalised
+            crop coordinates; zeros when ``has_camera`` is False.
+        has_camera: whether an SfM camera was given (and valid) for this image.
+        has_mask: whether the annotation had a mask.
+        index: the image's 0-based index in the annotation file.
+        flipped: whether the crop was mirrored.
+        box: ``(3,)`` float32 ``[x0, y0, L]``: the square crop box in 0-indexed original
+            pixels (top-left pixel, side), before any mirror: an unflipped crop pixel
+            ``x'`` is original ``x0 + x' * L / S``.
+    """
+
+    image: Tensor
+    mask: Tensor
+    keypoints: Tensor
+    camera: Tensor
+    has_camera: bool
+    has_mask: bool
+    index: int
+    flipped: bool
+    box: Tensor
+
+
+class CropBatch(NamedTuple):
+    """A batch of :class:`CropSample`: tensors stacked along a new first dimension B
+    (``has_camera``, ``has_mask``, ``flipped``: ``(B,)`` bool; ``index``: ``(B,)`` int64)."""
+
+    image: Tensor
+    mask: Tensor
+    keypoints: Tensor
+    camera: Tensor
+    has_camera: Tensor
+    has_mask: Tensor
+    index: Tensor
+    flipped: Tensor
+    box: Tensor
+
+    def to(self, device, non_blocking: bool = False) -> "CropBatch":
+        """The batch with every tensor on ``device``."""
+        return CropBatch(*(t.to(device, non_blocking=non_blocking) for t in self))
+
+
+def collate_crops(samples: Sequence[CropSample]) -> CropBatch:
+    """Stack samples into a :class:`CropBatch` (use as ``DataLoader(collate_fn=...)``)."""
+    if not samples:
+        raise ValueError("cannot collate an empty batch")
+    return CropBatch(
+        image=torch.stack([s.image for s in samples]),
+        mask=torch.stack([s.mask for s in samples]),
+        keypoints=torch.stack([s.keypoints for s in samples]),
+        camera=torch.stack([s.camera for s in samples]),
+        has_camera=torch.tensor([bool(s.has_camera) for s in samples]),
+        has_mask=torch.tensor([bool(s.has_mask) for s in samples]),
+        index=torch.tensor([int(s.index) for s in samples], dtype=torch.int64),
+        flipped=torch.tensor([bool(s.flipped) for s in samples]),
+        box=torch.stack([s.box for s in samples]),
+    )
+
+
+def crop_geometry(bbox0: np.ndarray, padding: float, jitter: float, u: np.ndarray | None = None
+                  ) -> tuple[float, float, float]:
+    """The square crop box ``(x0, y0, L)`` of steps 2-3 of the pipeline.
+
+    Args:
+        bbox0: ``(4,)`` 0-indexed inclusive bbox ``[x1, y1, x2, y2]``.
+        padding: growth per side as a fraction of the box size (0.05).
+        jitter: largest jitter per side, as a fraction of the box size (0.05).
+        u: ``(4,)`` uniforms in [-1, 1] per side ``[x1, y1, x2, y2]`` (None: no jitter).
+
+    Returns:
+        the top-left pixel ``(x0, y0)`` (0-indexed, may be fractional or negative) and
+        the side ``L`` in pixels; the box spans pixels ``x0 .. x0 + L - 1``.
+    """
+    x1, y1, x2, y2 = (float(v) for v in bbox0)
+    bw, bh = x2 - x1 + 1.0, y2 - y1 + 1.0
+    if u is None:
+        u = np.zeros(4)
+    x1 -= padding * bw + jitter * bw * float(u[0])
+    y1 -= padding * bh + jitter * bh * float(u[1])
+    x2 += padding * bw + jitter * bw * float(u[2])
+    y2 += padding * bh + jitter * bh * float(u[3])
+    side = max(x2 - x1 + 1.0, y2 - y1 + 1.0, 1.0)
+    cx, cy = (x1 + x2) / 2.0, (y1 + y2) / 2.0
+    return cx - (side - 1.0) / 2.0, cy - (side - 1.0) / 2.0, side
+
+
+class _Entry(NamedTuple):
+    """A cached region: ``image`` (h, w, 3) uint8 and ``mask`` (h, w) uint8 0..255 (or
+    None); cache pixel ``u`` shows original pixel ``ox + (u + 0.5) / fx - 0.5``."""
+
+    image: np.ndarray
+    mask: np.ndarray | None
+    ox: int
+    oy: int
+    fx: float
+    fy: float
+
+    @property
+    def nbytes(self) -> int:
+        return self.image.nbytes + (0 if self.mask is None else self.mask.nbytes)
+
+
+_D = np.diag([-1.0, 1.0, 1.0])
+
+
+class CropDataset(torch.utils.data.Dataset):
+    """Square crops of annotated images, with keypoints and SfM cameras to match.
+
+    Args:
+        records: the image annotations in file order (entries not in ``indices`` may be
+            ``None``, as :func:`~cmr_cli.data.validate.validate_file` returns them).
+        images_dir: the folder ``rel_path`` is relative to.
+        category: :class:`CategorySpec`, built-in name or JSON path (for K and the mirror
+            permutation).
+        indices: which images to serve (0-based file indices, e.g. a validation result's
+            ``good``); default all. ``dataset[pos]`` serves image ``indices[pos]``.
+        sfm: SfM cameras for *all* records (same length and order), or None.
+        crop_size: the crop side S in pixels.
+        train: jitter and random mirror on (the release's training mode).
+        padding, jitter, flip_prob: the pipeline's parameters (0.05, 0.05, 0.5).
+        seed: base seed for jitter and flip (None: drawn from torch's generator).
+        cache: keep decoded regions in memory.
+        cache_bytes: memory bound of the cache (None: unbounded).
+        require_masks: an image without a mask is an error (else zeros, ``has_mask=False``).
+        max_pixels: decompression-bomb bound passed to :func:`load_image`.
+
+    Raises:
+        CmrError / DataError naming the image when an index, keypoint count, mask or
+        SfM camera is unusable (here), or when an image fails to load (when first used).
+    """
+
+    def __init__(self, records: Sequence[ImageAnnotation | None], images_dir: str | os.PathLike,
+                 category: CategorySpec | str | os.PathLike, *, indices: Sequence[int] | None = None,
+                 sfm: SfmAnnotations | None = None, crop_size: int = 256, train: bool = False,
+                 padding: float = 0.05, jitter: float = 0.05, flip_prob: float = 0.5,
+                 seed: int | None = None, cache: bool = True, cache_bytes: int | None = 4 << 30,
+                 require_masks: bool = True, max_pixels: int = MAX_PIXELS, cache_oversample: float = 1.0):
+        self.records = records
+        self.images_dir = Path(images_dir)
+        self.spec = load_category(category)
+        self.crop_size = int(crop_size)
+        if self.crop_size < 2:
+            raise CmrError(f"crop size must be at least 2 pixels, got {crop_size}")
+        self.train = bool(train)
+        self.padding, self.jitter, self.flip_prob = float(padding), float(jitter), float(flip_prob)
+        if not (0 <= self.jitter < 0.5 and self.padding > -0.25 and 0 <= self.flip_prob <= 1):
+            raise CmrError(f"bad crop parameters: padding {padding}, jitter {jitter}, flip_prob {flip_prob}")
+        self.seed = int(torch.randint(0, 2**31 - 1, (1,)).item()) if seed is None else int(seed)
+        self.epoch = 0
+        self.use_cache = bool(cache)
+        self.cache_bytes = cache_bytes
+        self.cache_oversample = float(cache_oversample)
+        self.require_masks = bool(require_masks)
+        self.max_pixels = max_pixels
+        n = len(records)
+        self.indices = np.arange(n, dtype=np.int64) if indices is None else np.asarray(indices, dtype=np.int64).ravel()
+        if self.indices.size and (self.indices.min() < 0 or self.indices.max() >= n):
+            bad = int(self.indices[(self.indices < 0) | (self.indices >= n)][0])
+            raise CmrError(f"image index {bad} is out of range for {n} annotations")
+        K = self.spec.num_keypoints
+        self._perm = self.spec.flip_permutation()
+        self._bbox0 = np.zeros((n, 4))
+        self._kp0: dict[int, np.ndarray] = {}
+        for i in self.indices.tolist():
+            rec = records[i]
+            if rec is None:
+                raise DataError("is not a usable annotation (malformed); leave it out of indices", None, i)
+            if rec.num_keypoints != K:
+                raise DataError(f"has {rec.num_keypoints} keypoints but the category {self.spec.name!r} has {K}",
+                                None, i, rec.rel_path)
+            if rec.mask is None and self.require_masks:
+                raise DataError("has no mask (read the annotations with masks, or use require_masks=False "
+                                "for all-zero masks flagged has_mask=False)", None, i, rec.rel_path)
+            self._bbox0[i] = rec.bbox0()
+            self._kp0[i] = rec.keypoints0()
+
+        # SfM cameras, as quaternions of R and of D R D.
+        self.sfm = sfm
+        self._has_cam = np.zeros(n, dtype=bool)
+        if sfm is not None:
+            if len(sfm) != n:
+                raise CmrError(f"the SfM file has {len(sfm)} cameras but there are {n} annotations")
+            rot = np.asarray(sfm.rot, dtype=np.float64)
+            valid = np.ones(n, dtype=bool) if sfm.valid is None else np.asarray(sfm.valid, dtype=bool)
+            for i in self.indices.tolist():
+                if not valid[i]:
+                    continue
+                R = rot[i]
+                if (not np.all(np.isfinite(R)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-3
+                        or np.linalg.det(R) < 0):
+                    raise DataError("SfM 'rot' is not a rotation matrix", None, i, records[i].rel_path)
+                if not (np.isfinite(sfm.scale[i]) and sfm.scale[i] > 0 and np.all(np.isfinite(sfm.trans[i]))):
+                    raise DataError("SfM 'scale' must be positive and 'trans' finite", None, i,
+                                    records[i].rel_path)
+            self._has_cam = valid.copy()
+            rt = torch.from_numpy(rot)
+            self._quat = rotmat_to_quat(rt).numpy()
+            self._quat_flip = rotmat_to_quat(torch.from_numpy(_D @ rot @ _D)).numpy()
+            self._sfm_scale = np.asarray(sfm.scale, dtype=np.float64)
+            self._sfm_trans = np.asarray(sfm.trans, dtype=np.float64).reshape(n, 2)
+
+        self._cache: dict[int, _Entry] = {}
+        self._cache_used = 0
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ bookkeeping
+
+    def __len__(self) -> int:
+        return int(self.indices.size)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the jitter and flip draws of ``epoch`` (call once per training epoch)."""
+        self.epoch = int(epoch)
+
+    def cache_info(self) -> tuple[int, int]:
+        """``(entries, bytes)`` currently in the cache."""
+        return len(self._cache), self._cache_used
+
+    def clear_cache(self) -> None:
+        with self._lock:
+            self._cache.clear()
+            self._cache_used = 0
+
+    def build_cache(self, num_threads: int | None = None, progress: Callable[[int], None] | None = None) -> None:
+        """Decode and cache every image (threads; call before forking DataLoader workers).
+
+        Args:
+            num_threads: decoding threads (default ``min(8, cpu_count)``).
+            progress: called with 1 after each image.
+        """
+        if not self.use_cache:
+            return
+        todo = [i for i in dict.fromkeys(self.indices.tolist()) if i not in self._cache]
+        threads = num_threads or min(8, os.cpu_count() or 1)
+
+        def one(i):
+            self._entry(i)
+            if progress:
+                progress(1)
+
+        if threads <= 1:
+            for i in todo:
+                one(i)
+            return
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            for _ in pool.map(one, todo):
+                pass
+
+    # ------------------------------------------------------------------ decoding
+
+    def _region(self, i: int) -> tuple[int, int, int, int, float]:
+        """Integer region ``[ox, ox + w) x [oy, oy + h)`` any jittered box can reach, and the
+        cache scale ``c`` (<= 1)."""
+        x1, y1, x2, y2 = self._bbox0[i]
+        bw, bh = x2 - x1 + 1.0, y2 - y1 + 1.0
+        S = self.crop_size
+        jit = self.jitter if self.train else 0.0
+        m = self.padding + jit
+        side_max = max(bw * (1 + 2 * m), bh * (1 + 2 * m), 1.0)
+        side_nom = max(bw * (1 + 2 * self.padding), bh * (1 + 2 * self.padding), 1.0)
+        c = min(1.0, self.cache_oversample * S / side_nom)
+        margin = 2.0 + 2.0 / c
+        cx, cy = (x1 + x2) / 2.0, (y1 + y2) / 2.0
+        rx = side_max / 2.0 + jit * bw + margin
+        ry = side_max / 2.0 + jit * bh + margin
+        ox, oy = math.floor(cx - rx), math.floor(cy - ry)
+        w, h = math.ceil(cx + rx) + 1 - ox, math.ceil(cy + ry) + 1 - oy
+        return ox, oy, w, h, c
+
+    def _decode(self, i: int) -> _Entry:
+        rec = self.records[i]
+        rel = rec.rel_path
+        path = resolve_image_path(self.images_dir, rel, i)
+        img = load_image(path, i, rel, self.max_pixels)
+        H, W = img.shape[:2]
+        mask = rec.mask
+        if mask is not None and mask.shape != (H, W):
+            raise DataError(f"mask is {mask.shape[1]} x {mask.shape[0]} (W x H) but the image is {W} x {H}",
+                            path, i, rel)
+        ox, oy, w, h, c = self._region(i)
+        out = np.full((h, w, 3), 255, dtype=np.uint8)
+        mout = np.zeros((h, w), dtype=np.uint8) if mask is not None else None
+        sx0, sy0 = max(ox, 0), max(oy, 0)
+        sx1, sy1 = min(ox + w, W), min(oy + h, H)
+        if sx1 > sx0 and sy1 > sy0:
+            out[sy0 - oy:sy1 - oy, sx0 - ox:sx1 - ox] = img[sy0:sy1, sx0:sx1]
+            if mout is not None:
+                mout[sy0 - oy:sy1 - oy, sx0 - ox:sx1 - ox] = mask[sy0:sy1, sx0:sx1] * np.uint8(255)
+        fx = fy = 1.0
+        if c < 1.0:
+            nw, nh = max(1, round(w * c)), max(1, round(h * c))
+            fx, fy = nw / w, nh / h
+            out = cv2.resize(out, (nw, nh), interpolation=cv2.INTER_AREA)
+            if mout is not None:
+                mout = cv2.resize(mout, (nw, nh), interpolation=cv2.INTER_AREA)
+        elif mout is not None:
+            mout = mout.copy()
+        return _Entry(out, mout, ox, oy, fx, fy)
+
+    def _entry(self, i: int) -> _Entry:
+        e = self._cache.get(i)
+        if e is not None:
+            return e
+        e = self._decode(i)
+        if self.use_cache:
+            with self._lock:
+                if i not in self._cache and (self.cache_bytes is None
+                                             or self._cache_used + e.nbytes <= self.cache_bytes):
+                    self._cache[i] = e
+                    self._cache_used += e.nbytes
+        return e
+
+    # ------------------------------------------------------------------ samples
+
+    def _rng(self, i: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF, i])
+
+    def __getitem__(self, pos: int) -> CropSample:
+        pos = int(pos)
+        if pos < 0:
+            pos += len(self)
+        if not 0 <= pos < len(self):
+            raise IndexError(f"position {pos} out of range for {len(self)} crops")
+        return self.sample(int(self.indices[pos]))
+
+    def sample(self, index: int, *, flip: bool | None = None, jitter: np.ndarray | None = None) -> CropSample:
+        """The crop of image ``index`` (a file index, not a position).
+
+        Args:
+            flip: force the mirror on or off (None: random when training, off otherwise).
+            jitter: ``(4,)`` uniforms in [-1, 1] for the sides ``[x1, y1, x2, y2]``, times
+                the dataset's ``jitter`` (None: random when training, zero otherwise).
+        """
+        i = int(index)
+        S = self.crop_size
+        if flip is None or jitter is None:
+            rng = self._rng(i)
+            u = rng.uniform(-1.0, 1.0, size=4)
+            f = bool(rng.random() < self.flip_prob)
+            if jitter is None:
+                jitter = u if self.train else None
+            if flip is None:
+                flip = f if self.train else False
+        x0, y0, side = crop_geometry(self._bbox0[i], self.padding, self.jitter, jitter)
+        scale = S / side
+        e = self._entry(i)
+
+        # Affine from cache pixels to crop pixels (mirror folded in).
+        ax, ay = scale / e.fx, scale / e.fy
+        bx = scale * (e.ox + 0.5 / e.fx - 0.5 - x0)
+        by = scale * (e.oy + 0.5 / e.fy - 0.5 - y0)
+        if flip:
+            M = np.array([[-ax, 0.0, S - 1.0 - bx], [0.0, ay, by]])
+        else:
+            M = np.array([[ax, 0.0, bx], [0.0, ay, by]])
+        img = cv2.warpAffine(e.image, M, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=(255, 255, 255))
+        image = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float().div_(255.0)
+        if e.mask is not None:
+            m = cv2.warpAffine(e.mask, M, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                               borderValue=0)
+            mask = torch.from_numpy(m).float().div_(255.0)
+        else:
+            mask = torch.zeros(S, S)
+
+        # Keypoints: crop, scale, mirror, normalise.
+        kp = self._kp0[i].copy()
+        vis = kp[:, 2] > 0
+        kp[:, 0] = (kp[:, 0] - x0) * scale
+        kp[:, 1] = (kp[:, 1] - y0) * scale
+        if flip:
+            kp[:, 0] = S - kp[:, 0] - 1.0
+            kp = kp[self._perm]
+            vis = vis[self._perm]
+        kp[:, :2] = 2.0 * kp[:, :2] / S - 1.0
+        kp[~vis] = 0.0
+        kp[vis, 2] = 1.0
+
+        # SfM camera: the same scale and offset, mirror, normalise.
+        cam = np.zeros(7)
+        has_cam = bool(self._has_cam[i])
+        if has_cam:
+            s = self._sfm_scale[i] * scale
+            tx = (self._sfm_trans[i, 0] - x0) * scale
+            ty = (self._sfm_trans[i, 1] - y0) * scale
+            q = self._quat[i]
+            if flip:
+                tx = S - tx - 1.0
+                q = self._quat_flip[i]
+            cam[0] = s * (1.0 / S + 1.0 / S)
+            cam[1] = 2.0 * tx / S - 1.0
+            cam[2] = 2.0 * ty / S - 1.0
+            cam[3:] = q
+        return CropSample(image, mask, torch.from_numpy(kp.astype(np.float32)),
+                          torch.from_numpy(cam.astype(np.float32)), has_cam, e.mask is not None, i, bool(flip),
+                          torch.tensor([x0, y0, side], dtype=torch.float32))
