@@ -1,0 +1,341 @@
+"""The eight terms of the CMR objective (paper section 3.2 / 3.3, the release's forms).
+
+Every term is a plain function of tensors and returns a scalar (mean over the batch).
+:class:`LossWeights` holds the release's weights; :func:`weighted_total` combines the
+terms. The rendering that feeds the mask and texture terms lives in the training step
+(:mod:`cmr_cli.train.step`), which also applies the release's rules: the keypoint, mask
+and texture terms see the SfM camera by default, and the texture terms see shape and
+camera detached.
+
+Conventions: keypoints and cameras in normalised crop coordinates [-1, 1] (x right, y
+down), cameras ``(B, 7)`` ``[s, tx, ty, qw, qx, qy, qz]``, masks ``(B, H, W)`` in [0, 1],
+images ``(B, 3, H, W)`` in [0, 1].
+
+==================  ======  =====================================================
+term                weight  definition
+==================  ======  =====================================================
+``kp``              30      MSE of visible keypoints (invisible ones zeroed on both
+                            sides, mean over all B*K*2 entries, as the release)
+``mask``            2       MSE between rendered and true silhouette
+``cam``             2       ``1 - |w(q * conj(q_gt))|`` + MSE on ``[s, tx, ty]``
+``deform``          10      mean L2 norm of the per-vertex deformation
+``smooth``          30      mean ``||(L V)_i||``, cotangent Laplacian
+``vert2kp``         0.16    mean row entropy of the keypoint assignment
+``tex``             0.5     texture distance of the GT-masked images
+``tex_dt``          0.5     mean distance-transform barrier sampled at the flow
+==================  ======  =====================================================
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .camera import quat_conj, quat_mul
+from .errors import CmrError
+from .mesh import Laplacian, smoothness_energy
+
+__all__ = ["LossWeights", "TERMS", "keypoint_loss", "mask_loss", "camera_loss", "deform_loss",
+           "smoothness_loss", "vert2kp_entropy", "ssim", "ms_ssim", "l1_ssim_loss", "PerceptualLoss",
+           "make_texture_loss", "texture_loss", "dt_barrier", "dt_barrier_batch", "texture_dt_loss",
+           "weighted_total", "TEXTURE_LOSSES"]
+
+TERMS = ("kp", "mask", "cam", "deform", "smooth", "vert2kp", "tex", "tex_dt")
+TEXTURE_LOSSES = ("perceptual", "l1-ssim")
+
+
+@dataclass
+class LossWeights:
+    """Weights of the eight terms; defaults are the release's."""
+
+    kp: float = 30.0
+    mask: float = 2.0
+    cam: float = 2.0
+    deform: float = 10.0
+    smooth: float = 30.0
+    vert2kp: float = 0.16
+    tex: float = 0.5
+    tex_dt: float = 0.5
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: Mapping) -> "LossWeights":
+        names = {f.name for f in fields(LossWeights)}
+        bad = [k for k in d if k not in names]
+        if bad:
+            raise CmrError(f"unknown loss term {bad[0]!r} (terms: {', '.join(TERMS)})")
+        w = LossWeights(**{k: float(v) for k, v in d.items()})
+        for k, v in w.to_dict().items():
+            if not math.isfinite(v) or v < 0:
+                raise CmrError(f"loss weight {k} must be a finite number >= 0, got {v}")
+        return w
+
+
+def weighted_total(terms: Mapping[str, Tensor], weights: LossWeights) -> Tensor:
+    """``sum_k weights.k * terms[k]`` over the terms present (scalar tensor)."""
+    w = weights.to_dict()
+    total = None
+    for k, v in terms.items():
+        if w.get(k, 0.0) == 0.0:
+            continue
+        total = w[k] * v if total is None else total + w[k] * v
+    if total is None:
+        return next(iter(terms.values())).new_zeros(()) if terms else torch.zeros(())
+    return total
+
+
+# --------------------------------------------------------------------------- shape terms
+
+def keypoint_loss(kp_pred: Tensor, kp_gt: Tensor) -> Tensor:
+    """Keypoint reprojection MSE on visible keypoints (the release's ``kp_l2_loss``).
+
+    Args:
+        kp_pred: ``(B, K, 2)`` projected 3D keypoints.
+        kp_gt: ``(B, K, 3)`` annotated ``[x, y, visible]``.
+
+    Returns:
+        ``mean((vis * (kp_pred - kp_gt[..., :2]))**2)`` over all ``B * K * 2`` entries.
+    """
+    vis = (kp_gt[..., 2:3] > 0).to(kp_pred.dtype)
+    return F.mse_loss(kp_pred * vis, kp_gt[..., :2] * vis)
+
+
+def mask_loss(mask_pred: Tensor, mask_gt: Tensor) -> Tensor:
+    """MSE ``mean((mask_pred - mask_gt)**2)`` of ``(B, H, W)`` silhouettes."""
+    if mask_pred.shape != mask_gt.shape:
+        raise ValueError(f"mask shapes differ: {tuple(mask_pred.shape)} vs {tuple(mask_gt.shape)}")
+    return F.mse_loss(mask_pred, mask_gt.to(mask_pred.dtype))
+
+
+def camera_loss(cam_pred: Tensor, cam_gt: Tensor, margin: float = 0.0) -> Tensor:
+    """Camera regression (the release's ``camera_loss``).
+
+    ``mean(relu(1 - |w(q_pred * conj(q_gt))| - margin)) + mean(relu((c_pred - c_gt)**2 - margin))``
+    with ``c = [s, tx, ty]``; the quaternion part is sign invariant and 0 for equal
+    rotations. ``cam_*``: ``(B, 7)``.
+    """
+    q = quat_mul(cam_pred[:, 3:7], quat_conj(cam_gt[:, 3:7]))
+    rot = F.relu(1.0 - q[:, 0].abs() - margin).mean()
+    st = F.relu((cam_pred[:, :3] - cam_gt[:, :3]) ** 2 - margin).mean()
+    return rot + st
+
+
+def deform_loss(delta: Tensor) -> Tensor:
+    """Mean L2 norm of per-vertex deformations ``(B, V, 3)``."""
+    return delta.norm(dim=-1).mean()
+
+
+def smoothness_loss(laplacian: Laplacian, verts: Tensor) -> Tensor:
+    """Mean ``||(L V)_i||`` of ``verts (B, V, 3)`` (:func:`cmr_cli.mesh.smoothness_energy`)."""
+    return smoothness_energy(laplacian, verts)
+
+
+def vert2kp_entropy(A: Tensor, eps: float = 1e-12) -> Tensor:
+    """Mean over keypoints of the row entropy ``-sum_v A_kv log A_kv`` of ``A (K, V)``."""
+    return -(A * torch.log(A.clamp_min(eps))).sum(-1).mean()
+
+
+# --------------------------------------------------------------------------- SSIM
+
+def _gauss_window(size: int, sigma: float, device, dtype) -> Tensor:
+    x = torch.arange(size, device=device, dtype=dtype) - (size - 1) / 2
+    g = torch.exp(-(x ** 2) / (2 * sigma ** 2))
+    return g / g.sum()
+
+
+def _ssim_parts(x: Tensor, y: Tensor, win: Tensor, data_range: float) -> tuple[Tensor, Tensor]:
+    """Per-image mean SSIM and contrast-structure ``(B,)`` with a separable window."""
+    C = x.shape[1]
+    k = win.numel()
+    wx = win.view(1, 1, 1, k).expand(C, 1, 1, k)
+    wy = win.view(1, 1, k, 1).expand(C, 1, k, 1)
+
+    def blur(t):
+        return F.conv2d(F.conv2d(t, wx, groups=C), wy, groups=C)
+
+    C1 = (0.01 * data_range) ** 2
+    C2 = (0.03 * data_range) ** 2
+    mx, my = blur(x), blur(y)
+    sxx = blur(x * x) - mx * mx
+    syy = blur(y * y) - my * my
+    sxy = blur(x * y) - mx * my
+    cs = (2 * sxy + C2) / (sxx + syy + C2)
+    lum = (2 * mx * my + C1) / (mx * mx + my * my + C1)
+    return (lum * cs).flatten(1).mean(1), cs.flatten(1).mean(1)
+
+
+def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5, data_range: float = 1.0) -> Tensor:
+    """Mean SSIM ``(B,)`` of images ``(B, C, H, W)`` (Gaussian window, valid part only;
+    the window shrinks to the image if the image is smaller)."""
+    window = min(window, x.shape[-1], x.shape[-2])
+    win = _gauss_window(window, sigma, x.device, x.dtype)
+    return _ssim_parts(x, y, win, data_range)[0]
+
+
+MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
+
+
+def ms_ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5, data_range: float = 1.0,
+            weights: tuple[float, ...] = MS_SSIM_WEIGHTS) -> Tensor:
+    """Multi-scale SSIM ``(B,)`` (Wang et al. 2003) of ``(B, C, H, W)`` images.
+
+    ``prod_{l<L} cs_l^{w_l} * ssim_L^{w_L}`` over scales halved by 2x2 average pooling.
+    Scales are dropped (and the weights renormalised) until the coarsest one is at least
+    ``window`` pixels, so small crops work; negative parts are clamped to a small positive
+    value before the power.
+    """
+    n = len(weights)
+    side = min(x.shape[-1], x.shape[-2])
+    while n > 1 and side // 2 ** (n - 1) < window:
+        n -= 1
+    w = torch.tensor(weights[:n], device=x.device, dtype=x.dtype)
+    w = w / w.sum()
+    win = _gauss_window(min(window, side), sigma, x.device, x.dtype)
+    vals = []
+    for level in range(n):
+        s, cs = _ssim_parts(x, y, win, data_range)
+        vals.append((s if level == n - 1 else cs).clamp_min(1e-6))
+        if level < n - 1:
+            x = F.avg_pool2d(x, 2)
+            y = F.avg_pool2d(y, 2)
+    v = torch.stack(vals, dim=-1)  # (B, n)
+    return torch.prod(v ** w, dim=-1)
+
+
+def l1_ssim_loss(img_pred: Tensor, img_gt: Tensor, mask: Tensor) -> Tensor:
+    """``mean|m*a - m*b| + mean(1 - MS-SSIM(m*a, m*b))`` of images ``(B, 3, H, W)`` in [0, 1]
+    masked by ``mask (B, H, W)`` (the true silhouette): 0 for identical foregrounds."""
+    m = mask[:, None].to(img_pred.dtype)
+    a, b = img_pred * m, img_gt * m
+    return (a - b).abs().mean() + (1 - ms_ssim(a, b)).mean()
+
+
+# --------------------------------------------------------------------------- perceptual
+
+_LPIPS_BACKBONES = {"alex": "alexnet-owt-7be5be79.pth", "vgg": "vgg16-397923af.pth",
+                    "squeeze": "squeezenet1_1-b8a52dc0.pth"}
+
+
+class PerceptualLoss(torch.nn.Module):
+    """The perceptual metric of Zhang et al. (LPIPS) through the ``lpips`` package, with
+    locally available weights only (nothing is downloaded).
+
+    The backbone file (torchvision's ImageNet weights, e.g. ``alexnet-owt-7be5be79.pth``)
+    must be in ``$TORCH_HOME/hub/checkpoints/`` (default ``~/.cache/torch/hub/checkpoints``)
+    and the linear-layer weights in the ``lpips`` package. ``forward(pred, gt)`` takes
+    ``(B, 3, H, W)`` images in [-1, 1] and returns the mean distance.
+
+    Raises:
+        CmrError: the package or a weights file is missing.
+    """
+
+    def __init__(self, net: str = "alex"):
+        super().__init__()
+        try:
+            import lpips  # noqa: F401
+        except Exception as e:
+            raise CmrError("--texture-loss perceptual needs the 'lpips' package (with torchvision), which is "
+                           f"not importable here ({type(e).__name__}); use --texture-loss l1-ssim") from e
+        if net not in _LPIPS_BACKBONES:
+            raise CmrError(f"unknown LPIPS backbone {net!r} (alex, vgg, squeeze)")
+        hub = Path(os.environ.get("TORCH_HOME", Path.home() / ".cache" / "torch")) / "hub" / "checkpoints"
+        backbone = hub / _LPIPS_BACKBONES[net]
+        linear = Path(lpips.__file__).parent / "weights" / "v0.1" / f"{net}.pth"
+        for f, what in ((backbone, "backbone"), (linear, "linear-layer")):
+            if not f.is_file():
+                raise CmrError(f"--texture-loss perceptual: LPIPS {what} weights are not available locally "
+                               "(nothing is downloaded); put the file there or use --texture-loss l1-ssim", f)
+        try:
+            self.model = lpips.LPIPS(net=net, verbose=False)
+        except Exception as e:
+            raise CmrError(f"--texture-loss perceptual: cannot build LPIPS ({type(e).__name__}: {e})") from e
+        self.model.eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    def forward(self, pred: Tensor, gt: Tensor) -> Tensor:
+        return self.model(pred, gt).mean()
+
+
+def make_texture_loss(kind: str):
+    """The texture distance ``f(img_pred, img_gt, mask) -> scalar`` for ``kind``
+    (``perceptual`` or ``l1-ssim``); images ``(B, 3, H, W)`` in [0, 1], ``mask (B, H, W)``.
+
+    ``perceptual`` compares the masked images mapped to [-1, 1] (the release); ``l1-ssim``
+    is :func:`l1_ssim_loss`. Returns a module-like callable (``.to(device)`` works).
+    """
+    if kind == "l1-ssim":
+        class _L1SSIM(torch.nn.Module):
+            def forward(self, img_pred, img_gt, mask):
+                return l1_ssim_loss(img_pred, img_gt, mask)
+        return _L1SSIM()
+    if kind == "perceptual":
+        class _Perceptual(torch.nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.metric = PerceptualLoss()
+
+            def forward(self, img_pred, img_gt, mask):
+                m = mask[:, None].to(img_pred.dtype)
+                return self.metric((img_pred * 2 - 1) * m, (img_gt * 2 - 1) * m)
+        return _Perceptual()
+    raise CmrError(f"unknown texture loss {kind!r}: use {' or '.join(TEXTURE_LOSSES)}")
+
+
+def texture_loss(fn, img_pred: Tensor, img_gt: Tensor, mask_gt: Tensor) -> Tensor:
+    """``fn(img_pred, img_gt, mask_gt)``: both images masked by the *true* silhouette."""
+    return fn(img_pred, img_gt, mask_gt)
+
+
+# --------------------------------------------------------------------------- distance transform
+
+def dt_barrier(mask: np.ndarray, k: float = 50.0) -> np.ndarray:
+    """Distance-transform barrier of a binary mask ``(H, W)`` -> float32 ``(H, W)``.
+
+    ``sigmoid(k * (dt_out - dt_in) / max(H, W))`` where ``dt_out`` is each background
+    pixel's Euclidean distance to the foreground and ``dt_in`` each foreground pixel's
+    distance to the background (``cv2.distanceTransform``, exact L2). It is below 0.5
+    inside, 0.5 on the boundary and tends to 1 away from the object. An empty mask gives
+    all ones, a full one all zeros-ish (``sigmoid(-k * dt_in / max(H, W))``).
+    """
+    import cv2
+
+    m = (np.asarray(mask) > 0.5).astype(np.uint8)
+    H, W = m.shape
+    if not m.any():
+        return np.ones((H, W), np.float32)
+    dt_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    if m.all():
+        dt_in = np.full((H, W), float(max(H, W)), np.float32)
+    else:
+        dt_in = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    z = k * (dt_out - dt_in) / max(H, W)
+    return (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
+
+
+def dt_barrier_batch(masks: Tensor, k: float = 50.0) -> Tensor:
+    """:func:`dt_barrier` of each mask of ``(B, H, W)`` -> ``(B, H, W)`` on the same device
+    (computed on the CPU, no gradient)."""
+    arr = masks.detach().float().cpu().numpy()
+    out = np.stack([dt_barrier(m, k) for m in arr]) if len(arr) else np.zeros_like(arr)
+    return torch.from_numpy(out).to(device=masks.device, dtype=masks.dtype if masks.is_floating_point()
+                                    else torch.float32)
+
+
+def texture_dt_loss(tex_flow: Tensor, dt: Tensor) -> Tensor:
+    """Mean of the barrier ``dt (B, H, W)`` sampled at the texture flow ``(B, Huv, Wuv, 2)``
+    (bilinear, ``align_corners=False``, border padding): small when the flow reads from
+    inside the object."""
+    s = F.grid_sample(dt[:, None].to(tex_flow.dtype), tex_flow, mode="bilinear", padding_mode="border",
+                      align_corners=False)
+    return s.mean()
