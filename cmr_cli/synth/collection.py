@@ -1,0 +1,292 @@
+"""Write a whole synthetic collection: images, CUB-layout ``.mat`` files, ground truth.
+
+See :mod:`cmr_cli.synth` for the layout of the output folder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..errors import CmrError
+from ..utils import atomic_path, atomic_write_text
+from . import bird as B
+from . import render as R
+
+SPLITS = ("train", "test")
+MAX_IMAGES = 100_000
+MIN_SIZE, MAX_SIZE = 64, 2048
+MAX_MASK_BYTES = 8 << 30     # the .mat masks are held in memory until written
+MAX_WORKERS = 64
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+OUTPUTS = ("images", "gt", "train.mat", "test.mat", "category.json", "README.txt", "preview.png")
+
+
+@dataclass
+class Summary:
+    out: Path
+    counts: dict
+    seconds: float
+    image_size: int
+    truncated: int
+    mean_visible: float
+    workers: int
+
+
+def image_seed(seed: int, split: str, index: int) -> np.random.SeedSequence:
+    """The seed of one image: independent of the number of images and of ``--workers``."""
+    return np.random.SeedSequence(entropy=int(seed), spawn_key=(SPLITS.index(split), int(index)))
+
+
+def _render_one(job: tuple) -> dict:
+    """Worker: render image ``index`` of ``split``, write its file, return its records."""
+    out, split, index, seed, size, fmt = job
+    rng = np.random.default_rng(image_seed(seed, split, index))
+    r = R.render(rng, size)
+    rel = f"{split}/{index:05d}.{fmt}"
+    _write_image(Path(out) / "images" / rel, r.image, fmt)
+    h, w = r.mask.shape
+    return {
+        "rel_path": rel, "bbox": r.bbox, "parts": r.parts, "mask_bits": np.packbits(r.mask.ravel()),
+        "width": w, "height": h, "rot": r.rot, "scale": r.scale, "trans": r.trans,
+        "keypoints3d": r.bird.keypoints, "keypoints2d": r.keypoints2d, "visible": r.visible,
+        "verts": r.bird.verts.astype(np.float32), "view": (r.azimuth, r.elevation, r.roll),
+        "truncated": r.truncated,
+        "shape": np.array([getattr(r.bird.shape, k) for k in B.BirdShape.field_names()]),
+    }
+
+
+def _write_image(path: Path, rgb: np.ndarray, fmt: str) -> None:
+    import cv2
+
+    bgr = np.ascontiguousarray(rgb[..., ::-1])
+    if fmt == "jpg":
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 92])
+    else:
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise CmrError("cannot encode image", path)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buf.tobytes())
+
+
+def _check_args(out: Path, n_train: int, n_test: int, image_size: int, workers: int, force: bool, fmt: str):
+    for name, n in (("--n-train", n_train), ("--n-test", n_test)):
+        if not 1 <= n <= MAX_IMAGES:
+            raise CmrError(f"{name} must be between 1 and {MAX_IMAGES}, got {n}")
+    if n_train + n_test > MAX_IMAGES:
+        raise CmrError(f"--n-train + --n-test must be at most {MAX_IMAGES}, got {n_train + n_test}")
+    if not MIN_SIZE <= image_size <= MAX_SIZE:
+        raise CmrError(f"--image-size must be between {MIN_SIZE} and {MAX_SIZE} pixels, got {image_size}")
+    if (n_train + n_test) * image_size * image_size > MAX_MASK_BYTES:
+        raise CmrError(f"{n_train + n_test} images of {image_size} px would need more than "
+                       f"{MAX_MASK_BYTES >> 30} GiB of masks in memory; make fewer or smaller images")
+    if not 1 <= workers <= MAX_WORKERS:
+        raise CmrError(f"--workers must be between 1 and {MAX_WORKERS}, got {workers}")
+    if fmt not in ("jpg", "png"):
+        raise CmrError(f"--format must be jpg or png, got {fmt!r}")
+    if out.exists() and not out.is_dir():
+        raise CmrError("output exists and is not a folder", out)
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise CmrError("output folder exists and is not empty (use --force to overwrite it)", out)
+
+
+def _clear_outputs(out: Path) -> None:
+    """With ``--force``: remove what a previous run wrote (only our own paths)."""
+    for name in OUTPUTS:
+        p = out / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+
+
+def _save_npz(path: Path, **arrays) -> None:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+
+
+def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int = 256, seed: int = 0,
+             workers: int = 2, force: bool = False, fmt: str = "jpg",
+             on_image: Callable[[str, int], None] | None = None) -> Summary:
+    """Write a synthetic collection to ``out`` (see :mod:`cmr_cli.synth`).
+
+    Args:
+        on_image: called as ``on_image(split, index)`` after each image (progress bars).
+    """
+    from ..data.annotations import ImageAnnotation, write_annotations
+    from ..data.category import load_category
+
+    out = Path(out)
+    _check_args(out, n_train, n_test, image_size, workers, force, fmt)
+    t0 = time.perf_counter()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if force:
+            _clear_outputs(out)
+        for s in SPLITS:
+            (out / "images" / s).mkdir(parents=True, exist_ok=True)
+        (out / "gt").mkdir(exist_ok=True)
+    except OSError as e:
+        raise CmrError(f"cannot create the output folder: {e.strerror or e}", out) from e
+
+    counts = {"train": n_train, "test": n_test}
+    jobs = [(str(out), s, i, seed, image_size, fmt) for s in SPLITS for i in range(counts[s])]
+    results: dict[str, list[dict]] = {s: [] for s in SPLITS}
+    B.canonical_transform()   # warm the cache before forking
+    if workers == 1:
+        it = map(_render_one, jobs)
+        pool = None
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")   # safe whatever the parent imported (torch, threads)
+        saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+        os.environ.update({k: "1" for k in _THREAD_VARS})   # one thread per worker process
+        try:
+            pool = ctx.Pool(workers)
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+        it = pool.imap(_render_one, jobs, chunksize=4)
+    try:
+        for job, res in zip(jobs, it):
+            results[job[1]].append(res)
+            if on_image is not None:
+                on_image(job[1], job[2])
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+
+    spec = load_category("cub")
+    template = B.template_bird()
+    next_id = 1
+    for s in SPLITS:
+        recs = []
+        for r in results[s]:
+            mask = np.unpackbits(r["mask_bits"], count=r["width"] * r["height"]).reshape(r["height"], r["width"])
+            recs.append(ImageAnnotation(rel_path=r["rel_path"], bbox=r["bbox"], parts=r["parts"], mask=mask,
+                                        width=r["width"], height=r["height"], id=next_id, class_id=1,
+                                        train=int(s == "train"), test=int(s == "test")))
+            next_id += 1
+        rs = results[s]
+        _save_npz(out / "gt" / f"{s}.npz",
+                  rot=np.stack([r["rot"] for r in rs]), scale=np.array([r["scale"] for r in rs]),
+                  trans=np.stack([r["trans"] for r in rs]),
+                  keypoints3d=np.stack([r["keypoints3d"] for r in rs]),
+                  mean_keypoints3d=template.keypoints,
+                  visible=np.stack([r["visible"] for r in rs]),
+                  keypoints2d=np.stack([r["keypoints2d"] for r in rs]),
+                  rel_path=np.array([r["rel_path"] for r in rs]),
+                  azimuth=np.array([r["view"][0] for r in rs]), elevation=np.array([r["view"][1] for r in rs]),
+                  roll=np.array([r["view"][2] for r in rs]),
+                  truncated=np.array([r["truncated"] for r in rs]),
+                  shape_params=np.stack([r["shape"] for r in rs]),
+                  shape_param_names=np.array(B.BirdShape.field_names()),
+                  keypoint_names=np.array(spec.keypoints))
+        _save_npz(out / "gt" / f"meshes_{s}.npz",
+                  verts=np.stack([r["verts"] for r in rs]), faces=template.faces.astype(np.int32),
+                  face_part=template.face_part.astype(np.uint8), part_names=np.array(B.PARTS),
+                  mean_verts=template.verts.astype(np.float32))
+        write_annotations(out / f"{s}.mat", recs)
+        results[s] = [{k: r[k] for k in ("rel_path", "parts", "mask_bits", "width", "height", "visible",
+                                         "truncated")} for r in rs]
+
+    _write_template_ply(out / "gt" / "mean_mesh.ply", template)
+    atomic_write_text(out / "category.json", json.dumps(spec.to_json(), indent=2) + "\n")
+    n_all = n_train + n_test
+    truncated = sum(int(r["truncated"]) for s in SPLITS for r in results[s])
+    mean_vis = float(np.mean([r["visible"].sum() for s in SPLITS for r in results[s]]))
+    from .preview import contact_sheet
+
+    sheet = contact_sheet(out, [r for s in SPLITS for r in results[s]][:16])
+    with atomic_path(out / "preview.png") as tmp:
+        sheet.save(tmp, format="PNG")
+    atomic_write_text(out / "README.txt", _readme(n_train, n_test, image_size, seed, fmt, truncated, mean_vis))
+    atomic_write_text(out / "gt" / "README.txt", GT_README)
+    return Summary(out, counts, time.perf_counter() - t0, image_size, truncated, mean_vis, workers)
+
+
+def _write_template_ply(path: Path, bird: B.Bird) -> None:
+    import trimesh
+
+    m = trimesh.Trimesh(bird.verts, bird.faces, process=False)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(m.export(file_type="ply"))
+
+
+def _readme(n_train, n_test, size, seed, fmt, truncated, mean_vis) -> str:
+    return f"""Synthetic bird collection written by `cmr synth` (seed {seed}).
+
+{n_train} training and {n_test} test images of procedurally built birds (body, neck, head,
+beak, tail, two wings, two legs with toes; shape varies per bird: fat/thin body, head size,
+beak and tail length, tail fan, posture, wings folded to spread), with per-bird colour
+patterns (back, belly, breast, head, cap, throat, wings with bars, tail; streaks, spots,
+eye stripes and rings), Lambertian shading under a random light, over non-flat
+backgrounds (gradients, noise, blurred shapes, sometimes a perch). Viewpoints cover all
+azimuths, elevations -20..45 degrees and a few degrees of roll; birds fill 30-90% of the
+image and {truncated} are cut by the border. Images are non-square; the longer side is {size}
+pixels. The images and masks are ray cast (trimesh/embree, orthographic rays), independent
+of the toolkit's differentiable renderer. Average visible keypoints per image: {mean_vis:.1f}.
+
+Layout (the release's CUB layout):
+  images/train/NNNNN.{fmt}, images/test/NNNNN.{fmt}
+  train.mat, test.mat   struct array `images`: rel_path (relative to images/), bbox.x1 y1 x2 y2
+                        (1-indexed, inclusive: the mask's extent), parts (3 x 15: 1-indexed x,
+                        y, visibility; invisible = 0 0 0; a pixel or two of annotation noise),
+                        mask (H x W, 0/1), width, height, id, class_id (1), train, test
+  category.json         the `cub` category spec (15 CUB keypoints)
+  gt/                   ground truth: true cameras, 3D keypoints, meshes (see gt/README.txt)
+  preview.png           16 images with mask outlines and keypoints
+
+Use it like CUB: `cmr` commands take this folder (or its .mat files) as a collection.
+"""
+
+
+GT_README = """Ground truth of this synthetic collection.
+
+Canonical frame (the release's): +X from the bird's right to its left (RLeg->LLeg and
+RWing->LWing point along +X), +Y from crown towards tail, +Z = X x Y dorsal. Every mesh is
+symmetric about x = 0. The template (mean) bird has Crown->Tail exactly along +Y, its
+keypoint centroid at the origin and largest pairwise keypoint distance 2.
+
+Camera (SfM file convention, pixels of the original image): a canonical 3D point X lands at
+    x_pix0 = scale * (rot @ X)[:2] + trans
+where x_pix0 = parts[:2] - 1 are 0-indexed pixel coordinates (x right, y down; pixel
+centres at integers). The camera looks along +z of rot @ X (smaller z is nearer); rays are
+orthographic (weak perspective). `rot` is exactly the rotation used to render.
+
+<split>.npz (split = train | test; N images, in the order of <split>.mat):
+  rot (N,3,3) float64, scale (N,) float64, trans (N,2) float64     the true camera
+  keypoints3d (N,15,3)      canonical 3D keypoints of each instance, on its surface
+  mean_keypoints3d (15,3)   keypoints of the template (mean) bird
+  visible (N,15) bool       visibility used in the .mat (depth test + image bounds)
+  keypoints2d (N,15,2)      exact 0-indexed projections (before annotation noise)
+  rel_path (N,)             image paths, as in the .mat
+  azimuth, elevation, roll (N,) degrees, the view in the bird's upright design frame
+  truncated (N,) bool       the bird was placed partly outside the image
+  shape_params (N,P), shape_param_names (P,)   the shape parameters of each bird
+  keypoint_names (15,)      CUB keypoint order
+
+meshes_<split>.npz (all birds share one topology):
+  verts (N,V,3) float32     canonical vertices of each instance's mesh (the rendered mesh)
+  faces (F,3) int32         0-based triangles, outward winding
+  face_part (F,) uint8, part_names (P,)   the part of each face
+  mean_verts (V,3) float32  the template bird
+
+mean_mesh.ply               the template bird as a PLY file.
+
+Load a mesh:  m = np.load("gt/meshes_train.npz"); trimesh.Trimesh(m["verts"][i], m["faces"])
+"""
