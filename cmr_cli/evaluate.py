@@ -32,7 +32,7 @@ import numpy as np
 
 __all__ = ["IOU_THRESHOLDS", "PCK_THRESHOLDS", "PCK_SCALE", "mask_iou", "iou_curve", "PCKResult", "pck",
            "keypoint_errors", "rotation_errors", "Similarity", "fit_similarity", "apply_similarity",
-           "chamfer_distance", "sample_surface", "mesh_chamfer", "voxelize", "voxel_grid", "voxel_iou",
+           "chamfer_distance", "sample_surface", "mesh_chamfer", "mesh_components", "voxelize", "voxel_grid", "voxel_iou",
            "MaskScores", "summarise_masks"]
 
 IOU_THRESHOLDS = np.linspace(0.0, 1.0, 50)
@@ -225,16 +225,41 @@ def voxel_grid(*vert_sets, res: int = 32, pad: float = 0.02) -> tuple[np.ndarray
     return centre - side / 2, side / res
 
 
-def voxelize(verts, faces, origin, spacing: float, res: int = 32) -> np.ndarray:
+def mesh_components(faces, num_verts: int | None = None) -> list[np.ndarray]:
+    """Face index arrays of the connected components (sharing vertices) of a mesh."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    f = np.asarray(faces, dtype=np.int64)
+    n = int(f.max()) + 1 if num_verts is None else int(num_verts)
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    g = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    _, label = connected_components(g, directed=False)
+    flab = label[f[:, 0]]
+    return [np.flatnonzero(flab == c) for c in np.unique(flab)]
+
+
+def voxelize(verts, faces, origin, spacing: float, res: int = 32, components: bool = True) -> np.ndarray:
     """Solid occupancy ``(res, res, res)`` bool, indexed ``[ix, iy, iz]``, of a closed mesh.
 
     Voxel ``(i, j, k)`` has its centre at ``origin + (i + 1/2, j + 1/2, k + 1/2) * spacing``.
     For each ``(x, y)`` column (nudged by a tiny fixed offset so that rays miss edges and
     vertices) the ray along +z is intersected with every face; sorted crossings are paired
-    (entry, exit) and the voxel centres between them are filled (ray parity).
+    (entry, exit) and the voxel centres between them are filled (ray parity). With
+    ``components`` each connected component is filled on its own and the results are
+    OR-ed, so a mesh made of overlapping closed parts (like ``cmr synth``'s birds) fills
+    as the union of its parts.
     """
-    v = _np(verts)
     f = np.asarray(faces, dtype=np.int64)
+    if components:
+        parts = mesh_components(f, len(_np(verts)))
+        if len(parts) > 1:
+            occ = np.zeros((res, res, res), dtype=bool)
+            for idx in parts:
+                occ |= voxelize(verts, f[idx], origin, spacing, res, components=False)
+            return occ
+    v = _np(verts)
     o = _np(origin)
     c = (np.arange(res) + 0.5) * spacing
     xs = o[0] + c + 1.234567e-6 * spacing

@@ -121,3 +121,15 @@ def test_alignment_then_shape_measures_are_perfect():
     aligned = apply_similarity(sim, moved)
     assert np.allclose(aligned, v, atol=1e-6)
     assert voxel_iou(aligned, s.faces, v, s.faces) == 1.0
+
+
+def test_voxelize_overlapping_parts_as_union():
+    va, fa = _cube([0, 0, 0], [1, 1, 1])
+    vb, fb = _cube([0.5, 0, 0], [1.5, 1, 1])
+    v = np.concatenate([va, vb])
+    f = np.concatenate([fa, fb + len(va)])
+    o, sp = voxel_grid(v, res=32)
+    union = voxelize(va, fa, o, sp) | voxelize(vb, fb, o, sp)
+    assert np.array_equal(voxelize(v, f, o, sp), union)
+    parity = voxelize(v, f, o, sp, components=False)  # the overlap cancels out
+    assert parity.sum() < union.sum()
