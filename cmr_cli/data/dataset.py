@@ -128,16 +128,23 @@ def collate_crops(samples: Sequence[CropSample]) -> CropBatch:
     """Stack samples into a :class:`CropBatch` (use as ``DataLoader(collate_fn=...)``)."""
     if not samples:
         raise ValueError("cannot collate an empty batch")
+
+    def stack(ts: list[Tensor]) -> Tensor:
+        # numpy copies on one thread; torch.stack's intra-op threads stall on busy cores.
+        if all(t.device.type == "cpu" and not t.requires_grad for t in ts):
+            return torch.from_numpy(np.stack([t.numpy() for t in ts]))
+        return torch.stack(ts)
+
     return CropBatch(
-        image=torch.stack([s.image for s in samples]),
-        mask=torch.stack([s.mask for s in samples]),
-        keypoints=torch.stack([s.keypoints for s in samples]),
-        camera=torch.stack([s.camera for s in samples]),
-        has_camera=torch.tensor([bool(s.has_camera) for s in samples]),
-        has_mask=torch.tensor([bool(s.has_mask) for s in samples]),
-        index=torch.tensor([int(s.index) for s in samples], dtype=torch.int64),
-        flipped=torch.tensor([bool(s.flipped) for s in samples]),
-        box=torch.stack([s.box for s in samples]),
+        image=stack([s.image for s in samples]),
+        mask=stack([s.mask for s in samples]),
+        keypoints=stack([s.keypoints for s in samples]),
+        camera=stack([s.camera for s in samples]),
+        has_camera=torch.from_numpy(np.array([bool(s.has_camera) for s in samples])),
+        has_mask=torch.from_numpy(np.array([bool(s.has_mask) for s in samples])),
+        index=torch.from_numpy(np.array([int(s.index) for s in samples], dtype=np.int64)),
+        flipped=torch.from_numpy(np.array([bool(s.flipped) for s in samples])),
+        box=stack([s.box for s in samples]),
     )
 
 
@@ -439,13 +446,15 @@ class CropDataset(torch.utils.data.Dataset):
             M = np.array([[ax, 0.0, bx], [0.0, ay, by]])
         img = cv2.warpAffine(e.image, M, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                              borderValue=(255, 255, 255))
-        image = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float().div_(255.0)
+        # uint8 -> float32 in numpy: single-threaded and predictable (torch's intra-op
+        # threads cost more than they save on tensors this small, worse on busy cores).
+        image = np.empty((3, S, S), np.float32)
+        np.divide(img.transpose(2, 0, 1), np.float32(255.0), out=image)
+        mask = np.zeros((S, S), np.float32)
         if e.mask is not None:
             m = cv2.warpAffine(e.mask, M, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                borderValue=0)
-            mask = torch.from_numpy(m).float().div_(255.0)
-        else:
-            mask = torch.zeros(S, S)
+            np.divide(m, np.float32(255.0), out=mask)
 
         # Keypoints: crop, scale, mirror, normalise.
         kp = self._kp0[i].copy()
@@ -475,6 +484,6 @@ class CropDataset(torch.utils.data.Dataset):
             cam[1] = 2.0 * tx / S - 1.0
             cam[2] = 2.0 * ty / S - 1.0
             cam[3:] = q
-        return CropSample(image, mask, torch.from_numpy(kp.astype(np.float32)),
+        return CropSample(torch.from_numpy(image), torch.from_numpy(mask), torch.from_numpy(kp.astype(np.float32)),
                           torch.from_numpy(cam.astype(np.float32)), has_cam, e.mask is not None, i, bool(flip),
-                          torch.tensor([x0, y0, side], dtype=torch.float32))
+                          torch.from_numpy(np.array([x0, y0, side], dtype=np.float32)))
