@@ -18,9 +18,10 @@ def synth(
     force: bool = typer.Option(False, "--force", help="Overwrite a non-empty output folder."),
 ):
     """Write an annotated synthetic bird collection (CUB layout) with 3D ground truth."""
-    from ..synth import generate
+    from ..synth import check_args, generate
     from ..ui import console, progress
 
+    check_args(out, n_train, n_test, image_size, workers, force, fmt)   # before the progress bar
     total = n_train + n_test
     with progress() as bar:
         task = bar.add_task("synth", total=total, info="")

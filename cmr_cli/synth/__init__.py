@@ -35,6 +35,6 @@ backgrounds), :mod:`.render` (camera, ray casting, visibility, annotation noise)
 :mod:`.collection` (the whole folder), :mod:`.preview` (contact sheet).
 """
 
-from .collection import Summary, generate, image_seed
+from .collection import Summary, check_args, generate, image_seed
 
-__all__ = ["generate", "Summary", "image_seed"]
+__all__ = ["generate", "check_args", "Summary", "image_seed"]

@@ -40,15 +40,40 @@ BODY, NECK, HEAD, BEAK, TAIL, LWING, RWING, LLEG, RLEG, LTOES, RTOES = range(len
 _LEVELS = {"body": 3, "neck": 2, "head": 2, "beak": 2, "tail": 2, "wing": 2, "leg": 1, "toe": 1}
 
 
+def icosphere(level: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unit icosphere (own subdivision, no trimesh import in the workers): ``10 * 4**level
+    + 2`` vertices, outward-wound faces. Exactly symmetric under ``x -> -x``."""
+    p = (1.0 + 5 ** 0.5) / 2.0
+    v = [[-1, p, 0], [1, p, 0], [-1, -p, 0], [1, -p, 0], [0, -1, p], [0, 1, p], [0, -1, -p], [0, 1, -p],
+         [p, 0, -1], [p, 0, 1], [-p, 0, -1], [-p, 0, 1]]
+    f = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2],
+         [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5],
+         [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]
+    verts = [np.array(x, dtype=np.float64) / np.linalg.norm(x) for x in v]
+    faces = f
+    for _ in range(level):
+        cache: dict[tuple[int, int], int] = {}
+
+        def mid(a, b):
+            key = (min(a, b), max(a, b))
+            if key not in cache:
+                m = verts[a] + verts[b]
+                verts.append(m / np.linalg.norm(m))
+                cache[key] = len(verts) - 1
+            return cache[key]
+
+        new = []
+        for a, b, c in faces:
+            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+            new += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
+        faces = new
+    return np.array(verts), np.array(faces, dtype=np.int64)
+
+
 @lru_cache(maxsize=None)
 def _unit_sphere(level: int) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
-
-    m = trimesh.creation.icosphere(subdivisions=level, radius=1.0)
-    v = np.asarray(m.vertices, dtype=np.float64)
-    v = v / np.linalg.norm(v, axis=1, keepdims=True)
+    v, f = icosphere(level)
     v.setflags(write=False)
-    f = np.asarray(m.faces, dtype=np.int64)
     f.setflags(write=False)
     return v, f
 
@@ -426,9 +451,12 @@ def build_bird(sh: BirdShape) -> Bird:
     _, _, k = canonical_transform()
     # float32-representable, so the stored meshes are exactly the rendered ones; x -> -x
     # stays exact, so the symmetry survives the rounding
-    vc = design_to_canonical(v).astype(np.float32).astype(np.float64)
+    exact = design_to_canonical(v)
+    vc = exact.astype(np.float32).astype(np.float64)
     caster = RayCaster(vc, f)
-    kc = _keypoints(caster, anchors, design_to_canonical)
+    # keypoints are snapped onto the unrounded surface, so the template's Crown -> Tail is
+    # +Y to machine precision; they lie within float32 rounding (~1e-7) of the stored mesh
+    kc = _keypoints(caster.with_verts(exact), anchors, design_to_canonical)
     eye_r = 0.2 * anchors["rh"] * k
     return Bird(vc, f, fp, local, kc, sh, eye_r, caster)
 

@@ -21,7 +21,7 @@ from . import bird as B
 from . import render as R
 
 SPLITS = ("train", "test")
-MAX_IMAGES = 100_000
+MAX_IMAGES = 50_000
 MIN_SIZE, MAX_SIZE = 64, 2048
 MAX_MASK_BYTES = 8 << 30     # the .mat masks are held in memory until written
 MAX_WORKERS = 64
@@ -77,7 +77,9 @@ def _write_image(path: Path, rgb: np.ndarray, fmt: str) -> None:
         tmp.write_bytes(buf.tobytes())
 
 
-def _check_args(out: Path, n_train: int, n_test: int, image_size: int, workers: int, force: bool, fmt: str):
+def check_args(out: Path, n_train: int, n_test: int, image_size: int, workers: int = 2, force: bool = False,
+               fmt: str = "jpg") -> None:
+    """Raise :class:`CmrError` (one line) on out-of-range options or a non-empty ``out``."""
     for name, n in (("--n-train", n_train), ("--n-test", n_test)):
         if not 1 <= n <= MAX_IMAGES:
             raise CmrError(f"{name} must be between 1 and {MAX_IMAGES}, got {n}")
@@ -88,6 +90,7 @@ def _check_args(out: Path, n_train: int, n_test: int, image_size: int, workers: 
     if (n_train + n_test) * image_size * image_size > MAX_MASK_BYTES:
         raise CmrError(f"{n_train + n_test} images of {image_size} px would need more than "
                        f"{MAX_MASK_BYTES >> 30} GiB of masks in memory; make fewer or smaller images")
+    out = Path(out)
     if not 1 <= workers <= MAX_WORKERS:
         raise CmrError(f"--workers must be between 1 and {MAX_WORKERS}, got {workers}")
     if fmt not in ("jpg", "png"):
@@ -126,7 +129,7 @@ def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int 
     from ..data.category import load_category
 
     out = Path(out)
-    _check_args(out, n_train, n_test, image_size, workers, force, fmt)
+    check_args(out, n_train, n_test, image_size, workers, force, fmt)
     t0 = time.perf_counter()
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -251,7 +254,8 @@ Layout (the release's CUB layout):
   gt/                   ground truth: true cameras, 3D keypoints, meshes (see gt/README.txt)
   preview.png           16 images with mask outlines and keypoints
 
-Use it like CUB: `cmr` commands take this folder (or its .mat files) as a collection.
+The .mat files and images/ follow the release's CUB layout, so anything that reads CUB
+reads this collection unchanged; gt/ is what CUB does not have: the 3D truth.
 """
 
 

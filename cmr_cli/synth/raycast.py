@@ -39,6 +39,23 @@ class RayCaster:
 
             self._tm = RayMeshIntersector(trimesh.Trimesh(self.verts, self.faces, process=False))
 
+    def with_verts(self, verts: np.ndarray) -> "RayCaster":
+        """The same acceleration structure, but hit points computed on ``verts`` (a slightly
+        different copy of the mesh, e.g. before float32 rounding)."""
+        import copy
+
+        other = copy.copy(self)
+        other.verts = np.asarray(verts, dtype=np.float64)
+        tri = other.verts[self.faces]
+        other._a = tri[:, 0]
+        other._n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        if not self.embree:
+            import trimesh
+            from trimesh.ray.ray_triangle import RayMeshIntersector
+
+            other._tm = RayMeshIntersector(trimesh.Trimesh(other.verts, self.faces, process=False))
+        return other
+
     def first_hits(self, origins: np.ndarray, dirs: np.ndarray):
         """``(ray_index, face_index, location)`` of the rays that hit, nearest hit each."""
         origins = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
