@@ -182,9 +182,12 @@ def test_cached_crop_matches_direct_warp_of_full_image(tmp_path, crop):
     parts = np.vstack([np.full(15, 70.0), np.full(15, 50.0), np.ones(15)])
     rec = ImageAnnotation("s.png", np.array([20.0, 15.0, 130.0, 95.0]), parts, np.ones((H, W), np.uint8))
     ds = CropDataset([rec], images, "cub", crop_size=crop, train=True, seed=0)
+    # An evaluation dataset caches a tighter region; an explicit jitter beyond it is decoded
+    # on the side and must come out the same.
+    ev = CropDataset([rec], images, "cub", crop_size=crop, train=False)
     for u in (np.ones(4), -np.ones(4), np.array([1.0, -1, -1, 1])):
-        for flip in (False, True):
-            smp = ds.sample(0, flip=flip, jitter=u)
+        for flip, d in ((False, ds), (True, ds), (False, ev)):
+            smp = d.sample(0, flip=flip, jitter=u)
             x0, y0, L = (float(v) for v in smp.box)
             k = crop / L
             M = np.array([[k, 0, -k * x0], [0, k, -k * y0]])
@@ -194,12 +197,32 @@ def test_cached_crop_matches_direct_warp_of_full_image(tmp_path, crop):
                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(255, 255, 255))
             got = smp.image.numpy().transpose(1, 2, 0) * 255
             diff = np.abs(got - ref.astype(np.float64))
+            # Leave out pixels next to the image's border, where area averaging in the cache
+            # blends image and white fill over a source pixel or two.
+            xs = np.arange(crop, dtype=np.float64)
+            sx = x0 + ((crop - 1 - xs) if flip else xs) / k
+            sy = y0 + xs / k
+            near = lambda c, n: np.minimum(np.abs(c + 0.5), np.abs(c - n + 0.5)) < 2.0 / min(k, 1.0) + 1
+            keep = ~(near(sy, H)[:, None] | near(sx, W)[None, :])
+            diff = diff[keep]
             if crop >= L:  # no downsampling in the cache: the same bilinear samples
                 assert diff.max() <= 2.0
             else:          # area-averaged cache: agrees on smooth content, no shift
                 assert diff.mean() < 4.0, diff.mean()
     n, nbytes = ds.cache_info()
     assert n == 1 and nbytes > 0
+    assert ev.cache_info()[1] < nbytes  # the evaluation region is smaller
+
+
+def test_pickles_for_spawned_workers(tmp_path):
+    import pickle
+
+    c = build_collection(tmp_path, n=2)
+    ds = CropDataset(c.records, c.images_dir, "cub", crop_size=16, train=True, seed=2)
+    ds.build_cache()
+    ds2 = pickle.loads(pickle.dumps(ds))
+    assert ds2.cache_info() == ds.cache_info()
+    assert torch.equal(ds2[1].image, ds[1].image)
 
 
 def test_no_cache_same_samples(tmp_path):

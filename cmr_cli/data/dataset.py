@@ -177,7 +177,8 @@ def crop_geometry(bbox0: np.ndarray, padding: float, jitter: float, u: np.ndarra
 
 class _Entry(NamedTuple):
     """A cached region: ``image`` (h, w, 3) uint8 and ``mask`` (h, w) uint8 0..255 (or
-    None); cache pixel ``u`` shows original pixel ``ox + (u + 0.5) / fx - 0.5``."""
+    None) of the original pixels ``[ox, ox + sw) x [oy, oy + sh)``; cache pixel ``u``
+    shows original pixel ``ox + (u + 0.5) / fx - 0.5``."""
 
     image: np.ndarray
     mask: np.ndarray | None
@@ -185,6 +186,8 @@ class _Entry(NamedTuple):
     oy: int
     fx: float
     fy: float
+    sw: int
+    sh: int
 
     @property
     def nbytes(self) -> int:
@@ -358,7 +361,7 @@ class CropDataset(torch.utils.data.Dataset):
         w, h = math.ceil(cx + rx) + 1 - ox, math.ceil(cy + ry) + 1 - oy
         return ox, oy, w, h, c
 
-    def _decode(self, i: int) -> _Entry:
+    def _decode(self, i: int, region: tuple[int, int, int, int, float] | None = None) -> _Entry:
         rec = self.records[i]
         rel = rec.rel_path
         path = resolve_image_path(self.images_dir, rel, i)
@@ -368,7 +371,7 @@ class CropDataset(torch.utils.data.Dataset):
         if mask is not None and mask.shape != (H, W):
             raise DataError(f"mask is {mask.shape[1]} x {mask.shape[0]} (W x H) but the image is {W} x {H}",
                             path, i, rel)
-        ox, oy, w, h, c = self._region(i)
+        ox, oy, w, h, c = self._region(i) if region is None else region
         out = np.full((h, w, 3), 255, dtype=np.uint8)
         mout = np.zeros((h, w), dtype=np.uint8) if mask is not None else None
         sx0, sy0 = max(ox, 0), max(oy, 0)
@@ -376,7 +379,7 @@ class CropDataset(torch.utils.data.Dataset):
         if sx1 > sx0 and sy1 > sy0:
             out[sy0 - oy:sy1 - oy, sx0 - ox:sx1 - ox] = img[sy0:sy1, sx0:sx1]
             if mout is not None:
-                mout[sy0 - oy:sy1 - oy, sx0 - ox:sx1 - ox] = mask[sy0:sy1, sx0:sx1] * np.uint8(255)
+                mout[sy0 - oy:sy1 - oy, sx0 - ox:sx1 - ox] = np.where(mask[sy0:sy1, sx0:sx1] > 0, np.uint8(255), np.uint8(0))
         fx = fy = 1.0
         if c < 1.0:
             nw, nh = max(1, round(w * c)), max(1, round(h * c))
@@ -386,7 +389,7 @@ class CropDataset(torch.utils.data.Dataset):
                 mout = cv2.resize(mout, (nw, nh), interpolation=cv2.INTER_AREA)
         elif mout is not None:
             mout = mout.copy()
-        return _Entry(out, mout, ox, oy, fx, fy)
+        return _Entry(out, mout, ox, oy, fx, fy, w, h)
 
     def _entry(self, i: int) -> _Entry:
         e = self._cache.get(i)
@@ -400,6 +403,22 @@ class CropDataset(torch.utils.data.Dataset):
                     self._cache[i] = e
                     self._cache_used += e.nbytes
         return e
+
+    @staticmethod
+    def _covers(e: _Entry, x0: float, y0: float, side: float, scale: float) -> bool:
+        """Whether the cached region holds every source pixel the crop box samples."""
+        pad = 1.0 + 1.0 / min(e.fx, e.fy)
+        return (x0 - pad >= e.ox and y0 - pad >= e.oy and x0 + side + pad <= e.ox + e.sw
+                and y0 + side + pad <= e.oy + e.sh)
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state.pop("_lock", None)  # for spawned DataLoader workers
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ samples
 
@@ -435,6 +454,12 @@ class CropDataset(torch.utils.data.Dataset):
         x0, y0, side = crop_geometry(self._bbox0[i], self.padding, self.jitter, jitter)
         scale = S / side
         e = self._entry(i)
+        if not self._covers(e, x0, y0, side, scale):
+            # An explicit jitter beyond what the cache was cut for: decode this box alone.
+            c = min(1.0, max(e.fx, e.fy))
+            m = 2.0 + 2.0 / c
+            ox, oy = math.floor(x0 - m), math.floor(y0 - m)
+            e = self._decode(i, (ox, oy, math.ceil(x0 + side + m) + 1 - ox, math.ceil(y0 + side + m) + 1 - oy, c))
 
         # Affine from cache pixels to crop pixels (mirror folded in).
         ax, ay = scale / e.fx, scale / e.fy
