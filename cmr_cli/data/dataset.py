@@ -217,6 +217,9 @@ class CropDataset(torch.utils.data.Dataset):
         cache_bytes: memory bound of the cache (None: unbounded).
         require_masks: an image without a mask is an error (else zeros, ``has_mask=False``).
         max_pixels: decompression-bomb bound passed to :func:`load_image`.
+        cache_oversample: cache resolution relative to the crop's at the nominal
+            (unjittered) box, capped at the image's own (1.0: about S pixels across the box).
+        annotation_path: the annotation file, named in errors found here.
 
     Raises:
         CmrError / DataError naming the image when an index, keypoint count, mask or
@@ -228,8 +231,10 @@ class CropDataset(torch.utils.data.Dataset):
                  sfm: SfmAnnotations | None = None, crop_size: int = 256, train: bool = False,
                  padding: float = 0.05, jitter: float = 0.05, flip_prob: float = 0.5,
                  seed: int | None = None, cache: bool = True, cache_bytes: int | None = 4 << 30,
-                 require_masks: bool = True, max_pixels: int = MAX_PIXELS, cache_oversample: float = 1.0):
+                 require_masks: bool = True, max_pixels: int = MAX_PIXELS, cache_oversample: float = 1.0,
+                 annotation_path: str | os.PathLike | None = None):
         self.records = records
+        src = annotation_path
         self.images_dir = Path(images_dir)
         self.spec = load_category(category)
         self.crop_size = int(crop_size)
@@ -258,13 +263,13 @@ class CropDataset(torch.utils.data.Dataset):
         for i in self.indices.tolist():
             rec = records[i]
             if rec is None:
-                raise DataError("is not a usable annotation (malformed); leave it out of indices", None, i)
+                raise DataError("is not a usable annotation (malformed); leave it out of indices", src, i)
             if rec.num_keypoints != K:
                 raise DataError(f"has {rec.num_keypoints} keypoints but the category {self.spec.name!r} has {K}",
-                                None, i, rec.rel_path)
+                                src, i, rec.rel_path)
             if rec.mask is None and self.require_masks:
                 raise DataError("has no mask (read the annotations with masks, or use require_masks=False "
-                                "for all-zero masks flagged has_mask=False)", None, i, rec.rel_path)
+                                "for all-zero masks flagged has_mask=False)", src, i, rec.rel_path)
             self._bbox0[i] = rec.bbox0()
             self._kp0[i] = rec.keypoints0()
 
@@ -282,9 +287,9 @@ class CropDataset(torch.utils.data.Dataset):
                 R = rot[i]
                 if (not np.all(np.isfinite(R)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-3
                         or np.linalg.det(R) < 0):
-                    raise DataError("SfM 'rot' is not a rotation matrix", None, i, records[i].rel_path)
+                    raise DataError("SfM 'rot' is not a rotation matrix", src, i, records[i].rel_path)
                 if not (np.isfinite(sfm.scale[i]) and sfm.scale[i] > 0 and np.all(np.isfinite(sfm.trans[i]))):
-                    raise DataError("SfM 'scale' must be positive and 'trans' finite", None, i,
+                    raise DataError("SfM 'scale' must be positive and 'trans' finite", src, i,
                                     records[i].rel_path)
             self._has_cam = valid.copy()
             rt = torch.from_numpy(rot)
