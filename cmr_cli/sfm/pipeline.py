@@ -1,0 +1,358 @@
+"""SfM from annotated keypoints: :func:`run_sfm` (shape and cameras) and :func:`fit_cameras`.
+
+Input keypoints are ``(N, K, 3)``: 0-indexed original-image pixel x (right), y (down) and a
+visibility flag (``ImageAnnotation.keypoints0()`` stacked). Output cameras follow the
+release's SfM convention, in original-image pixels::
+
+    x_pix0 = scale * (rot @ X)[:2] + trans,    x_pix0 = parts[:2] - 1
+
+with ``rot`` a proper rotation (det +1) from the canonical object frame to the camera
+(camera looks along +z; smaller ``(rot @ X)_z`` is nearer). The canonical frame: +X from
+the object's right to its left (the spec's ``x_axis`` pairs point along +X), +Y along the
+spec's ``y_axis`` pairs, +Z = X x Y; the shape is exactly symmetric about x = 0, centred,
+and its largest pairwise keypoint distance is 2.
+
+Pipeline of :func:`run_sfm` (all vectorised over images):
+
+1. Normalise each image's keypoints by its bbox (centre, size ``max(w, h)``), and add every
+   image's mirrored copy (keypoints permuted by the spec's flip pairs, x negated).
+2. Rigid factorisation with missing data and metric upgrade (:mod:`.factorize`) over the
+   images with 4+ visible keypoints and their mirrors.
+3. Centre; rotate to the canonical frame (symmetry-plane normal = X, ``y_axis`` = Y);
+   symmetrise; settle the mirror ambiguity by visibility (:mod:`.handedness`); scale to
+   diameter 2.
+4. Robust (Cauchy) bundle adjustment of the symmetric shape (free-parameter form) and
+   every camera (:func:`.refine.bundle_adjust`) on the original images.
+5. Fix the gauge again (centre, axes, scale) and refit every camera against the final
+   shape, images with only ``min_visible`` (default 3) keypoints included
+   (:func:`.refine.init_cameras`); images with fewer are kept, marked invalid.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..data.annotations import SfmAnnotations
+from ..data.category import CategorySpec
+from ..errors import CmrError
+from .factorize import factorize
+from .geometry import (D_Z, ShapeParam, canonical_rotation, delaunay_faces, max_pairwise,
+                       symmetrize)
+from ._threads import single_threaded_blas
+from .handedness import handedness_score
+from .refine import Cams, bundle_adjust, init_cameras, necker, refine_cameras, residuals, robust_scale
+
+__all__ = ["SfmResult", "run_sfm", "fit_cameras", "normalise_keypoints", "MIN_IMAGES"]
+
+MIN_IMAGES = 3  # images with 4+ visible keypoints that the factorisation needs
+
+
+@dataclass
+class SfmResult:
+    """Cameras for N images and the mean keypoint shape.
+
+    Attributes:
+        rot: ``(N, 3, 3)`` proper rotations, canonical frame -> camera (identity if invalid).
+        scale: ``(N,)`` pixels (invalid: half the bbox size).
+        trans: ``(N, 2)`` pixels, original-image 0-indexed coordinates (invalid: bbox centre).
+        S: ``(K, 3)`` mean shape, canonical frame (transpose of the file's ``S``).
+        conv_tri: ``(T, 3)`` 0-based faces of the Delaunay tetrahedralisation of S.
+        error: ``(N,)`` mean reprojection error of the visible keypoints as a fraction of
+            the bbox size ``max(w, h)`` (NaN if invalid).
+        valid: ``(N,)`` bool: a camera was fitted.
+        num_visible: ``(N,)`` visible keypoints per image.
+        reason: ``(N,)`` why an image is invalid (empty string when valid).
+        handedness: the visibility vote of :func:`.handedness.handedness_score` for the
+            final solution (positive; near 0 = little evidence). NaN with a given shape.
+        mirrored: True when the vote mirrored the factorisation's solution.
+        stats: timings (s) and other figures for reports.
+    """
+
+    rot: np.ndarray
+    scale: np.ndarray
+    trans: np.ndarray
+    S: np.ndarray
+    conv_tri: np.ndarray
+    error: np.ndarray
+    valid: np.ndarray
+    num_visible: np.ndarray
+    reason: np.ndarray
+    handedness: float = float("nan")
+    mirrored: bool = False
+    stats: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.rot.shape[0])
+
+    def to_annotations(self) -> SfmAnnotations:
+        """The release's file layout (``S`` 3 x K), for :func:`~cmr_cli.data.write_sfm`."""
+        return SfmAnnotations(rot=self.rot, scale=self.scale, trans=self.trans, S=self.S.T.copy(),
+                              conv_tri=self.conv_tri, error=self.error, valid=self.valid)
+
+
+def normalise_keypoints(keypoints: np.ndarray, bbox: np.ndarray | None = None):
+    """Normalised keypoints and the per-image centre and size.
+
+    Args:
+        keypoints: ``(N, K, 3)`` 0-indexed pixels and visibility.
+        bbox: ``(N, 4)`` 0-indexed inclusive ``[x1, y1, x2, y2]``, or ``(N,)`` sizes, or
+            None (size and centre from the visible keypoints' extent).
+
+    Returns:
+        ``(W (N, K, 2), vis (N, K), centre (N, 2), size (N,))`` with
+        ``W = (xy - centre) / size``; invisible entries of W are 0.
+    """
+    kp = np.asarray(keypoints, dtype=np.float64)
+    if kp.ndim != 3 or kp.shape[2] != 3:
+        raise CmrError(f"keypoints must be N x K x 3, got shape {kp.shape}")
+    N = kp.shape[0]
+    vis = kp[..., 2] > 0
+    xy = kp[..., :2]
+    nv = np.maximum(vis.sum(1), 1)
+    vmean = (xy * vis[..., None]).sum(1) / nv[:, None]
+    big = np.where(vis[..., None], xy, np.nan)
+    with np.errstate(all="ignore"):
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ext = np.nanmax(big, axis=1) - np.nanmin(big, axis=1)
+    ext = np.nan_to_num(ext, nan=0.0).max(axis=1) + 1.0
+    if bbox is None:
+        centre, size = vmean, ext
+    else:
+        bb = np.asarray(bbox, dtype=np.float64)
+        if bb.shape == (N, 4):
+            centre = 0.5 * (bb[:, :2] + bb[:, 2:])
+            size = np.maximum(bb[:, 2] - bb[:, 0] + 1, bb[:, 3] - bb[:, 1] + 1)
+        elif bb.shape == (N,):
+            centre, size = vmean, bb
+        else:
+            raise CmrError(f"bbox must be N x 4 or N sizes, got shape {bb.shape}")
+    size = np.where(np.isfinite(size) & (size > 0), size, ext)
+    W = np.where(vis[..., None], (xy - centre[:, None]) / size[:, None, None], 0.0)
+    return W, vis, centre, size
+
+
+def _reproj_error(W, vis, S, cams):
+    r, _ = residuals(W, S, cams)
+    e = np.sqrt((r ** 2).sum(-1))
+    with np.errstate(invalid="ignore"):
+        return (e * vis).sum(1) / vis.sum(1)
+
+
+def _shift_shape(S, cams: Cams, m):
+    """Re-express ``S - m`` with the same projections (cams modified in place)."""
+    cams.t = cams.t + cams.s[:, None] * np.einsum("nij,j->ni", cams.R, m)[:, :2]
+    return S - m
+
+
+def _rotate_frame(S, cams: Cams, Q):
+    """Re-express the shape as ``S @ Q.T`` (cameras ``R Q^T``)."""
+    cams.R = cams.R @ Q.T
+    return S @ Q.T
+
+
+def _scale_frame(S, cams: Cams, k):
+    cams.s = cams.s / k
+    return S * k
+
+
+def _canonicalise(S, cams: Cams, spec: CategorySpec, perm, has_pairs):
+    S = _shift_shape(S, cams, S.mean(0))
+    Q = canonical_rotation(S, perm if has_pairs else None, spec.axis_pairs("x"), spec.axis_pairs("y"))
+    S = _rotate_frame(S, cams, Q)
+    if has_pairs:
+        S = symmetrize(S, perm)
+    S = _shift_shape(S, cams, S.mean(0) * np.array([0.0, 1.0, 1.0]) if has_pairs else S.mean(0))
+    S = _scale_frame(S, cams, 2.0 / max(max_pairwise(S), 1e-12))
+    return S, cams
+
+
+def _finish(W, vis, valid, centre, size, S, cams_valid: Cams, stats) -> dict:
+    N = W.shape[0]
+    rot = np.tile(np.eye(3), (N, 1, 1))
+    scale = size / 2.0
+    trans = centre.copy()
+    error = np.full(N, np.nan)
+    idx = np.flatnonzero(valid)
+    err = _reproj_error(W[idx], vis[idx], S, cams_valid)
+    ok = np.isfinite(err) & np.isfinite(cams_valid.s) & np.all(np.isfinite(cams_valid.R), axis=(1, 2))
+    good = idx[ok]
+    rot[good] = cams_valid.R[ok]
+    scale[good] = cams_valid.s[ok] * size[good]
+    trans[good] = cams_valid.t[ok] * size[good, None] + centre[good]
+    error[good] = err[ok]
+    v = np.zeros(N, dtype=bool)
+    v[good] = True
+    return dict(rot=rot, scale=scale, trans=trans, error=error, valid=v, failed=idx[~ok])
+
+
+def _reasons(nvis, valid, min_visible, failed) -> np.ndarray:
+    reason = np.array([""] * len(nvis), dtype=object)
+    few = ~valid
+    for i in np.flatnonzero(few):
+        reason[i] = f"{int(nvis[i])} visible keypoint{'s' if nvis[i] != 1 else ''} (< {min_visible})"
+    for i in failed:
+        reason[i] = "camera fit failed"
+    return reason
+
+
+def run_sfm(keypoints: np.ndarray, bbox: np.ndarray | None, spec: CategorySpec, *,
+            min_visible: int = 3, ba_iters: int = 30) -> SfmResult:
+    """Mean keypoint shape and a camera per image from annotated 2D keypoints.
+
+    Args:
+        keypoints: ``(N, K, 3)`` 0-indexed pixel x, y and visibility (K = the spec's count).
+        bbox: ``(N, 4)`` 0-indexed inclusive boxes (or ``(N,)`` sizes, or None): sets the
+            normalisation, so residuals and ``error`` are fractions of ``max(w, h)``.
+        spec: the category (flip pairs, axis pairs).
+        min_visible: images with fewer visible keypoints get ``valid = False`` (at least 3,
+            the number that fixes a scaled-orthographic camera).
+        ba_iters: bundle-adjustment iterations (LM steps).
+
+    Raises:
+        CmrError: on a keypoint count that does not match the spec, every keypoint
+            invisible, fewer than :data:`MIN_IMAGES` images with 4+ visible keypoints, or
+            a keypoint never seen (not even through its mirror partner).
+    """
+    with single_threaded_blas():
+        return _run_sfm(keypoints, bbox, spec, min_visible=min_visible, ba_iters=ba_iters)
+
+
+def _run_sfm(keypoints, bbox, spec, *, min_visible, ba_iters):
+    t0 = time.perf_counter()
+    kp = np.asarray(keypoints, dtype=np.float64)
+    if kp.ndim != 3 or kp.shape[2] != 3:
+        raise CmrError(f"keypoints must be N x K x 3, got shape {kp.shape}")
+    N, K, _ = kp.shape
+    if K != spec.num_keypoints:
+        raise CmrError(f"the annotations have {K} keypoints per image but the category "
+                       f"'{spec.name}' has {spec.num_keypoints}")
+    if min_visible < 3:
+        raise CmrError("min_visible must be at least 3 (fewer keypoints cannot fix a camera)")
+    W, vis, centre, size = normalise_keypoints(kp, bbox)
+    nvis = vis.sum(1)
+    if not vis.any():
+        raise CmrError("every keypoint is invisible in every image: nothing to reconstruct")
+    fact = nvis >= max(4, min_visible)
+    if fact.sum() < MIN_IMAGES:
+        raise CmrError(f"SfM needs at least {MIN_IMAGES} images with 4 or more visible keypoints; "
+                       f"only {int(fact.sum())} of the {N} images have them")
+    valid = nvis >= min_visible
+    perm = spec.flip_permutation()
+    has_pairs = bool(np.any(perm != np.arange(K)))
+    fi = np.flatnonzero(fact)
+    Wf, vf = W[fi], vis[fi]
+    if has_pairs:
+        Wv = np.concatenate([Wf, Wf[:, perm] * np.array([-1.0, 1.0])])
+        vv = np.concatenate([vf, vf[:, perm]])
+    else:
+        Wv, vv = Wf, vf
+    seen = vv.any(0)
+    if not seen.all():
+        names = [spec.keypoints[k] for k in np.flatnonzero(~seen)]
+        raise CmrError(f"keypoint{'s' if len(names) > 1 else ''} {', '.join(names)} "
+                       f"{'are' if len(names) > 1 else 'is'} never visible (nor {'their' if len(names) > 1 else 'its'} "
+                       "mirror partner) in an image with 4 or more visible keypoints: cannot place "
+                       f"{'them' if len(names) > 1 else 'it'}")
+    t1 = time.perf_counter()
+    fac = factorize(Wv, vv)
+    t2 = time.perf_counter()
+    S = fac.S
+    cams = fac.cams.take(np.arange(len(fi)))
+    S, cams = _canonicalise(S, cams, spec, perm, has_pairs)
+    score0, _ = handedness_score(cams.R, S, vf)
+    mirrored = score0 < 0
+    if mirrored:
+        S = S @ D_Z
+        cams.R = D_Z @ cams.R @ D_Z
+    r, _ = residuals(Wf, S, cams)
+    c = robust_scale(np.sqrt((r ** 2).sum(-1)), vf)
+    param = ShapeParam.for_perm(perm if has_pairs else None, K)
+    theta = param.from_shape(S)
+    theta, cams, _ = bundle_adjust(Wf, vf, param.G, theta, cams, c, iters=ba_iters)
+    t3 = time.perf_counter()
+    S = param.to_shape(theta)
+    S, cams = _canonicalise(S, cams, spec, perm, has_pairs)
+    score, pairs = handedness_score(cams.R, S, vf)
+    # Final cameras for every image with enough keypoints, against the final shape.
+    vi = np.flatnonzero(valid)
+    final = Cams(np.tile(np.eye(3), (len(vi), 1, 1)), np.ones(len(vi)), np.zeros((len(vi), 2)))
+    pos = np.full(N, -1)
+    pos[fi] = np.arange(len(fi))
+    has = pos[vi] >= 0
+    if has.any():
+        a = vi[has]
+        start = cams.take(pos[a])
+        alt = necker(start, W[a], vis[a], S)
+        both, cost = refine_cameras(np.concatenate([W[a], W[a]]), np.concatenate([vis[a], vis[a]]), S,
+                                    Cams.concat([start, alt]), c)
+        n = len(a)
+        pick = np.where(cost[n:] < cost[:n] - 1e-12, np.arange(n) + n, np.arange(n))
+        final.put(np.flatnonzero(has), both.take(pick))
+    if (~has).any():
+        b = vi[~has]
+        cm, _ = init_cameras(W[b], vis[b], S, c)
+        final.put(np.flatnonzero(~has), cm)
+    t4 = time.perf_counter()
+    out = _finish(W, vis, valid, centre, size, S, final, {})
+    reason = _reasons(nvis, valid, min_visible, out["failed"])
+    stats = dict(time_total=t4 - t0, time_factorisation=t2 - t1, time_bundle_adjustment=t3 - t2,
+                 time_cameras=t4 - t3, factorisation_rms=fac.rms, robust_scale=c,
+                 handedness_votes=pairs, handedness_first=float(score0),
+                 images_factorised=int(len(fi)))
+    return SfmResult(rot=out["rot"], scale=out["scale"], trans=out["trans"], S=S,
+                     conv_tri=delaunay_faces(S), error=out["error"], valid=out["valid"],
+                     num_visible=nvis, reason=reason, handedness=float(score), mirrored=bool(mirrored),
+                     stats=stats)
+
+
+def fit_cameras(keypoints: np.ndarray, bbox: np.ndarray | None, S: np.ndarray, *,
+                min_visible: int = 3, conv_tri: np.ndarray | None = None) -> SfmResult:
+    """Cameras for every image against a known shape (``--shape``); the shape is kept as is.
+
+    Args:
+        keypoints: ``(N, K, 3)`` 0-indexed pixels and visibility.
+        bbox: as in :func:`run_sfm`.
+        S: ``(K, 3)`` known mean shape (for example the train split's ``S.T``).
+        conv_tri: ``(T, 3)`` 0-based faces to carry along (default: Delaunay of S).
+
+    Raises:
+        CmrError: on a keypoint count that differs from S's or every keypoint invisible.
+    """
+    with single_threaded_blas():
+        return _fit_cameras(keypoints, bbox, S, min_visible=min_visible, conv_tri=conv_tri)
+
+
+def _fit_cameras(keypoints, bbox, S, *, min_visible, conv_tri):
+    t0 = time.perf_counter()
+    kp = np.asarray(keypoints, dtype=np.float64)
+    S = np.asarray(S, dtype=np.float64)
+    if kp.ndim != 3 or kp.shape[2] != 3:
+        raise CmrError(f"keypoints must be N x K x 3, got shape {kp.shape}")
+    N, K, _ = kp.shape
+    if S.shape != (K, 3):
+        raise CmrError(f"the shape has {S.shape[0]} keypoints but the annotations have {K} per image")
+    if min_visible < 3:
+        raise CmrError("min_visible must be at least 3 (fewer keypoints cannot fix a camera)")
+    W, vis, centre, size = normalise_keypoints(kp, bbox)
+    nvis = vis.sum(1)
+    if not vis.any():
+        raise CmrError("every keypoint is invisible in every image: no camera can be fitted")
+    valid = nvis >= min_visible
+    vi = np.flatnonzero(valid)
+    # scale the robust loss to the data: a first pass with a broad scale, then refine.
+    cams, _ = init_cameras(W[vi], vis[vi], S, 0.1)
+    r, _ = residuals(W[vi], S, cams)
+    c = robust_scale(np.sqrt((r ** 2).sum(-1)), vis[vi])
+    cams, _ = refine_cameras(W[vi], vis[vi], S, cams, c)
+    t1 = time.perf_counter()
+    out = _finish(W, vis, valid, centre, size, S, cams, {})
+    reason = _reasons(nvis, valid, min_visible, out["failed"])
+    return SfmResult(rot=out["rot"], scale=out["scale"], trans=out["trans"], S=S.copy(),
+                     conv_tri=delaunay_faces(S) if conv_tri is None else np.asarray(conv_tri, dtype=np.int64),
+                     error=out["error"], valid=out["valid"], num_visible=nvis, reason=reason,
+                     stats=dict(time_total=t1 - t0, robust_scale=c))

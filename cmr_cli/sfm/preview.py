@@ -1,0 +1,160 @@
+"""Preview images of a keypoint shape and of a mean mesh (PIL only, orthographic views).
+
+Views use the SfM camera convention (``cam = R @ X``; screen x right, y down; larger
+``cam_z`` is further). In the canonical frame (+X object's left, +Y crown -> tail for birds,
++Z dorsal) the standard views are:
+
+- *side*: seen from the object's left (+X), head on the left of the picture, back up;
+- *top*: seen from above (+Z), head on the left, the object's left side at the bottom;
+- *front*: facing the head (from -Y), the object's left on the picture's right;
+- *3/4*: the side view turned 35 degrees towards the front and 25 degrees from above.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["VIEWS", "draw_keypoint_shape", "draw_mesh"]
+
+VIEWS = {
+    "side (from +X)": np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]]),
+    "top (from +Z)": np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]),
+    "front (from -Y)": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]),
+}
+
+
+def _rx(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _ry(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _three_quarter():
+    return _rx(np.deg2rad(-25)) @ _ry(np.deg2rad(35)) @ VIEWS["side (from +X)"]
+
+
+_PALETTE = [(230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180),
+            (70, 200, 200), (240, 50, 230), (150, 150, 0), (0, 128, 128), (170, 110, 40),
+            (128, 0, 0), (0, 0, 128), (128, 128, 128), (255, 180, 0), (100, 60, 200)]
+
+
+def _font(size: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:  # very old Pillow
+        return ImageFont.load_default()
+
+
+def _panel_transform(points2d: np.ndarray, size: int, margin: int, extent: float):
+    c = 0.5 * (points2d.min(0) + points2d.max(0)) if len(points2d) else np.zeros(2)
+    k = (size - 2 * margin) / max(extent, 1e-9)
+    return lambda p: (p - c) * k + size / 2.0
+
+
+def draw_keypoint_shape(S: np.ndarray, names: list[str] | tuple[str, ...], hull_faces: np.ndarray | None = None,
+                        title: str = "", panel: int = 360):
+    """Three views of a keypoint shape ``S (K, 3)`` with labelled keypoints and its hull.
+
+    Args:
+        hull_faces: ``(H, 3)`` 0-based triangles drawn as edges (e.g. the convex hull).
+    Returns:
+        a ``PIL.Image`` (RGB).
+    """
+    from PIL import Image, ImageDraw
+
+    S = np.asarray(S, dtype=np.float64)
+    views = list(VIEWS.items()) + [("3/4 view", _three_quarter())]
+    head = 26
+    img = Image.new("RGB", (panel * len(views), panel + head + (22 if title else 0)), (255, 255, 255))
+    draw = ImageDraw.Draw(img)
+    f_small, f_big = _font(12), _font(15)
+    y0 = 0
+    if title:
+        draw.text((8, 3), title, fill=(0, 0, 0), font=f_big)
+        y0 = 22
+    extent = float(np.linalg.norm(S[:, None] - S[None], axis=-1).max()) * 1.15 if len(S) > 1 else 1.0
+    edges = set()
+    if hull_faces is not None:
+        for a, b, c in np.asarray(hull_faces).reshape(-1, 3):
+            for u, v in ((a, b), (b, c), (c, a)):
+                edges.add((min(u, v), max(u, v)))
+    for j, (label, R) in enumerate(views):
+        ox = j * panel
+        cam = S @ R.T
+        tf = _panel_transform(cam[:, :2], panel, 30, extent)
+        p = tf(cam[:, :2]) + np.array([ox, y0 + head])
+        draw.rectangle([ox, y0, ox + panel - 1, y0 + panel + head - 1], outline=(200, 200, 200))
+        draw.text((ox + 8, y0 + 5), label, fill=(40, 40, 40), font=f_big)
+        for u, v in sorted(edges, key=lambda e: -(cam[e[0], 2] + cam[e[1], 2])):
+            far = 0.5 * (cam[u, 2] + cam[v, 2]) > 0
+            col = (205, 205, 215) if far else (120, 120, 150)
+            draw.line([tuple(p[u]), tuple(p[v])], fill=col, width=1)
+        for k in np.argsort(-cam[:, 2]):  # far first
+            col = _PALETTE[k % len(_PALETTE)]
+            x, y = p[k]
+            draw.ellipse([x - 4, y - 4, x + 4, y + 4], fill=col, outline=(0, 0, 0))
+            draw.text((x + 6, y - 7), str(names[k]) if k < len(names) else str(k), fill=col, font=f_small)
+        # axes glyph: where +X, +Y, +Z point in this view
+        base = np.array([ox + 28.0, y0 + panel + head - 28.0])
+        for axis, name, col in ((0, "X", (200, 0, 0)), (1, "Y", (0, 150, 0)), (2, "Z", (0, 0, 220))):
+            d = R[:2, axis] * 18
+            draw.line([tuple(base), tuple(base + d)], fill=col, width=2)
+            draw.text(tuple(base + d * 1.25 - 4), name, fill=col, font=f_small)
+    return img
+
+
+def draw_mesh(verts: np.ndarray, faces: np.ndarray, keypoints: np.ndarray | None = None,
+              names: list[str] | tuple[str, ...] | None = None, title: str = "", panel: int = 360,
+              color=(120, 160, 215)):
+    """Flat-shaded orthographic views of a mesh (outward ``faces``), keypoints on top.
+
+    Back faces are culled and the rest painted far to near; the light comes from the
+    viewer. Returns a ``PIL.Image`` (RGB).
+    """
+    from PIL import Image, ImageDraw
+
+    V = np.asarray(verts, dtype=np.float64)
+    Fc = np.asarray(faces, dtype=np.int64)
+    views = list(VIEWS.items()) + [("3/4 view", _three_quarter())]
+    head = 26
+    img = Image.new("RGB", (panel * len(views), panel + head + (22 if title else 0)), (255, 255, 255))
+    draw = ImageDraw.Draw(img)
+    f_small, f_big = _font(12), _font(15)
+    y0 = 0
+    if title:
+        draw.text((8, 3), title, fill=(0, 0, 0), font=f_big)
+        y0 = 22
+    pts = V if keypoints is None else np.concatenate([V, np.asarray(keypoints, dtype=np.float64)])
+    extent = float(np.ptp(pts, axis=0).max()) * 1.45 if len(pts) else 1.0
+    for j, (label, R) in enumerate(views):
+        ox = j * panel
+        cam = V @ R.T
+        tf = _panel_transform(cam[:, :2], panel, 20, extent)
+        p = tf(cam[:, :2]) + np.array([ox, y0 + head])
+        draw.rectangle([ox, y0, ox + panel - 1, y0 + panel + head - 1], outline=(200, 200, 200))
+        draw.text((ox + 8, y0 + 5), label, fill=(40, 40, 40), font=f_big)
+        tri = cam[Fc]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        nn = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        front = nn[:, 2] < 0  # facing the viewer (camera looks along +z)
+        order = np.flatnonzero(front)[np.argsort(-tri[front, :, 2].mean(1))]
+        for fi in order:
+            shade = 0.25 + 0.75 * float(-nn[fi, 2])
+            col = tuple(int(c * shade) for c in color)
+            draw.polygon([tuple(p[i]) for i in Fc[fi]], fill=col, outline=tuple(int(c * shade * 0.8) for c in color))
+        if keypoints is not None:
+            kc = np.asarray(keypoints, dtype=np.float64) @ R.T
+            kp = tf(kc[:, :2]) + np.array([ox, y0 + head])
+            for k in range(len(kc)):
+                col = _PALETTE[k % len(_PALETTE)]
+                x, y = kp[k]
+                draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=col, outline=(0, 0, 0))
+                if names is not None:
+                    draw.text((x + 5, y - 7), str(names[k]), fill=col, font=f_small)
+    return img
