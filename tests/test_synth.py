@@ -118,6 +118,10 @@ def test_deterministic_and_independent_of_workers(coll, tmp_path):
     assert a.keys() == b.keys()
     diff = [k for k in a if a[k] != b[k]]
     assert not diff, diff[:5]
+    # every file but the .mat (whose MATLAB header holds scipy's creation time) is byte-identical
+    files = sorted(p.relative_to(coll) for p in coll.rglob("*") if p.is_file() and p.suffix != ".mat")
+    assert files == sorted(p.relative_to(again) for p in again.rglob("*") if p.is_file() and p.suffix != ".mat")
+    assert [f for f in files if (coll / f).read_bytes() != (again / f).read_bytes()] == []
 
 
 def test_different_seed_differs(coll, tmp_path):
@@ -319,6 +323,24 @@ def test_shapes_vary():
     b = B.build_bird(B.BirdShape.sample(np.random.default_rng(2)))
     assert a.verts.shape == b.verts.shape and np.array_equal(a.faces, b.faces)
     assert np.abs(a.verts - b.verts).max() > 0.05
+
+
+def test_raycaster_fallback_matches_embree():
+    from cmr_cli.synth import raycast
+
+    if not raycast.HAVE_EMBREE:
+        pytest.skip("embree not installed")
+    b = B.template_bird()
+    rng = np.random.default_rng(0)
+    o = rng.uniform(-1.2, 1.2, (1500, 3))
+    o[:, 2] = -4
+    d = np.tile(R._unit(np.array([0.1, 0.2, 1.0])), (1500, 1))
+    r1 = raycast.RayCaster(b.verts, b.faces, use_embree=True).first_hits(o, d)
+    r2 = raycast.RayCaster(b.verts, b.faces, use_embree=False).first_hits(o, d)
+    assert len(r1[0]) > 100
+    common, i1, i2 = np.intersect1d(r1[0], r2[0], return_indices=True)
+    assert len(common) >= 0.99 * max(len(r1[0]), len(r2[0]))     # rays grazing an edge may differ
+    assert np.allclose(r1[2][i1], r2[2][i2], atol=1e-9)
 
 
 # ------------------------------------------------------------------ CLI

@@ -28,7 +28,9 @@ towards tail, +Z = X x Y dorsal; meshes are symmetric about x = 0; the template 
 Crown -> Tail is exactly +Y and its largest keypoint distance is 2.
 
 Every image is drawn from its own generator seeded by ``SeedSequence(seed, spawn_key=
-(split, index))``, so the output depends only on the seed (not on ``--workers``).
+(split, index))``, so the output depends only on the seed (not on ``--workers`` nor on
+how many images are made). Equal seeds give byte-identical files, except that each
+``.mat`` header holds scipy's creation time (the contents are identical).
 
 Modules: :mod:`.bird` (shape, mesh, keypoints), :mod:`.appearance` (colours,
 backgrounds), :mod:`.render` (camera, ray casting, visibility, annotation noise),

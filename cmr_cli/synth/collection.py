@@ -112,9 +112,16 @@ def _clear_outputs(out: Path) -> None:
 
 
 def _save_npz(path: Path, **arrays) -> None:
+    """``np.savez_compressed`` with fixed zip timestamps, so equal data gives equal bytes."""
+    import zipfile
+
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for k, v in arrays.items():
+                info = zipfile.ZipInfo(f"{k}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                with zf.open(info, "w", force_zip64=True) as f:
+                    np.lib.format.write_array(f, np.asanyarray(v), allow_pickle=False)
 
 
 def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int = 256, seed: int = 0,

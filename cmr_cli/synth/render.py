@@ -125,8 +125,7 @@ def _shade(caster, bird, pal, light, rot, faces_hit, loc):
     nc = n @ rot.T
     lam = np.clip(nc @ light["dir"], 0, None)
     sky = 0.5 * (1 - nc[:, 1])                   # normals facing up (camera -y) get sky light
-    rim = np.clip(1 + nc[:, 2], 0, 1) ** 3 * 0.0
-    shade = light["amb"] + light["diff"] * lam + light["sky"] * sky + rim
+    shade = light["amb"] + light["diff"] * lam + light["sky"] * sky
     return alb * shade[:, None] * light["col"]
 
 
@@ -150,8 +149,6 @@ def sample_image_size(rng: np.random.Generator, size: int) -> tuple[int, int]:
 
 def render(rng: np.random.Generator, size: int, spec_k: int = 15) -> Rendered:
     """Draw a bird, a view and a background from ``rng`` and ray-cast the image."""
-    import cv2
-
     shape = B.BirdShape.sample(rng)
     bird = B.build_bird(shape)
     pal = A.Palette.sample(rng)
@@ -257,7 +254,6 @@ def render(rng: np.random.Generator, size: int, spec_k: int = 15) -> Rendered:
     parts[0, visible] = noisy[visible, 0] + 1
     parts[1, visible] = noisy[visible, 1] + 1
     parts[2, visible] = 1
-    _ = cv2  # cv2 is used by the appearance helpers
     return Rendered(image, mask, bbox, parts, rot, float(scale), trans, kp2, visible, az, el, roll,
                     bool(truncated), bird)
 
