@@ -17,8 +17,12 @@ import pkgutil
 import sys
 import traceback
 
-import click
 import typer
+
+try:  # newer typer vendors its own click; usage errors come from that copy
+    from typer._click.exceptions import ClickException as _ClickException
+except ImportError:  # pragma: no cover - older typer uses the click package
+    from click.exceptions import ClickException as _ClickException
 
 from . import __version__
 from .errors import CmrError
@@ -86,9 +90,9 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         err_console.print(f"[bold red]error:[/] {e}", highlight=False, markup=True, soft_wrap=True)
         code = 1
-    except click.exceptions.Exit as e:
+    except typer.Exit as e:
         code = e.exit_code
-    except click.exceptions.Abort:
+    except typer.Abort:
         err_console.print("[bold red]interrupted[/]")
         code = 130
     except KeyboardInterrupt:
@@ -96,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         err_console.print("[bold red]interrupted[/]")
         code = 130
-    except click.exceptions.ClickException as e:
+    except _ClickException as e:
         e.show()
         code = e.exit_code
     except MemoryError:

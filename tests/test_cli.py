@@ -20,13 +20,13 @@ def test_help_lists_commands(capsys):
     assert "--skip-bad" in out and "--min-visible" in out and "--category" in out
 
 
-@pytest.mark.xfail(reason="cli.py catches click.exceptions.*, but typer >= 0.24 raises its vendored "
-                          "typer._click exceptions, so usage errors end as 'internal error: MissingParameter'",
-                   strict=False)
 def test_usage_error_is_not_an_internal_error(capsys):
     code = main(["check"])
     err = capsys.readouterr().err
-    assert "internal error" not in err and code == 2
+    assert "internal error" not in err and "Traceback" not in err and code == 2
+    assert "Missing argument" in err
+    assert main(["check", "x.mat", "--no-such-flag"]) == 2
+    assert "No such option" in capsys.readouterr().err
 
 
 def test_version(capsys):
