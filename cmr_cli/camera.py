@@ -159,6 +159,12 @@ def flip_camera(cam: Tensor) -> Tensor:
     negated, where ``X'`` is ``X`` mirrored across x = 0 (``X' = D X``) — that is, the
     mirrored image of the mirrored object. Applied with keypoint permutation by the
     category's flip pairs this keeps 3D keypoints reprojecting onto the flipped 2D ones.
+
+    Note: this is the exact mirror ``x_n -> -x_n`` of normalised coordinates. The crop
+    pipeline mirrors in pixels (``x -> W - x - 1``) and then normalises with
+    ``x_n = 2x/W - 1`` (the release's formulas), which is ``x_n -> -x_n - 2/W``, a
+    sub-pixel offset. The dataset applies its own pixel flip consistently; use this
+    function on cameras in normalised coordinates.
     """
     s, t, q = Camera.from_tensor(cam)
     t = t * t.new_tensor([-1.0, 1.0])
