@@ -12,7 +12,8 @@ def synth(
     n_train: int = typer.Option(1000, "--n-train", help="Number of training images."),
     n_test: int = typer.Option(200, "--n-test", help="Number of test images."),
     image_size: int = typer.Option(256, "--image-size", help="Longer image side in pixels (64..2048)."),
-    seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same collection (identical images, annotations, ground truth)."),
+    seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same collection "
+                                               "(identical images, annotations, ground truth)."),
     workers: int = typer.Option(2, "--workers", help="Worker processes (the output does not depend on it)."),
     fmt: str = typer.Option("jpg", "--format", help="Image format: jpg or png."),
     force: bool = typer.Option(False, "--force", help="Overwrite a non-empty output folder."),

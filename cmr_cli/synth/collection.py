@@ -248,8 +248,9 @@ eye stripes and rings), Lambertian shading under a random light, over non-flat
 backgrounds (gradients, noise, blurred shapes, sometimes a perch). Viewpoints cover all
 azimuths, elevations -20..45 degrees and a few degrees of roll; birds fill 30-90% of the
 image and {truncated} are cut by the border. Images are non-square; the longer side is {size}
-pixels. The images and masks are ray cast (trimesh/embree, orthographic rays), independent
-of the toolkit's differentiable renderer. Average visible keypoints per image: {mean_vis:.1f}.
+pixels. The images and masks are ray cast (embree, or trimesh's intersector without it;
+orthographic rays), independent of the toolkit's differentiable renderer. Average visible
+keypoints per image: {mean_vis:.1f}.
 
 Layout (the release's CUB layout):
   images/train/NNNNN.{fmt}, images/test/NNNNN.{fmt}
@@ -286,7 +287,9 @@ orthographic (weak perspective). `rot` is exactly the rotation used to render.
   visible (N,15) bool       visibility used in the .mat (depth test + image bounds)
   keypoints2d (N,15,2)      exact 0-indexed projections (before annotation noise)
   rel_path (N,)             image paths, as in the .mat
-  azimuth, elevation, roll (N,) degrees, the view in the bird's upright design frame
+  azimuth, elevation, roll (N,) degrees, the view in the bird's upright design frame:
+                            azimuth 0 faces the bird, 90 its right side, 180 its back,
+                            270 its left side; elevation > 0 looks down on its back
   truncated (N,) bool       the bird was placed partly outside the image
   shape_params (N,P), shape_param_names (P,)   the shape parameters of each bird
   keypoint_names (15,)      CUB keypoint order

@@ -1,7 +1,8 @@
 """Ray-cast rendering of one synthetic image with its annotation and ground truth.
 
 Independent of the project's differentiable renderer: images, masks and keypoint
-visibility come from trimesh ray casting (embree when installed) with orthographic rays.
+visibility come from ray casting (:mod:`cmr_cli.synth.raycast`: embree, or trimesh's
+intersector without it) with orthographic rays.
 
 Camera (the SfM file convention): a canonical point ``X`` lands at 0-indexed pixel
 ``x_pix0 = scale * (rot @ X)[:2] + trans`` (x right, y down; pixel centres at integers);
