@@ -162,7 +162,7 @@ def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int 
         saved = {k: os.environ.get(k) for k in _THREAD_VARS}
         os.environ.update({k: "1" for k in _THREAD_VARS})   # one thread per worker process
         try:
-            pool = ctx.Pool(workers)
+            pool = ctx.Pool(workers, initializer=_worker_init)
         finally:
             for k, v in saved.items():
                 if v is None:
@@ -227,6 +227,13 @@ def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int 
     atomic_write_text(out / "README.txt", _readme(n_train, n_test, image_size, seed, fmt, truncated, mean_vis))
     atomic_write_text(out / "gt" / "README.txt", GT_README)
     return Summary(out, counts, time.perf_counter() - t0, image_size, truncated, mean_vis, workers)
+
+
+def _worker_init() -> None:
+    # Ctrl-C is handled by the parent (which terminates the pool); keep workers quiet
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _write_template_ply(path: Path, bird: B.Bird) -> None:
