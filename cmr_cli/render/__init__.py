@@ -1,0 +1,1 @@
+from .raster import RasterSettings, Fragments, rasterize, rasterize_dense
