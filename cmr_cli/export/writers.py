@@ -1,0 +1,78 @@
+"""``export_mesh``: write a :class:`TexturedMesh` in the format its path's extension names."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from ..errors import CmrError
+from .textured import TexturedMesh
+
+__all__ = ["EXPORT_FORMATS", "export_mesh", "output_files"]
+
+#: Supported extensions and what each writes.
+EXPORT_FORMATS = {
+    ".glb": "binary glTF 2.0 with the texture embedded",
+    ".obj": "Wavefront OBJ with <stem>.mtl and <stem>.png beside it",
+    ".ply": "binary PLY with vertex colours baked from the texture",
+}
+
+
+def _suffix(path: Path) -> str:
+    s = path.suffix.lower()
+    if s not in EXPORT_FORMATS:
+        raise CmrError(f"unknown mesh format {path.suffix or '(no extension)'!r}: use "
+                       + ", ".join(EXPORT_FORMATS), path)
+    return s
+
+
+def output_files(path: str | os.PathLike, textured: bool = True) -> list[Path]:
+    """The files :func:`export_mesh` writes for ``path`` (e.g. to refuse overwriting an
+    input): ``[path]``, or for ``.obj`` also ``<stem>.mtl`` and (textured) ``<stem>.png``."""
+    path = Path(path)
+    if _suffix(path) == ".obj":
+        out = [path, path.with_name(path.stem + ".mtl")]
+        if textured:
+            out.append(path.with_name(path.stem + ".png"))
+        return out
+    return [path]
+
+
+def export_mesh(mesh: TexturedMesh, path: str | os.PathLike, *, frame: str = "gltf", **kw) -> list[Path]:
+    """Write ``mesh`` to ``path`` by its extension (``.glb``, ``.obj``, ``.ply``), atomically.
+
+    Args:
+        mesh: the mesh, canonical frame.
+        path: output file; its folder is created if missing.
+        frame: ``"gltf"`` (default, every format): positions, normals and keypoints go
+            through :func:`canonical_to_gltf` (+Y up, facing +Z), which is also what OBJ
+            and PLY viewers expect; ``"canonical"`` writes them untransformed.
+        kw: format options: ``.glb`` -- ``markers``, ``marker_radius``, ``png``,
+            ``png_compression`` (:func:`glb_bytes`); ``.obj`` -- ``png``,
+            ``png_compression``.
+
+    Returns:
+        the paths written (:func:`output_files`).
+
+    Raises:
+        CmrError: unknown extension, ``path`` is a folder, or the write failed (any
+            previous file is then left intact).
+    """
+    from .gltf import write_glb
+    from .obj import write_obj
+    from .ply import write_ply
+
+    path = Path(path)
+    suffix = _suffix(path)
+    if frame not in ("gltf", "canonical"):
+        raise CmrError(f"unknown frame {frame!r}: use gltf or canonical")
+    for p in output_files(path, mesh.has_texture):
+        if p.is_dir():
+            raise CmrError("is a folder, not a file name", p)
+    if suffix == ".glb":
+        return write_glb(mesh, path, frame=frame, **kw)
+    if suffix == ".obj":
+        return write_obj(mesh, path, frame=frame, **kw)
+    if kw:
+        raise TypeError(f"unexpected options for .ply: {sorted(kw)}")
+    return write_ply(mesh, path, frame=frame)
