@@ -135,9 +135,15 @@ def factorize(W: np.ndarray, vis: np.ndarray, impute_iters: int = 15, affine_ite
         raise CmrError("SfM needs at least 2 views with 4 or more visible keypoints")
     w = vis.astype(np.float64)
     M, t, S = _impute(W, vis, impute_iters)
-    for _ in range(affine_iters):
-        S = _shape_from_cams(W, w, M, t)
-        M, t = _affine_cams(W, w, S)
+    wt = w
+    ca = None
+    for it in range(affine_iters):
+        S = _shape_from_cams(W, wt, M, t)
+        M, t = _affine_cams(W, wt, S)
+        if it >= 1:  # IRLS: a few grossly wrong keypoints must not bend the affine fit
+            e = np.sqrt((((M @ S.T).transpose(0, 2, 1) + t[:, None] - W) ** 2).sum(-1))
+            ca = robust_scale(e, vis) if ca is None else ca
+            wt = w * cauchy_weight(e, ca)
     Q = _metric_upgrade(M)
     M = M @ Q
     S = S @ np.linalg.inv(Q).T
@@ -147,7 +153,6 @@ def factorize(W: np.ndarray, vis: np.ndarray, impute_iters: int = 15, affine_ite
     M = M * (d / 2.0)
     rows, sc = stiefel_project(M)
     c = None
-    wt = w
     for it in range(metric_iters):
         # shape step for scaled orthographic motions
         S = _shape_from_cams(W, wt, rows * sc[:, None, None], t)
@@ -157,10 +162,9 @@ def factorize(W: np.ndarray, vis: np.ndarray, impute_iters: int = 15, affine_ite
         t = ((W - P) * wt[..., None]).sum(1) / np.maximum(wt.sum(1), 1e-12)[:, None]
         r = P + t[:, None] - W
         e = np.sqrt((r ** 2).sum(-1))
-        if it >= metric_iters // 3:
-            if c is None:
-                c = robust_scale(e, vis)
-            wt = w * cauchy_weight(e, c)
+        if c is None:
+            c = robust_scale(e, vis)
+        wt = w * cauchy_weight(e, c)
     P = (rows @ S.T).transpose(0, 2, 1) * sc[:, None, None] + t[:, None]
     e = np.sqrt(((P - W) ** 2).sum(-1))
     rms = float(np.sqrt((e[vis] ** 2).mean()))

@@ -43,11 +43,15 @@ from .geometry import (D_Z, ShapeParam, canonical_rotation, delaunay_faces, max_
                        symmetrize)
 from ._threads import single_threaded_blas
 from .handedness import handedness_score
-from .refine import Cams, bundle_adjust, init_cameras, necker, refine_cameras, residuals, robust_scale
+from .refine import (Cams, _cost_per_image, affine_cameras, bundle_adjust, init_cameras, necker, refine_cameras, residuals,
+                     robust_scale)
 
 __all__ = ["SfmResult", "run_sfm", "fit_cameras", "normalise_keypoints", "MIN_IMAGES"]
 
 MIN_IMAGES = 3  # images with 4+ visible keypoints that the factorisation needs
+INIT_SUBSET = 200  # images used to pick the starting shape
+FACT_SUBSET = 2000  # images (and their mirrors) in the factorisation
+INIT_RANDOM = 8  # random starting shapes tried beside the factorisation's
 
 
 @dataclass
@@ -171,6 +175,98 @@ def _canonicalise(S, cams: Cams, spec: CategorySpec, perm, has_pairs):
     return S, cams
 
 
+def _canonical_or_none(S, cams, spec, perm, has_pairs):
+    """The factorisation's shape in the canonical frame, or ``(None, None)`` if degenerate."""
+    if not np.all(np.isfinite(S)) or not np.all(np.isfinite(cams.R)):
+        return None, None
+    sv = np.linalg.svd(S - S.mean(0), compute_uv=False)
+    if sv[-1] < 1e-6 * sv[0]:
+        return None, None
+    try:
+        return _canonicalise(S, cams, spec, perm, has_pairs)
+    except CmrError:
+        return None, None
+
+
+def _subset(n: int, m: int) -> np.ndarray:
+    """``m`` evenly spread indices of ``range(n)`` (all when ``n <= m``)."""
+    if n <= m:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, m).round().astype(np.int64))
+
+
+def _pick_start(W, vis, param: ShapeParam, S0, cams0, c, K, perm, rounds: int = 3, keep: int = 2):
+    """Choose the starting shape (see :func:`run_sfm`).
+
+    Every start gets one round of (global per-image resection, bundle adjustment) on an
+    evenly spread subset of the images; the ``keep`` cheapest get ``rounds - 1`` more.
+
+    Returns:
+        ``(S, index, costs)``: the refined winning shape (index 0: the factorisation's),
+        and each start's final subset cost (inf where it was dropped or degenerate).
+    """
+    sub = _subset(W.shape[0], INIT_SUBSET)
+    Ws, vs = W[sub], vis[sub]
+    rng = np.random.default_rng(0)
+    starts = [S0]
+    for _ in range(INIT_RANDOM):
+        R = rng.normal(size=(K, 3)) * np.array([0.3, 0.6, 0.3])
+        R = symmetrize(R, perm) if perm is not None else R
+        starts.append(R * (2.0 / max(max_pairwise(R), 1e-12)))
+    state = []
+    for j, S in enumerate(starts):
+        if S is None:
+            state.append(None)
+            continue
+        theta = param.from_shape(S)
+        extra = [cams0.take(sub)] if j == 0 else None
+        cm, _ = init_cameras(Ws, vs, S, c, n_dirs=48, top=1, iters=15, extra=extra)
+        theta, cm, cost = bundle_adjust(Ws, vs, param.G, theta, cm, c, iters=8)
+        state.append([theta, cm, cost])
+    costs = np.array([np.inf if st is None else st[2] for st in state])
+    for j in np.argsort(costs)[:keep]:
+        if not np.isfinite(costs[j]):
+            continue
+        theta, cm, cost = state[j]
+        for _ in range(rounds - 1):
+            cm, _ = init_cameras(Ws, vs, param.to_shape(theta), c, n_dirs=48, top=1, iters=15, extra=[cm])
+            theta, cm, cost = bundle_adjust(Ws, vs, param.G, theta, cm, c, iters=10)
+        state[j] = [theta, cm, cost]
+    final = np.full(len(starts), np.inf)
+    for j in np.argsort(costs)[:keep]:
+        if np.isfinite(costs[j]):
+            final[j] = state[j][2]
+    best = int(np.argmin(final))
+    # Prefer the factorisation's start on a near tie (its cameras for all images are known).
+    if np.isfinite(final[0]) and final[0] <= final[best] * (1 + 1e-3):
+        best = 0
+    return param.to_shape(state[best][0]), best, final
+
+
+def _necker_sweep(W, vis, S, cams: Cams, c: float):
+    """Try each (converged) camera's Necker alternative; keep it where it fits better.
+
+    Returns ``(cams, cost (N,), number of cameras that switched)``.
+    """
+    cams = cams.copy()
+    cost = _cost_per_image(W, vis.astype(np.float64), S, cams, c)
+    alt, acost = refine_cameras(W, vis, S, necker(cams, W, vis, S), c, iters=4)
+    # only the promising alternatives are refined to convergence
+    cand = np.flatnonzero(acost < 1.5 * cost + 1e-12)
+    flip = np.zeros(len(cams), dtype=bool)
+    if cand.size:
+        alt2, acost2 = refine_cameras(W[cand], vis[cand], S, alt.take(cand), c, iters=20)
+        better = acost2 < cost[cand] * (1 - 1e-6) - 1e-12
+        idx = cand[better]
+        # a real switch: another rotation (not the same minimum reached again)
+        tr = np.einsum("nij,nij->n", cams.R[idx], alt2.R[better])
+        moved = tr < 1 + 2 * np.cos(np.deg2rad(5.0))
+        cams.put(idx, alt2.take(better))
+        cost[idx] = acost2[better]
+        flip[idx[moved]] = True
+    return cams, cost, int(flip.sum())
+
+
 def _finish(W, vis, valid, centre, size, S, cams_valid: Cams, stats) -> dict:
     N = W.shape[0]
     rot = np.tile(np.eye(3), (N, 1, 1))
@@ -246,12 +342,13 @@ def _run_sfm(keypoints, bbox, spec, *, min_visible, ba_iters):
     has_pairs = bool(np.any(perm != np.arange(K)))
     fi = np.flatnonzero(fact)
     Wf, vf = W[fi], vis[fi]
+    fs = _subset(len(fi), FACT_SUBSET)
     if has_pairs:
-        Wv = np.concatenate([Wf, Wf[:, perm] * np.array([-1.0, 1.0])])
-        vv = np.concatenate([vf, vf[:, perm]])
+        Wv = np.concatenate([Wf[fs], Wf[fs][:, perm] * np.array([-1.0, 1.0])])
+        vv = np.concatenate([vf[fs], vf[fs][:, perm]])
     else:
-        Wv, vv = Wf, vf
-    seen = vv.any(0)
+        Wv, vv = Wf[fs], vf[fs]
+    seen = (np.concatenate([vf, vf[:, perm]]) if has_pairs else vf).any(0)
     if not seen.all():
         names = [spec.keypoints[k] for k in np.flatnonzero(~seen)]
         raise CmrError(f"keypoint{'s' if len(names) > 1 else ''} {', '.join(names)} "
@@ -261,23 +358,48 @@ def _run_sfm(keypoints, bbox, spec, *, min_visible, ba_iters):
     t1 = time.perf_counter()
     fac = factorize(Wv, vv)
     t2 = time.perf_counter()
-    S = fac.S
-    cams = fac.cams.take(np.arange(len(fi)))
-    S, cams = _canonicalise(S, cams, spec, perm, has_pairs)
-    score0, _ = handedness_score(cams.R, S, vf)
-    mirrored = score0 < 0
-    if mirrored:
-        S = S @ D_Z
-        cams.R = D_Z @ cams.R @ D_Z
-    r, _ = residuals(Wf, S, cams)
-    c = robust_scale(np.sqrt((r ** 2).sum(-1)), vf)
     param = ShapeParam.for_perm(perm if has_pairs else None, K)
-    theta = param.from_shape(S)
-    theta, cams, _ = bundle_adjust(Wf, vf, param.G, theta, cams, c, iters=ba_iters)
+    # Cameras of every image for the factorisation's shape (affine fit projected onto a
+    # scaled rotation); the bundle adjustment below refines them.
+    S0, cams = _canonical_or_none(fac.S, affine_cameras(Wf, vf, fac.S), spec, perm, has_pairs)
+    if S0 is not None:
+        r, _ = residuals(Wf, S0, cams)
+        c = robust_scale(np.sqrt((r ** 2).sum(-1)), vf)
+    else:
+        c = robust_scale(np.zeros(0), np.zeros(0, bool))
+    # Pick the starting shape on a subset: the factorisation's and a few random symmetric
+    # shapes, each refined by alternating global per-image resection and bundle
+    # adjustment; the lowest robust cost wins. (The factorisation alone can land in a
+    # wrong basin on small or messy collections; the multi-start makes that rare.)
+    S, picked, init_costs = _pick_start(Wf, vf, param, S0, cams, c, K, perm if has_pairs else None)
+    if picked == 0:
+        theta = param.from_shape(S0)  # with the factorisation's cameras for every image
+    else:
+        theta = param.from_shape(S)
+        cams, _ = init_cameras(Wf, vf, S, c)
+    flips = []
+    ba_stats: dict = {}
+    for _ in range(3):
+        theta, cams, _ = bundle_adjust(Wf, vf, param.G, theta, cams, c, iters=ba_iters, stats=ba_stats)
+        # Cameras stuck in the depth-reversed ("Necker") minimum of their view: swap them
+        # and adjust again.
+        cams, _, nflip = _necker_sweep(Wf, vf, param.to_shape(theta), cams, c)
+        flips.append(nflip)
+        if nflip <= max(1, len(fi) // 500):
+            break
     t3 = time.perf_counter()
     S = param.to_shape(theta)
     S, cams = _canonicalise(S, cams, spec, perm, has_pairs)
+    # The mirror ambiguity: the reflected solution fits every keypoint equally well; the
+    # visibility vote decides (see handedness.py). Bundle adjustment is equivariant under
+    # the reflection, so deciding after it is the same as deciding before, with a better
+    # shape to vote with.
     score, pairs = handedness_score(cams.R, S, vf)
+    mirrored = score < 0
+    if mirrored:
+        S = S @ D_Z
+        cams.R = D_Z @ cams.R @ D_Z
+        score = -score
     # Final cameras for every image with enough keypoints, against the final shape.
     vi = np.flatnonzero(valid)
     final = Cams(np.tile(np.eye(3), (len(vi), 1, 1)), np.ones(len(vi)), np.zeros((len(vi), 2)))
@@ -286,13 +408,8 @@ def _run_sfm(keypoints, bbox, spec, *, min_visible, ba_iters):
     has = pos[vi] >= 0
     if has.any():
         a = vi[has]
-        start = cams.take(pos[a])
-        alt = necker(start, W[a], vis[a], S)
-        both, cost = refine_cameras(np.concatenate([W[a], W[a]]), np.concatenate([vis[a], vis[a]]), S,
-                                    Cams.concat([start, alt]), c)
-        n = len(a)
-        pick = np.where(cost[n:] < cost[:n] - 1e-12, np.arange(n) + n, np.arange(n))
-        final.put(np.flatnonzero(has), both.take(pick))
+        cm, _, _ = _necker_sweep(W[a], vis[a], S, cams.take(pos[a]), c)
+        final.put(np.flatnonzero(has), cm)
     if (~has).any():
         b = vi[~has]
         cm, _ = init_cameras(W[b], vis[b], S, c)
@@ -302,7 +419,9 @@ def _run_sfm(keypoints, bbox, spec, *, min_visible, ba_iters):
     reason = _reasons(nvis, valid, min_visible, out["failed"])
     stats = dict(time_total=t4 - t0, time_factorisation=t2 - t1, time_bundle_adjustment=t3 - t2,
                  time_cameras=t4 - t3, factorisation_rms=fac.rms, robust_scale=c,
-                 handedness_votes=pairs, handedness_first=float(score0),
+                 handedness_votes=pairs, necker_flips=flips, ba_steps=ba_stats.get("steps", 0),
+                 ba_tries=ba_stats.get("tries", 0), start=int(picked),
+                 start_costs=[round(float(v), 6) for v in init_costs],
                  images_factorised=int(len(fi)))
     return SfmResult(rot=out["rot"], scale=out["scale"], trans=out["trans"], S=S,
                      conv_tri=delaunay_faces(S), error=out["error"], valid=out["valid"],

@@ -51,6 +51,13 @@ def _font(size: int):
         return ImageFont.load_default()
 
 
+def _extent(points: np.ndarray, rots, pad: float) -> float:
+    """The largest 2D extent of ``points`` over the views, padded (one scale for all)."""
+    if len(points) < 2:
+        return 1.0
+    return max(float(np.ptp(points @ R[:2].T, axis=0).max()) for R in rots) * pad
+
+
 def _panel_transform(points2d: np.ndarray, size: int, margin: int, extent: float):
     c = 0.5 * (points2d.min(0) + points2d.max(0)) if len(points2d) else np.zeros(2)
     k = (size - 2 * margin) / max(extent, 1e-9)
@@ -78,7 +85,7 @@ def draw_keypoint_shape(S: np.ndarray, names: list[str] | tuple[str, ...], hull_
     if title:
         draw.text((8, 3), title, fill=(0, 0, 0), font=f_big)
         y0 = 22
-    extent = float(np.linalg.norm(S[:, None] - S[None], axis=-1).max()) * 1.15 if len(S) > 1 else 1.0
+    extent = _extent(S, [R for _, R in views], 1.12)
     edges = set()
     if hull_faces is not None:
         for a, b, c in np.asarray(hull_faces).reshape(-1, 3):
@@ -95,13 +102,16 @@ def draw_keypoint_shape(S: np.ndarray, names: list[str] | tuple[str, ...], hull_
             far = 0.5 * (cam[u, 2] + cam[v, 2]) > 0
             col = (205, 205, 215) if far else (120, 120, 150)
             draw.line([tuple(p[u]), tuple(p[v])], fill=col, width=1)
-        for k in np.argsort(-cam[:, 2]):  # far first
+        mid = 0.5 * (cam[:, 2].min() + cam[:, 2].max())
+        for k in np.argsort(-cam[:, 2]):  # far first; the far half faded
             col = _PALETTE[k % len(_PALETTE)]
+            if cam[k, 2] > mid:
+                col = tuple(int(0.55 * c + 0.45 * 255) for c in col)
             x, y = p[k]
             draw.ellipse([x - 4, y - 4, x + 4, y + 4], fill=col, outline=(0, 0, 0))
             draw.text((x + 6, y - 7), str(names[k]) if k < len(names) else str(k), fill=col, font=f_small)
         # axes glyph: where +X, +Y, +Z point in this view
-        base = np.array([ox + 28.0, y0 + panel + head - 28.0])
+        base = np.array([ox + 30.0, y0 + panel + head - 34.0])
         for axis, name, col in ((0, "X", (200, 0, 0)), (1, "Y", (0, 150, 0)), (2, "Z", (0, 0, 220))):
             d = R[:2, axis] * 18
             draw.line([tuple(base), tuple(base + d)], fill=col, width=2)
@@ -131,7 +141,7 @@ def draw_mesh(verts: np.ndarray, faces: np.ndarray, keypoints: np.ndarray | None
         draw.text((8, 3), title, fill=(0, 0, 0), font=f_big)
         y0 = 22
     pts = V if keypoints is None else np.concatenate([V, np.asarray(keypoints, dtype=np.float64)])
-    extent = float(np.ptp(pts, axis=0).max()) * 1.45 if len(pts) else 1.0
+    extent = _extent(pts, [R for _, R in views], 1.08)
     for j, (label, R) in enumerate(views):
         ox = j * panel
         cam = V @ R.T
@@ -151,10 +161,19 @@ def draw_mesh(verts: np.ndarray, faces: np.ndarray, keypoints: np.ndarray | None
         if keypoints is not None:
             kc = np.asarray(keypoints, dtype=np.float64) @ R.T
             kp = tf(kc[:, :2]) + np.array([ox, y0 + head])
-            for k in range(len(kc)):
+            # Keypoints behind the middle of the shape are drawn hollow and faded (the mesh
+            # hides them); near ones solid, drawn last.
+            mid = 0.5 * (cam[:, 2].min() + cam[:, 2].max())
+            for k in np.argsort(-kc[:, 2]):
                 col = _PALETTE[k % len(_PALETTE)]
                 x, y = kp[k]
-                draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=col, outline=(0, 0, 0))
+                behind = kc[k, 2] > mid
+                if behind:
+                    faded = tuple(int(0.45 * c + 0.55 * 255) for c in col)
+                    draw.ellipse([x - 3, y - 3, x + 3, y + 3], outline=faded)
+                else:
+                    faded = col
+                    draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=col, outline=(0, 0, 0))
                 if names is not None:
-                    draw.text((x + 5, y - 7), str(names[k]), fill=col, font=f_small)
+                    draw.text((x + 5, y - 7), str(names[k]), fill=faded, font=f_small)
     return img

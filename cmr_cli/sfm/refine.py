@@ -30,7 +30,7 @@ import numpy as np
 from .geometry import complete_rotation, project_to_so3, rodrigues, stiefel_project
 
 __all__ = ["Cams", "cauchy_weight", "cauchy_cost", "residuals", "refine_cameras", "bundle_adjust",
-           "init_cameras", "robust_scale"]
+           "init_cameras", "affine_cameras", "necker", "robust_scale"]
 
 
 @dataclass
@@ -200,7 +200,8 @@ def refine_cameras(W: np.ndarray, vis: np.ndarray, X: np.ndarray, cams: Cams, c:
 
 
 def bundle_adjust(W: np.ndarray, vis: np.ndarray, G: np.ndarray, theta: np.ndarray, cams: Cams,
-                  c: float, iters: int = 30, tol: float = 1e-7) -> tuple[np.ndarray, Cams, float]:
+                  c: float, iters: int = 30, tol: float = 1e-5,
+                  stats: dict | None = None) -> tuple[np.ndarray, Cams, float]:
     """Jointly refine the shape ``S = G @ theta`` and every camera (LM + Schur complement).
 
     Args:
@@ -209,6 +210,7 @@ def bundle_adjust(W: np.ndarray, vis: np.ndarray, G: np.ndarray, theta: np.ndarr
         theta: ``(P,)`` starting shape parameters.
         cams: starting cameras.
         c: Cauchy scale.
+        stats: if given, receives ``steps`` (accepted) and ``tries`` (solves).
 
     Returns:
         ``(theta, cams, cost)``. The gauge (global rotation, shape scale vs camera scale,
@@ -227,6 +229,7 @@ def bundle_adjust(W: np.ndarray, vis: np.ndarray, G: np.ndarray, theta: np.ndarr
         return float(_cost_per_image(W, visf, X, cm, c).sum())
 
     cost = total(theta, cams)
+    steps = tries = 0
     for _ in range(iters):
         X = G @ theta
         r, Y = residuals(W, X, cams)
@@ -264,7 +267,9 @@ def bundle_adjust(W: np.ndarray, vis: np.ndarray, G: np.ndarray, theta: np.ndarr
             th_new = theta + dth
             cm_new = _apply(cams, dcam)
             new_cost = total(th_new, cm_new)
+            tries += 1
             if new_cost < cost:
+                steps += 1
                 rel = (cost - new_cost) / max(cost, 1e-300)
                 theta, cams, cost = th_new, cm_new, new_cost
                 lam = max(lam * 0.3, 1e-9)
@@ -273,6 +278,9 @@ def bundle_adjust(W: np.ndarray, vis: np.ndarray, G: np.ndarray, theta: np.ndarr
             lam *= 10.0
         if not improved or rel < tol:
             break
+    if stats is not None:
+        stats["steps"] = stats.get("steps", 0) + steps
+        stats["tries"] = stats.get("tries", 0) + tries
     cams.R = project_to_so3(cams.R)
     cams.fix_sign()
     return theta, cams, cost
@@ -338,8 +346,9 @@ def _grid_candidates(W, vis, X, n_dirs: int, top: int, chunk: int = 512) -> list
     return [Cams(out_R[j], out_s[j], out_t[j]) for j in range(top)]
 
 
-def _affine_candidates(W, vis, X) -> Cams:
-    """Affine least-squares camera per image, projected to a scaled rotation (needs 4+)."""
+def affine_cameras(W, vis, X) -> Cams:
+    """Affine least-squares camera per image, projected to a scaled rotation (needs 4+
+    visible keypoints); translations re-fitted for the projected motion."""
     v = vis.astype(np.float64)
     K = X.shape[0]
     Z = np.concatenate([X, np.ones((K, 1))], axis=1)  # (K, 4)
@@ -390,15 +399,16 @@ def init_cameras(W: np.ndarray, vis: np.ndarray, X: np.ndarray, c: float, n_dirs
         ``(cams, cost (N,))``.
     """
     starts = _grid_candidates(W, vis, X, n_dirs, top)
-    starts.append(_affine_candidates(W, vis, X))
+    starts.append(affine_cameras(W, vis, X))
     if extra:
         starts.extend(extra)
     starts = starts + [necker(s, W, vis, X) for s in starts]
     C = len(starts)
     N = W.shape[0]
     allc = Cams.concat(starts)
-    ref, cost = refine_cameras(np.tile(W, (C, 1, 1)), np.tile(vis, (C, 1)), X, allc, c, iters=iters)
+    # A few steps from every start, then the best start of each image to convergence.
+    ref, cost = refine_cameras(np.tile(W, (C, 1, 1)), np.tile(vis, (C, 1)), X, allc, c, iters=min(5, iters))
     cost = cost.reshape(C, N)
     best = np.argmin(cost, axis=0)
     idx = best * N + np.arange(N)
-    return ref.take(idx), cost[best, np.arange(N)]
+    return refine_cameras(W, vis, X, ref.take(idx), c, iters=iters)

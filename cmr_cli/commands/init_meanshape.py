@@ -1,0 +1,81 @@
+"""``cmr init-meanshape``: the initial mean mesh from an SfM file's keypoint shape.
+
+See :mod:`cmr_cli.sfm.meanshape` for the rule and the ``.npz`` layout.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ..errors import CmrError
+
+
+def default_output(sfm_path: Path) -> Path:
+    """``meanshape_<x>.npz`` for ``sfm_<x>.mat``, else ``<stem>_meanshape.npz``, beside it."""
+    stem = sfm_path.stem
+    name = f"meanshape_{stem[4:]}.npz" if stem.startswith("sfm_") and len(stem) > 4 else f"{stem}_meanshape.npz"
+    return sfm_path.with_name(name)
+
+
+def init_meanshape_cmd(
+    sfm_file: Path = typer.Argument(..., metavar="SFM.mat", help="SfM file holding the mean shape S (3 x K)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output",
+                                          help="Mean-shape file to write [default: meanshape_<x>.npz for "
+                                               "sfm_<x>.mat, else <name>_meanshape.npz, beside the SfM file]."),
+    subdivisions: int = typer.Option(3, "--subdivisions", help="Icosphere level (3: 642 vertices, 1280 faces)."),
+    obj: Optional[Path] = typer.Option(None, "--obj", help="Also write the mesh as an OBJ file."),
+    preview: Optional[Path] = typer.Option(None, "--preview", help="Draw the mesh and keypoints to this PNG."),
+):
+    """Initial mean mesh: the icosphere's vertices moved along their rays onto the convex hull of
+    the SfM keypoint shape (furthest intersection), exactly symmetric."""
+    import time
+
+    from ..data.annotations import read_sfm
+    from ..sfm.meanshape import init_meanshape, save_meanshape
+    from ..ui import console
+    from ..utils import atomic_path
+
+    t0 = time.perf_counter()
+    sf = read_sfm(sfm_file)
+    if sf.S is None:
+        raise CmrError("has no mean shape 'S' (run `cmr sfm` on the training annotations first)", sfm_file)
+    out = output or default_output(sfm_file)
+    ms = init_meanshape(sf.S.T, subdivisions, sf.conv_tri)
+    save_meanshape(out, ms)
+    dt = time.perf_counter() - t0
+    m = ms.mesh
+    missed = int((~ms.hit).sum())
+    console.print(f"mean shape: {m.num_verts} vertices ({m.num_indep} on the symmetry plane + 2 x {m.num_sym}), "
+                  f"{m.num_faces} faces, on the hull of {ms.kp_shape.shape[0]} keypoints"
+                  + (f"; {missed} rays missed the hull (kept on the sphere)" if missed else "")
+                  + f" ({dt:.2f} s)", highlight=False)
+    console.print(f"wrote {out}", highlight=False)
+    if obj is not None:
+        data = m.to_trimesh().export(file_type="obj")
+        with atomic_path(obj) as tmp:
+            Path(tmp).write_text(data if isinstance(data, str) else data.decode())
+        console.print(f"wrote {obj}", highlight=False)
+    if preview is not None:
+        from ..sfm.preview import draw_mesh
+
+        names = None
+        K = ms.kp_shape.shape[0]
+        try:
+            from ..data.category import category_for_keypoints
+
+            names = category_for_keypoints(K).keypoints
+        except CmrError:
+            names = [str(k) for k in range(K)]
+        img = draw_mesh(m.verts, m.faces, ms.kp_shape, names,
+                        title=f"initial mean shape: icosphere level {subdivisions} on the keypoint hull ({sfm_file.name})")
+        with atomic_path(preview) as tmp:
+            img.save(tmp, format="PNG")
+        console.print(f"wrote {preview}", highlight=False)
+    return 0
+
+
+def register(app: typer.Typer) -> None:
+    app.command("init-meanshape")(init_meanshape_cmd)
