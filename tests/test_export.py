@@ -132,22 +132,31 @@ def test_rasterize_atlas_matches_brute_force():
     B = np.stack([1 - b1 - b2, b1, b2], axis=-1)  # (T, F, 3)
     elen = np.stack([np.linalg.norm(P[:, 2] - P[:, 1], axis=1), np.linalg.norm(P[:, 2] - P[:, 0], axis=1),
                      np.linalg.norm(P[:, 1] - P[:, 0], axis=1)], axis=1)
-    score = (B * (np.abs(det)[:, None] / elen)[None]).min(axis=-1)  # (T, F)
+    dist = B * (np.abs(det)[:, None] / elen)[None]  # (T, F, 3) signed texels to each edge
+    score = dist.min(axis=-1)  # (T, F)
+    # Only chart-border edges (no twin edge in the atlas) grow by the gutter.
+    f = atlas.faces
+    opp = [(1, 2), (2, 0), (0, 1)]
+    edges = {(a, b) for t in f.tolist() for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))}
+    border = np.array([[(t[j], t[i]) not in edges for i, j in opp] for t in f.tolist()])  # (F, 3)
+    lenient = (dist >= np.where(border, -g - 1e-9, -1e-9)[None]).all(axis=-1)  # ties on the
+    strict = (dist >= np.where(border, -g + 1e-9, 1e-9)[None]).all(axis=-1)    # gutter's edge
+    score = np.where(lenient, score, -np.inf)
     # The gutter is also bounded by each triangle's bounding box grown by g (it cuts
     # the spikes that moving the edges outwards makes at sharp corners).
     lo, hi = P.min(axis=1) - g, P.max(axis=1) + g
     in_box = ((c[:, None] >= lo[None]) & (c[:, None] <= hi[None])).all(axis=-1)
     score = np.where(in_box, score, -np.inf)
+    must = (strict & in_box).any(axis=1)
     best = score.max(axis=1)
     expect_inside = best >= 0
-    expect_any = best >= -g
+    expect_any = best > -np.inf
     got = np.zeros(S * S, bool)
     got[pix] = True
     assert len(np.unique(pix)) == len(pix)
     # Tolerate texel centres within 1e-9 of an edge either way.
     sure_in = best > 1e-9
-    sure_out = best < -g - 1e-9
-    assert got[expect_any & ~(np.abs(best + g) < 1e-9)].all() and not got[sure_out].any()
+    assert got[must].all() and not got[~expect_any].any()
     got_inside = np.zeros(S * S, bool)
     got_inside[pix[inside]] = True
     assert got_inside[sure_in].all() and not got_inside[best < -1e-9].any()

@@ -53,9 +53,18 @@ class Atlas:
 
 
 def compute_atlas(verts: np.ndarray, faces: np.ndarray, atlas_size: int = 1024,
-                  padding: int = 4) -> Atlas:
+                  padding: int = 4, *, pack_resolution: int | None = 512,
+                  chart_iterations: int = 0) -> Atlas:
     """Charts and packs ``verts (V, 3), faces (F, 3)`` with xatlas for an
-    ``atlas_size`` square texture with ``padding`` texels between charts.
+    ``atlas_size`` square texture with about ``padding`` texels between charts.
+
+    Args:
+        pack_resolution: xatlas packs at this resolution (padding scaled to match) and
+            the normalised UVs are used at ``atlas_size``: packing at 512 is twice as fast
+            as at 1024 and fills the square as well. ``None``: pack at ``atlas_size``.
+        chart_iterations: xatlas ``ChartOptions.max_iterations``; 0 (xatlas's fastest)
+            gives fewer, larger charts on these smooth blobs -- more texels per unit area
+            than xatlas's default of 1, with the same stretch.
 
     The atlas depends on the geometry only through chart shapes, so one atlas computed
     on a template (e.g. the mean shape) may be reused for meshes of the same topology
@@ -67,20 +76,25 @@ def compute_atlas(verts: np.ndarray, faces: np.ndarray, atlas_size: int = 1024,
     f = np.ascontiguousarray(faces, dtype=np.uint32)
     if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
         raise ValueError(f"need verts (V, 3) and faces (F, 3), got {v.shape} and {f.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError("verts contain NaN or infinite values")
+    res = int(atlas_size) if pack_resolution is None else min(int(pack_resolution), int(atlas_size))
+    pack = xatlas.PackOptions()
+    pack.resolution = res
+    pack.padding = max(1, int(np.ceil(padding * res / int(atlas_size))))
+    pack.bilinear = True
+    charts = xatlas.ChartOptions()
+    charts.max_iterations = int(chart_iterations)
     atlas = xatlas.Atlas()
     atlas.add_mesh(v, f)
-    pack = xatlas.PackOptions()
-    pack.resolution = int(atlas_size)
-    pack.padding = int(padding)
-    pack.bilinear = True
-    atlas.generate(xatlas.ChartOptions(), pack)
+    atlas.generate(charts, pack)
     if atlas.atlas_count != 1:
         # Should not happen with resolution set and texels_per_unit estimated, but be safe.
         pack.resolution = 0
         pack.texels_per_unit = 0.0
         atlas = xatlas.Atlas()
         atlas.add_mesh(v, f)
-        atlas.generate(xatlas.ChartOptions(), pack)
+        atlas.generate(charts, pack)
     vmapping, new_faces, uv = atlas[0]
     vmapping = vmapping.astype(np.int64)
     new_faces = new_faces.astype(np.int64)
@@ -147,28 +161,35 @@ def sample_spherical_image(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return out
 
 
-def rasterize_atlas(uv: np.ndarray, faces: np.ndarray, size: int | tuple[int, int], gutter: float = 2.0):
+def rasterize_atlas(uv: np.ndarray, faces: np.ndarray, size: int | tuple[int, int], gutter: float = 2.0,
+                    corner_values: np.ndarray | None = None):
     """Which triangle (and where in it) each texel of a ``size`` atlas shows.
 
     A vectorised scanline rasteriser: for every (triangle, texel row) pair the span of
-    texel centres inside the triangle -- grown by ``gutter`` texels (each edge moved
-    outwards) -- is solved in closed form, and all spans are expanded at once; no
-    per-triangle Python loop.
+    texel centres inside the triangle -- grown by ``gutter`` texels (its chart-border edges
+    moved outwards) -- is solved in closed form, and all spans are expanded at once; no
+    per-triangle Python loop. Barycentrics (and interpolated values) are affine along a
+    row, so each texel costs a multiply-add from its span's start.
 
     Args:
         uv: ``(V', 2)`` atlas UVs in [0, 1], image convention (``y`` down).
         faces: ``(F, 3)`` triangles over them.
         size: atlas side ``S`` (or ``(H, W)``).
         gutter: texels *outside* every triangle whose centre lies within this distance
-            outside a triangle's edge lines (and inside its bounding box grown by as
-            much) are also assigned, to the nearest such triangle, with extrapolated
-            barycentrics -- the colour continues across the chart border.
+            outside a triangle's chart-border edges (edges no other triangle shares;
+            within its other edge lines and its bounding box grown by as much) are also
+            assigned, to the nearest such triangle, with extrapolated barycentrics -- the
+            colour continues across the chart border.
+        corner_values: optional ``(F, 3, C)`` per-corner values to interpolate with the
+            barycentrics (e.g. the sphere UVs).
 
     Returns:
         ``(pix (N,), face (N,), bary (N, 3) float64, inside (N,) bool)``: the flat texel
         index ``row * W + col`` of every assigned texel (each at most once), its
         triangle, its barycentric coordinates (they sum to 1; some are negative outside
-        the triangle) and whether its centre is inside a triangle.
+        the triangle) and whether its centre is inside a triangle; with
+        ``corner_values``, a fifth item ``(N, C)`` float64: the values interpolated
+        (extrapolated in the gutter) at each texel.
     """
     Hs, Ws = (size, size) if np.isscalar(size) else (int(size[0]), int(size[1]))
     f = np.asarray(faces, dtype=np.int64)
@@ -192,7 +213,12 @@ def rasterize_atlas(uv: np.ndarray, faces: np.ndarray, size: int | tuple[int, in
                      np.linalg.norm(P[:, 1] - P[:, 0], axis=1)], axis=1)
     alt = np.abs(det)[:, None] / np.maximum(elen, 1e-12)
     g = float(gutter)
-    bmin = -g / np.maximum(alt, 1e-12)  # accept b_k >= bmin_k
+    # Only edges on a chart's border grow by the gutter (an inner edge's far side is its
+    # neighbour's); accept b_k >= bmin_k.
+    ed = np.stack([f[:, [1, 2]], f[:, [2, 0]], f[:, [0, 1]]], axis=1).reshape(-1, 2)  # opposite corner k
+    nv = int(f.max()) + 1
+    border = ~np.isin(ed[:, 1] * nv + ed[:, 0], ed[:, 0] * nv + ed[:, 1])
+    bmin = np.where(border.reshape(-1, 3), -g / np.maximum(alt, 1e-12), -1e-9)
 
     # (triangle, row) pairs over each triangle's grown bounding box.
     ylo = np.maximum(np.ceil(P[:, :, 1].min(axis=1) - 0.5 - g), 0).astype(np.int64)
@@ -200,8 +226,7 @@ def rasterize_atlas(uv: np.ndarray, faces: np.ndarray, size: int | tuple[int, in
     nrow = np.where(ok, yhi - ylo + 1, 0).clip(min=0)
     tri = np.repeat(np.arange(len(f)), nrow)
     if len(tri) == 0:
-        e = np.zeros(0, np.int64)
-        return e, e, np.zeros((0, 3)), np.zeros(0, bool)
+        return _empty_raster(corner_values)
     row = np.arange(len(tri)) - np.repeat(np.cumsum(nrow) - nrow, nrow) + ylo[tri]
     yc = row + 0.5
     Ar, Br, Cr = A[tri], B[tri], C[tri]
@@ -219,8 +244,7 @@ def rasterize_atlas(uv: np.ndarray, faces: np.ndarray, size: int | tuple[int, in
     cnt = np.where(flat_bad, 0, c1 - c0 + 1).clip(min=0)
     total = int(cnt.sum())
     if total == 0:
-        e = np.zeros(0, np.int64)
-        return e, e, np.zeros((0, 3)), np.zeros(0, bool)
+        return _empty_raster(corner_values)
     # Expand the spans: per texel, the column and b_k = b_k(span start) + offset * A_k.
     off = (np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)).astype(np.float64)
     bstart = Ar * (c0 + 0.5)[:, None] + rc  # (pairs, 3)
@@ -249,7 +273,26 @@ def rasterize_atlas(uv: np.ndarray, faces: np.ndarray, size: int | tuple[int, in
         last[:-1] = pix[srt[1:]] != pix[srt[:-1]]
         idx_out = srt[last]
     sel = np.concatenate([win_in[win_in >= 0], idx_out])
-    return pix[sel], fid[sel], np.stack([b[sel] for b in bary], axis=1), inside[sel]
+    out = (pix[sel], fid[sel], np.stack([b[sel] for b in bary], axis=1), inside[sel])
+    if corner_values is None:
+        return out
+    cv = np.asarray(corner_values, dtype=np.float64)
+    if cv.shape[:2] != (len(f), 3) or cv.ndim != 3:
+        raise ValueError(f"corner_values must be ({len(f)}, 3, C), got {cv.shape}")
+    cvp = cv[tri]  # (pairs, 3, C)
+    vstart = np.einsum("pk,pkc->pc", bstart, cvp)
+    dv = np.einsum("pk,pkc->pc", Ar, cvp)
+    offs = off[sel]
+    reps = [np.repeat(vstart[:, c], cnt)[sel] + offs * np.repeat(dv[:, c], cnt)[sel] for c in range(cv.shape[2])]
+    return out + (np.stack(reps, axis=1),)
+
+
+def _empty_raster(corner_values):
+    e = np.zeros(0, np.int64)
+    out = (e, e, np.zeros((0, 3)), np.zeros(0, bool))
+    if corner_values is None:
+        return out
+    return out + (np.zeros((0, np.shape(corner_values)[2])),)
 
 
 def bake_texture(atlas_uv: np.ndarray, atlas_faces: np.ndarray, face_uvs_sphere: np.ndarray, uv_image,
@@ -278,15 +321,11 @@ def bake_texture(atlas_uv: np.ndarray, atlas_faces: np.ndarray, face_uvs_sphere:
     if fu.shape != (len(atlas_faces), 3, 2):
         raise ValueError(f"face_uvs_sphere must be ({len(atlas_faces)}, 3, 2), got {fu.shape}")
     S = int(size)
-    pix, fid, bary, inside = rasterize_atlas(atlas_uv, atlas_faces, S, gutter)
-    fuf = fu[fid]  # (N, 3, 2)
-    suv = bary[:, 0:1] * fuf[:, 0] + bary[:, 1:2] * fuf[:, 1] + bary[:, 2:3] * fuf[:, 2]
-    rgb = np.clip(np.rint(sample_spherical_image(src, suv) * 255.0), 0, 255).astype(np.uint8)
-    # RGB packed into one uint32 per texel: scatter / gather one word instead of 3 bytes.
-    packed = np.zeros((len(pix), 4), np.uint8)
-    packed[:, :3] = rgb
-    out = np.zeros(S * S, dtype=np.uint32)
-    out[pix] = packed.view(np.uint32)[:, 0]
+    pix, fid, bary, inside, suv = rasterize_atlas(atlas_uv, atlas_faces, S, gutter, corner_values=fu)
+    q = np.clip(sample_spherical_image(src, suv) * 255.0 + 0.5, 0, 255).astype(np.uint32)
+    # RGB packed into one little-endian uint32 per texel: scatter / gather one word.
+    out = np.zeros(S * S, dtype="<u4")
+    out[pix] = q[:, 0] | (q[:, 1] << 8) | (q[:, 2] << 16)
     if fill and 0 < len(pix) < S * S:
         covered = np.zeros(S * S, dtype=bool)
         covered[pix] = True

@@ -1,7 +1,8 @@
 """Binary glTF 2.0 (``.glb``) writer, built with ``struct`` and ``json``.
 
 One mesh node with one triangle primitive (``POSITION``, ``NORMAL``, ``TEXCOORD_0`` when
-textured, ``COLOR_0`` when the mesh has vertex colours, ``uint16``/``uint32`` indices),
+textured, else ``COLOR_0`` when the mesh has vertex colours -- glTF would multiply the
+texture by them -- and ``uint16``/``uint32`` indices),
 one embedded PNG texture and a plain non-metallic PBR material: ``baseColorFactor``
 ``[1, 1, 1, 1]``, ``metallicFactor`` 0, ``roughnessFactor`` 1, ``doubleSided`` false
 (faces are wound outward). Keypoints become named empty nodes (children of a node named
@@ -161,7 +162,8 @@ def glb_bytes(mesh: TexturedMesh, *, frame: str = "gltf", markers: bool = False,
         mat["pbrMetallicRoughness"]["baseColorTexture"] = {"index": 0, "texCoord": 0}
     materials.append(mat)
     meshes = [{"name": mesh.name,
-               "primitives": [_primitive(b, pos, nrm, mesh.faces, 0, uv, mesh.vertex_colors)]}]
+               "primitives": [_primitive(b, pos, nrm, mesh.faces, 0, uv,
+                                         None if mesh.has_texture else mesh.vertex_colors)]}]
     if mesh.has_texture:
         data = png if png is not None else encode_png(mesh.texture, png_compression)
         doc["images"] = [{"name": mesh.name, "bufferView": b.view(data), "mimeType": "image/png"}]

@@ -80,8 +80,9 @@ class TexturedMesh:
             OBJ and PLY write the welded mesh (watertight), GLB the split one.
         normals: ``(V, 3)`` unit normals, or ``None`` to compute area-weighted ones on the
             welded mesh (smooth across UV seams).
-        vertex_colors: ``(V, 3)`` uint8 RGB per vertex, or ``None`` (PLY then bakes
-            colours from the texture).
+        vertex_colors: ``(V, 3)`` uint8 RGB per vertex (float in [0, 1] is converted), or
+            ``None``. Written by PLY (which otherwise bakes colours from the texture), by
+            OBJ (``v x y z r g b``) and, for untextured meshes only, by GLB (``COLOR_0``).
         keypoints: ``(K, 3)`` float64 named 3D points (canonical frame), or ``None``.
         keypoint_names: ``K`` names (defaults ``kp0``, ``kp1``, ...).
         name: the mesh / material name written into the files.
