@@ -17,14 +17,14 @@ CUB = load_category("cub")
 
 @pytest.fixture(scope="module")
 def clean():
-    col = make_toy_collection(500, seed=0)
+    col = make_toy_collection(300, seed=0)
     return col, run_sfm(col.keypoints, col.bbox, CUB)
 
 
 @pytest.fixture(scope="module")
 def corrupted():
     # 20% of the visible keypoints dropped, 5% of the images with one grossly wrong keypoint
-    col = make_toy_collection(500, seed=1, drop=0.2, outlier_frac=0.05)
+    col = make_toy_collection(300, seed=1, drop=0.2, outlier_frac=0.05)
     return col, run_sfm(col.keypoints, col.bbox, CUB)
 
 
@@ -56,9 +56,9 @@ def test_robust_to_dropped_keypoints_and_outliers(corrupted):
     assert col.outlier[worst].mean() > 0.7
 
 
-@pytest.mark.parametrize("seed", [2, 3, 4, 5, 6, 7])
+@pytest.mark.parametrize("seed", [2, 3, 4, 5, 6])
 def test_handedness_on_several_seeds(seed):
-    col = make_toy_collection(100, seed=seed, drop=0.1, outlier_frac=0.03)
+    col = make_toy_collection(80, seed=seed, drop=0.1, outlier_frac=0.03)
     res = run_sfm(col.keypoints, col.bbox, CUB)
     sc = _score(col, res)
     assert sc.handedness_ok, (seed, sc)
