@@ -230,9 +230,11 @@ def _conv_bn(cin: int, cout: int, k: int, stride: int = 1) -> nn.Sequential:
 
 
 def _fc_stack(nin: int, nout: int, n: int) -> nn.Sequential:
+    """``n`` x (Linear, BN, LeakyReLU 0.2); the Linear has no bias since BN removes it
+    (a bias there only collects rounding noise, which Adam turns into full-size steps)."""
     layers: list[nn.Module] = []
     for _ in range(n):
-        layers += [nn.Linear(nin, nout), nn.BatchNorm1d(nout), nn.LeakyReLU(0.2, inplace=True)]
+        layers += [nn.Linear(nin, nout, bias=False), nn.BatchNorm1d(nout), nn.LeakyReLU(0.2, inplace=True)]
         nin = nout
     return nn.Sequential(*layers)
 

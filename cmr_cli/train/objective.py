@@ -1,0 +1,191 @@
+"""The training objective: renders the prediction and evaluates the eight loss terms.
+
+The release's rules (``shared/REFERENCE.md``, "How the losses are applied"):
+
+- the keypoint, mask and texture terms use the SfM camera (``render_camera="sfm"``) or,
+  with ``render_camera="pred"``, the predicted one; the predicted camera always learns
+  from the camera term;
+- the texture terms reach only the texture head: shape and camera are detached before
+  the textured render, and the distance-transform term only sees the flow.
+
+Pixel conventions: keypoints and SfM cameras follow the release's ``x_n = 2 x / S - 1``
+for a pixel *index* ``x`` of the ``S`` px crop, while the rasteriser (and ``grid_sample``
+with ``align_corners=False``) puts pixel ``j``'s centre at ``(2 j + 1) / S - 1``. Projected
+vertices are therefore shifted by ``+1 / S`` in x and y before rendering
+(:func:`to_render_ndc`), so that renders line up with the crop's pixels at any render size.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..camera import project, project_with_depth
+from ..losses import (LossWeights, camera_loss, deform_loss, dt_barrier_batch, keypoint_loss,
+                      make_texture_loss, mask_loss, smoothness_loss, texture_dt_loss, vert2kp_entropy,
+                      weighted_total)
+from ..mesh import Laplacian
+from ..model import MeshTopology, ModelOutput
+
+__all__ = ["Renderer", "RasterRenderer", "Objective", "LossResult", "to_render_ndc", "resize_masks",
+           "resize_images"]
+
+
+def to_render_ndc(verts: Tensor, cam: Tensor, crop_size: int) -> Tensor:
+    """``(B, V, 3)`` projected vertices in the rasteriser's NDC: :func:`project_with_depth`
+    plus the half-pixel shift ``1 / crop_size`` in x and y (see the module doc)."""
+    p = project_with_depth(verts, cam)
+    return torch.cat([p[..., :2] + 1.0 / crop_size, p[..., 2:]], dim=-1)
+
+
+def resize_masks(mask: Tensor, size: int) -> Tensor:
+    """``(B, H, W)`` -> ``(B, size, size)`` by area averaging (or bilinear upsampling)."""
+    if mask.shape[-1] == size and mask.shape[-2] == size:
+        return mask
+    mode = "area" if size < mask.shape[-1] else "bilinear"
+    kw = {} if mode == "area" else {"align_corners": False}
+    return F.interpolate(mask[:, None], size=(size, size), mode=mode, **kw)[:, 0]
+
+
+def resize_images(img: Tensor, size: int) -> Tensor:
+    """``(B, C, H, W)`` -> ``(B, C, size, size)`` (area averaging or bilinear)."""
+    if img.shape[-1] == size and img.shape[-2] == size:
+        return img
+    mode = "area" if size < img.shape[-1] else "bilinear"
+    kw = {} if mode == "area" else {"align_corners": False}
+    return F.interpolate(img, size=(size, size), mode=mode, **kw)
+
+
+class Renderer:
+    """What the objective needs from a renderer (verts already in render NDC).
+
+    ``silhouette(verts (B, V, 3), faces (F, 3), size) -> (B, size, size)`` soft mask;
+    ``textured(verts, faces, face_uvs (F, 3, 2), texture (B, C, Huv, Wuv), size) ->
+    (image (B, C, size, size), alpha (B, size, size))``.
+    """
+
+    def silhouette(self, verts: Tensor, faces: Tensor, size: int) -> Tensor:  # pragma: no cover
+        raise NotImplementedError
+
+    def textured(self, verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Tensor,
+                 size: int) -> tuple[Tensor, Tensor]:  # pragma: no cover
+        raise NotImplementedError
+
+
+class RasterRenderer(Renderer):
+    """:class:`Renderer` on :mod:`cmr_cli.render` (``render_silhouette`` /
+    ``render_textured`` with :class:`~cmr_cli.render.RasterSettings`)."""
+
+    def __init__(self, faces_per_pixel: int = 8, sigma: float = 1e-4):
+        self.faces_per_pixel = int(faces_per_pixel)
+        self.sigma = float(sigma)
+        self._settings: dict[int, object] = {}
+
+    def settings(self, size: int):
+        from ..render import RasterSettings
+
+        s = self._settings.get(size)
+        if s is None:
+            s = self._settings[size] = RasterSettings(image_size=int(size), faces_per_pixel=self.faces_per_pixel,
+                                                      sigma=self.sigma)
+        return s
+
+    def silhouette(self, verts, faces, size):
+        from ..render import render_silhouette
+
+        return render_silhouette(verts, faces, self.settings(size))
+
+    def textured(self, verts, faces, face_uvs, texture, size):
+        from ..render import render_textured
+
+        r = render_textured(verts, faces, face_uvs, texture, self.settings(size))
+        img = r.image
+        if img.dim() == 4 and img.shape[1] != texture.shape[1] and img.shape[-1] == texture.shape[1]:
+            img = img.permute(0, 3, 1, 2)
+        return img, r.alpha
+
+
+class LossResult(NamedTuple):
+    """One evaluation of the objective.
+
+    Attributes:
+        total: scalar, the weighted sum.
+        terms: ``{name: scalar}`` unweighted terms (:data:`cmr_cli.losses.TERMS`).
+        mask_pred: ``(B, M, M)`` the rendered silhouette the mask term saw.
+        tex_pred: ``(B, 3, T, T)`` the textured render the texture term saw, or None.
+    """
+
+    total: Tensor
+    terms: dict
+    mask_pred: Tensor
+    tex_pred: Tensor | None
+
+
+class Objective(nn.Module):
+    """The CMR objective for a batch.
+
+    Args:
+        mesh: the model's topology; the cotangent Laplacian is built once from its
+            (initial mean-shape) vertices.
+        weights: :class:`LossWeights`.
+        texture_loss: ``l1-ssim`` or ``perceptual``.
+        render_camera: ``sfm`` or ``pred``.
+        mask_size, tex_render_size: render sizes of the mask and texture terms.
+        renderer: a :class:`Renderer` (default :class:`RasterRenderer`).
+    """
+
+    def __init__(self, mesh: MeshTopology, weights: LossWeights | None = None, texture_loss: str = "l1-ssim",
+                 render_camera: str = "sfm", mask_size: int = 64, tex_render_size: int = 64,
+                 renderer: Renderer | None = None):
+        super().__init__()
+        self.weights = weights or LossWeights()
+        self.laplacian = Laplacian(mesh.verts, mesh.faces)
+        self.register_buffer("faces", torch.from_numpy(mesh.faces).long(), persistent=False)
+        self.register_buffer("face_uvs", torch.from_numpy(mesh.face_uvs).float(), persistent=False)
+        self.render_camera = render_camera
+        self.mask_size = int(mask_size)
+        self.tex_render_size = int(tex_render_size)
+        self.renderer = renderer or RasterRenderer()
+        need_tex = self.weights.tex > 0
+        self.texture_fn: Callable | None = make_texture_loss(texture_loss) if need_tex else None
+
+    def forward(self, out: ModelOutput, image: Tensor, mask: Tensor, keypoints: Tensor, sfm_cam: Tensor,
+                dt: Tensor | None = None) -> LossResult:
+        """Evaluate the terms.
+
+        Args:
+            out: the model's prediction for the batch.
+            image: ``(B, 3, S, S)`` crops in [0, 1].
+            mask: ``(B, S, S)`` true silhouettes.
+            keypoints: ``(B, K, 3)`` normalised keypoints with visibility.
+            sfm_cam: ``(B, 7)`` SfM cameras.
+            dt: ``(B, S, S)`` distance-transform barrier of ``mask`` (computed if None).
+        """
+        S = image.shape[-1]
+        w = self.weights
+        cam = sfm_cam if self.render_camera == "sfm" else out.cam
+        terms: dict[str, Tensor] = {}
+        kp2d = project(out.kp3d, cam)
+        terms["kp"] = keypoint_loss(kp2d, keypoints)
+        verts_ndc = to_render_ndc(out.verts, cam, S)
+        mask_pred = self.renderer.silhouette(verts_ndc, self.faces, self.mask_size)
+        terms["mask"] = mask_loss(mask_pred, resize_masks(mask, self.mask_size))
+        terms["cam"] = camera_loss(out.cam, sfm_cam)
+        terms["deform"] = deform_loss(out.delta)
+        terms["smooth"] = smoothness_loss(self.laplacian, out.verts)
+        terms["vert2kp"] = vert2kp_entropy(out.vert2kp)
+        tex_pred = None
+        if out.uv_image is not None:
+            if self.texture_fn is not None:
+                vt = to_render_ndc(out.verts.detach(), cam.detach(), S)
+                T = self.tex_render_size
+                tex_pred, _ = self.renderer.textured(vt, self.faces, self.face_uvs, out.uv_image, T)
+                terms["tex"] = self.texture_fn(tex_pred, resize_images(image, T), resize_masks(mask, T))
+            if w.tex_dt > 0:
+                if dt is None:
+                    dt = dt_barrier_batch(mask)
+                terms["tex_dt"] = texture_dt_loss(out.tex_flow, dt)
+        return LossResult(weighted_total(terms, w), terms, mask_pred, tex_pred)

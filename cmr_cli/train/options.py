@@ -1,0 +1,132 @@
+"""Training options and the two presets.
+
+``paper`` is the release's set-up: 256 px crops, batch 16, Adam (lr 1e-4, beta1 0.9),
+500 epochs, a 128 x 256 UV texture from 5 upsampling blocks, silhouettes and textures
+rendered at 256 px, the release's loss weights.
+
+``cpu`` is sized for a 2-core machine to train on a few thousand images in under an
+hour: 64 px crops (the ResNet-18 trunk then ends at 2 x 2), batch 16, Adam lr 5e-4,
+a 32 x 64 UV texture from 3 small upsampling blocks, masks and textures rendered at
+64 px with 4 faces per pixel; same loss weights and mesh (subdivision 3).
+
+Every field can be overridden on the command line; the resolved options are stored in
+the checkpoint and in ``RUN_DIR/options.json``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, Mapping
+
+from ..errors import CmrError
+from ..losses import TEXTURE_LOSSES, LossWeights
+
+__all__ = ["TrainOptions", "PRESETS", "preset_options"]
+
+
+@dataclass
+class TrainOptions:
+    """Everything that shapes a run (plain values only)."""
+
+    preset: str = "cpu"
+    image_size: int = 64
+    batch_size: int = 16
+    epochs: int = 60
+    lr: float = 5e-4
+    beta1: float = 0.9
+    weight_decay: float = 0.0
+    uv_height: int = 32
+    uv_width: int = 64
+    nz_feat: int = 200
+    tex_upconv: int = 3
+    tex_channels: int = 64
+    tex_min_channels: int = 8
+    tex_fc_layers: int = 1
+    tex_convs: int = 1
+    mask_size: int = 64
+    tex_render_size: int = 64
+    faces_per_pixel: int = 4
+    sigma: float = 1e-4
+    render_camera: str = "sfm"
+    texture_loss: str = "l1-ssim"
+    texture: bool = True
+    weights: dict = field(default_factory=lambda: LossWeights().to_dict())
+    seed: int = 0
+    padding: float = 0.05
+    jitter: float = 0.05
+    flip_prob: float = 0.5
+    num_workers: int = 0
+    save_every: int = 10
+    vis_every: int = 5
+    val_every: int = 5
+    val_max_images: int = 200
+    log_every: int = 10
+    checkpoint_minutes: float = 10.0
+    max_nan_steps: int = 5
+    grad_clip: float = 0.0
+    amp: bool = False
+    backbone_weights: str | None = None
+    max_steps: int | None = None
+
+    def validate(self) -> "TrainOptions":
+        def need(cond, msg):
+            if not cond:
+                raise CmrError(msg)
+
+        need(self.image_size >= 48, f"--image-size must be at least 48, got {self.image_size}")
+        need(self.batch_size >= 2, f"--batch-size must be at least 2 (batch norm), got {self.batch_size}")
+        need(self.epochs >= 1, f"--epochs must be at least 1, got {self.epochs}")
+        need(math.isfinite(self.lr) and self.lr > 0, f"--lr must be positive, got {self.lr}")
+        need(self.render_camera in ("sfm", "pred"), f"--render-camera must be sfm or pred, got {self.render_camera!r}")
+        need(self.texture_loss in TEXTURE_LOSSES,
+             f"--texture-loss must be {' or '.join(TEXTURE_LOSSES)}, got {self.texture_loss!r}")
+        need(self.mask_size >= 8 and self.tex_render_size >= 8, "render sizes must be at least 8 pixels")
+        need(self.faces_per_pixel >= 1, "--faces-per-pixel must be at least 1")
+        need(self.max_nan_steps >= 1, "max_nan_steps must be at least 1")
+        LossWeights.from_dict(self.weights)
+        return self
+
+    @property
+    def loss_weights(self) -> LossWeights:
+        return LossWeights.from_dict(self.weights)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: Mapping[str, Any]) -> "TrainOptions":
+        names = {f.name for f in fields(TrainOptions)}
+        return TrainOptions(**{k: v for k, v in d.items() if k in names})
+
+    def model_config(self, num_keypoints: int):
+        from ..model import ModelConfig
+
+        return ModelConfig(image_size=self.image_size, uv_height=self.uv_height, uv_width=self.uv_width,
+                           nz_feat=self.nz_feat, num_keypoints=num_keypoints, texture=self.texture,
+                           tex_upconv=self.tex_upconv, tex_channels=self.tex_channels,
+                           tex_min_channels=self.tex_min_channels, tex_fc_layers=self.tex_fc_layers,
+                           tex_convs=self.tex_convs).validate()
+
+
+PRESETS: dict[str, dict] = {
+    "cpu": {},
+    "paper": dict(image_size=256, batch_size=16, epochs=500, lr=1e-4, uv_height=128, uv_width=256, tex_upconv=5,
+                  tex_channels=256, tex_fc_layers=2, tex_convs=2, mask_size=256, tex_render_size=256,
+                  faces_per_pixel=8, save_every=20, vis_every=10, val_every=10),
+}
+
+
+def preset_options(name: str, **overrides) -> TrainOptions:
+    """The preset ``name`` (``cpu`` | ``paper``) with ``overrides`` (None values ignored)."""
+    if name not in PRESETS:
+        raise CmrError(f"unknown preset {name!r}: use {' or '.join(PRESETS)}")
+    base = replace(TrainOptions(), preset=name, **PRESETS[name])
+    over = {k: v for k, v in overrides.items() if v is not None}
+    names = {f.name for f in fields(TrainOptions)}
+    bad = [k for k in over if k not in names]
+    if bad:
+        raise ValueError(f"unknown training option {bad[0]!r}")
+    if "weights" in over:
+        over["weights"] = {**base.weights, **over["weights"]}
+    return replace(base, **over).validate()

@@ -1,0 +1,74 @@
+"""Training visualisations: one PNG grid a person can read at a glance.
+
+Each row is one image; the columns are
+
+1. the input crop;
+2. the rendered mask over the true mask (green: both, red: rendered only, blue: true only);
+3. the textured mesh rendered from the *predicted* camera, over white;
+4. and 5. the textured mesh from two novel views: the predicted camera turned by
+   +90 and 180 degrees about the image's vertical axis, centred.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..camera import quat_mul
+from ..utils import atomic_path
+from .objective import Renderer, resize_images, to_render_ndc
+
+__all__ = ["novel_view_cameras", "render_grid", "save_grid"]
+
+
+def novel_view_cameras(cam: Tensor, verts: Tensor, angle_deg: float) -> Tensor:
+    """``(B, 7)`` cameras turned by ``angle_deg`` about the image's y axis (applied after
+    the predicted rotation), with the translation re-centring the mesh."""
+    a = math.radians(angle_deg) / 2
+    q = cam.new_tensor([math.cos(a), 0.0, math.sin(a), 0.0]).expand(cam.shape[0], 4)
+    q_new = quat_mul(q, cam[:, 3:7])
+    out = torch.cat([cam[:, :1], torch.zeros_like(cam[:, 1:3]), q_new], dim=-1)
+    from ..camera import project
+
+    centre = project(verts, out).mean(1)
+    out[:, 1:3] = -centre
+    return out
+
+
+@torch.no_grad()
+def render_grid(net, image: Tensor, mask: Tensor, renderer: Renderer, size: int | None = None) -> np.ndarray:
+    """The grid ``(rows * size, 5 * size, 3)`` uint8 for ``image (B, 3, S, S)`` and
+    ``mask (B, S, S)`` (model in eval mode inside; the caller's mode is restored)."""
+    was = net.training
+    net.eval()
+    try:
+        out = net(image, texture=True)
+    finally:
+        net.train(was)
+    B, _, S, _ = image.shape
+    size = size or S
+    faces = net.faces
+    cols = [resize_images(image, size)]
+    sil = renderer.silhouette(to_render_ndc(out.verts, out.cam, S), faces, size)
+    gt = resize_images(mask[:, None], size)[:, 0]
+    overlay = torch.stack([sil * (1 - gt), sil * gt, gt * (1 - sil)], dim=1)
+    cols.append(overlay.clamp(0, 1))
+    tex = out.uv_image if out.uv_image is not None else torch.full((B, 3, 8, 16), 0.7, device=image.device)
+    for cam in (out.cam, novel_view_cameras(out.cam, out.verts, 90.0), novel_view_cameras(out.cam, out.verts, 180.0)):
+        img, alpha = renderer.textured(to_render_ndc(out.verts, cam, S), faces, net.face_uvs, tex, size)
+        a = alpha[:, None].clamp(0, 1)
+        cols.append((img * a + (1 - a)).clamp(0, 1))
+    grid = torch.cat([torch.cat(list(c), dim=1) for c in cols], dim=2)  # (3, B*size, 5*size)
+    return (grid.permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+
+
+def save_grid(path: str | os.PathLike, grid: np.ndarray) -> None:
+    """Write ``grid`` as a PNG atomically."""
+    from PIL import Image
+
+    with atomic_path(path) as tmp:
+        Image.fromarray(grid).save(tmp, format="PNG")

@@ -1,0 +1,292 @@
+"""Training on a tiny synthetic collection: finite terms, falling loss, checkpoints,
+resume after a kill, the NaN guard and bad input.
+
+The renderer here is a small stand-in built on :func:`cmr_cli.render.rasterize` (soft
+silhouette aggregation and nearest-face UV lookup), so these tests only need the
+rasteriser; SfM cameras come from the collection's ground truth and the mean shape is
+an icosphere stretched over the keypoints.
+"""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cmr_cli.data import SfmAnnotations, write_sfm
+from cmr_cli.errors import CmrError
+from cmr_cli.mesh import sample_uv_texture, symmetric_icosphere
+from cmr_cli.render import RasterSettings, rasterize
+from cmr_cli.train.files import resolve_files
+from cmr_cli.train.loop import epoch_batches, run_training, train_step
+from cmr_cli.train.objective import Objective, Renderer
+from cmr_cli.train.options import preset_options
+
+
+class SoftRaster(Renderer):
+    """Stand-in renderer: soft silhouette ``1 - prod(1 - sigmoid(-d / sigma))`` and the
+    nearest face's UV texture colour."""
+
+    def __init__(self, k=4, sigma=1e-4):
+        self.k, self.sigma = k, sigma
+        self.poison = False
+
+    def _frag(self, verts, faces, size):
+        return rasterize(verts, faces, RasterSettings(image_size=size, faces_per_pixel=self.k, sigma=self.sigma))
+
+    def _sil(self, fr):
+        prob = torch.sigmoid(-fr.dists / self.sigma) * (fr.pix_to_face >= 0)
+        return 1 - torch.prod(1 - prob, dim=-1)
+
+    def silhouette(self, verts, faces, size):
+        s = self._sil(self._frag(verts, faces, size))
+        return s * float("nan") if self.poison else s
+
+    def textured(self, verts, faces, face_uvs, texture, size):
+        fr = self._frag(verts, faces, size)
+        B, H, W, _ = fr.pix_to_face.shape
+        f0 = fr.pix_to_face[..., 0]
+        uv = face_uvs[f0.clamp_min(0)]
+        p = (fr.bary[..., 0, :].clamp(0, 1)[..., None] * uv).sum(-2)
+        col = sample_uv_texture(texture, p.reshape(B, -1, 2)).reshape(B, -1, H, W)
+        return col * (f0 >= 0).to(col.dtype)[:, None], self._sil(fr)
+
+
+def _sfm_from_gt(folder: Path, split: str) -> Path:
+    z = np.load(folder / "gt" / f"{split}.npz")
+    out = folder / f"sfm_{split}.mat"
+    write_sfm(out, SfmAnnotations(z["rot"], z["scale"], z["trans"], S=z["mean_keypoints3d"].T.copy()))
+    return out
+
+
+def _meanshape(folder: Path, level: int = 2, name: str = "meanshape.npz") -> Path:
+    kp = np.load(folder / "gt" / "train.npz")["mean_keypoints3d"]
+    m = symmetric_icosphere(level)
+    c = (kp.max(0) + kp.min(0)) / 2
+    c[0] = 0.0
+    out = folder / name
+    np.savez(out, verts=m.verts * (kp.max(0) - kp.min(0)) / 2 + c, faces=m.faces, num_indep=m.num_indep,
+             num_sym=m.num_sym, face_uvs=m.face_uvs, mirror=m.mirror, kp_shape=kp, subdivisions=level)
+    return out
+
+
+@pytest.fixture(scope="module")
+def collection(tmp_path_factory):
+    d = tmp_path_factory.mktemp("birds")
+    r = subprocess.run([sys.executable, "-m", "cmr_cli", "synth", str(d), "--n-train", "16", "--n-test", "8",
+                        "--image-size", "80", "--seed", "3", "--workers", "1", "--force"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    _sfm_from_gt(d, "train")
+    _meanshape(d)
+    return d
+
+
+def _files(d):
+    return resolve_files(d, "train", None, None, None, None, None, True, True)
+
+
+def _opts(**kw):
+    base = dict(epochs=2, batch_size=8, vis_every=1, save_every=1, log_every=1, image_size=48, mask_size=48,
+                tex_render_size=48, uv_height=16, uv_width=32, tex_upconv=2, tex_channels=16)
+    base.update(kw)
+    return preset_options("cpu", **base)
+
+
+def test_files_found_in_collection(collection):
+    f = _files(collection)
+    assert f.annotations.name == "train.mat" and f.sfm.name == "sfm_train.mat"
+    assert f.meanshape.name == "meanshape.npz" and f.category.endswith("category.json")
+    assert f.gt_dir == collection / "gt"
+
+
+def test_steps_finite_and_loss_falls(collection):
+    """Five steps on one batch: every term finite, and the total loss goes down."""
+    from cmr_cli.data.dataset import CropDataset, collate_crops
+    from cmr_cli.train.loop import build_model, load_meanshape_topology, load_training_data
+
+    f = _files(collection)
+    data = load_training_data(f)
+    topo, _ = load_meanshape_topology(f.meanshape)
+    opts = _opts(lr=1e-4)
+    torch.manual_seed(0)
+    net = build_model(opts, topo, data.spec.num_keypoints)
+    ds = CropDataset(data.records, f.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=48)
+    batch = collate_crops([ds[i] for i in range(4)])
+    obj = Objective(topo, opts.loss_weights, "l1-ssim", "sfm", 48, 48, SoftRaster())
+    optim = torch.optim.Adam(net.parameters(), lr=1e-4)
+    totals = []
+    for _ in range(5):
+        r = train_step(net, obj, optim, batch, opts)
+        assert r.applied
+        assert set(r.terms) == {"kp", "mask", "cam", "deform", "smooth", "vert2kp", "tex", "tex_dt"}
+        assert all(math.isfinite(v) for v in r.terms.values()), r.terms
+        totals.append(r.total)
+    assert totals[-1] < 0.9 * totals[0], totals
+
+
+def test_texture_terms_do_not_reach_shape_or_camera(collection):
+    from cmr_cli.data.dataset import CropDataset, collate_crops
+    from cmr_cli.losses import LossWeights
+    from cmr_cli.train.loop import build_model, load_meanshape_topology, load_training_data
+
+    f = _files(collection)
+    data = load_training_data(f)
+    topo, _ = load_meanshape_topology(f.meanshape)
+    opts = _opts()
+    net = build_model(opts, topo, data.spec.num_keypoints)
+    ds = CropDataset(data.records, f.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=48)
+    b = collate_crops([ds[i] for i in range(4)])
+    w = LossWeights(kp=0, mask=0, cam=0, deform=0, smooth=0, vert2kp=0, tex=1.0, tex_dt=1.0)
+    obj = Objective(topo, w, "l1-ssim", "pred", 48, 48, SoftRaster())
+    out = net(b.image)
+    res = obj(out, b.image, b.mask, b.keypoints, b.camera)
+    res.total.backward()
+    assert net.shape_predictor.pred_layer.weight.grad is None or net.shape_predictor.pred_layer.weight.grad.abs().sum() == 0
+    assert net.cam_predictor.quat.weight.grad is None or net.cam_predictor.quat.weight.grad.abs().sum() == 0
+    assert net.mean_free.grad is None or net.mean_free.grad.abs().sum() == 0
+    assert net.texture_predictor.final.weight.grad.abs().sum() > 0
+
+
+def test_data_order_is_a_function_of_seed_and_epoch():
+    a = epoch_batches(20, 8, 0, 3)
+    assert a == epoch_batches(20, 8, 0, 3) and a != epoch_batches(20, 8, 0, 4)
+    assert len(a) == 2 and all(len(b) == 8 for b in a) and len({i for b in a for i in b}) == 16
+
+
+def _steps(run):
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    return {x["step"]: x for x in lines if x["type"] == "step"}
+
+
+@pytest.fixture(scope="module")
+def base_run(collection, tmp_path_factory):
+    """Two epochs (four steps) of training, shared by the tests below (do not modify it)."""
+    run = tmp_path_factory.mktemp("base") / "run"
+    r = run_training(_files(collection), _opts(), run, renderer=SoftRaster(), show_progress=False,
+                     log=lambda s: None)
+    assert r.steps == 4 and r.epochs == 2 and r.nan_skipped == 0
+    return run
+
+
+def test_run_folder(base_run):
+    assert (base_run / "epoch_0001.pt").is_file() and (base_run / "epoch_0002.pt").is_file()
+    assert sorted(p.name for p in (base_run / "vis").iterdir()) == ["epoch_0001.png", "epoch_0002.png"]
+    steps = _steps(base_run)
+    assert sorted(steps) == [1, 2, 3, 4]
+    assert all(math.isfinite(x["loss"]) for x in steps.values())
+    opts = json.loads((base_run / "options.json").read_text())
+    assert opts["texture_loss"] == "l1-ssim" and opts["backbone"] == "random"
+    from PIL import Image
+
+    assert Image.open(base_run / "vis" / "epoch_0002.png").size == (5 * 48, 4 * 48)
+
+
+def test_resume_after_kill(collection, base_run, tmp_path):
+    """Killed in the middle of epoch 2 (a checkpoint after every step), then resumed: the
+    remaining batches are the uninterrupted run's, and the first resumed step starts from
+    exactly the saved weights and optimiser state."""
+    from cmr_cli.checkpoint import load_checkpoint
+    from cmr_cli.data.dataset import CropDataset, collate_crops
+    from cmr_cli.model import CMRNet, MeshTopology, ModelConfig
+    from cmr_cli.train.loop import load_training_data
+
+    f = _files(collection)
+    killed = tmp_path / "killed"
+    with pytest.raises(KeyboardInterrupt):
+        run_training(f, _opts(checkpoint_minutes=0.0, vis_every=100), killed, renderer=SoftRaster(),
+                     show_progress=False, log=lambda s: None, stop_after_steps=3)
+    ck = load_checkpoint(killed / "latest.pt")
+    assert (ck.train_state["epoch"], ck.train_state["batch"], ck.train_state["step"]) == (1, 1, 3)
+    assert ck.optimizer["state"][0]["step"] == 3
+    with pytest.raises(CmrError, match="another run"):
+        run_training(f, _opts(), killed, renderer=SoftRaster(), show_progress=False, log=lambda s: None)
+
+    # What step 4 should see: the saved weights on batch 1 of epoch 1 (0-based).
+    data = load_training_data(f)
+    net = CMRNet(ModelConfig.from_dict(ck.model_config), MeshTopology.from_dict(ck.mesh))
+    net.load_state_dict(ck.model)
+    opts = _opts()
+    ds = CropDataset(data.records, f.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=48,
+                     train=True, seed=opts.seed)
+    ds.set_epoch(1)
+    pos = epoch_batches(len(ds), 8, opts.seed, 1)[1]
+    b = collate_crops([ds[i] for i in pos])
+    obj = Objective(net.mesh, opts.loss_weights, "l1-ssim", "sfm", 48, 48, SoftRaster())
+    with torch.no_grad():
+        want = float(obj(net.train()(b.image), b.image, b.mask, b.keypoints, b.camera).total)
+
+    with pytest.raises(CmrError, match="lr cannot be changed"):
+        run_training(f, None, killed, resume=True, resume_overrides={"lr": 1.0}, renderer=SoftRaster(),
+                     show_progress=False, log=lambda s: None)
+    r2 = run_training(f, None, killed, resume=True, renderer=SoftRaster(), show_progress=False,
+                      log=lambda s: None)
+    assert r2.steps == 4
+    resumed, full = _steps(killed), _steps(base_run)
+    assert sorted(resumed) == [1, 2, 3, 4]
+    assert [resumed[k]["images"] for k in range(1, 5)] == [full[k]["images"] for k in range(1, 5)]
+    assert resumed[4]["images"] == b.index.tolist()
+    assert resumed[4]["loss"] == pytest.approx(want, rel=1e-5)
+    assert load_checkpoint(killed / "latest.pt").optimizer["state"][0]["step"] == 4
+
+
+def test_nan_guard_stops_and_keeps_checkpoint(collection, base_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "nan"
+    shutil.copytree(base_run, run)
+    before = (run / "latest.pt").read_bytes()
+    bad = SoftRaster()
+    bad.poison = True
+    msgs = []
+    with pytest.raises(CmrError, match="diverged: 2 steps in a row"):
+        run_training(_files(collection), None, run, resume=True, resume_overrides={"epochs": 3, "max_nan_steps": 2},
+                     renderer=bad,
+                     show_progress=False, log=msgs.append)
+    assert (run / "latest.pt").read_bytes() == before
+    nan_lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()
+                 if json.loads(x)["type"] == "nan"]
+    assert [x["bad"] for x in nan_lines] == [["mask"], ["mask"]]
+
+
+def test_bad_inputs(collection, base_run, tmp_path):
+    f = _files(collection)
+    quiet = dict(renderer=SoftRaster(), show_progress=False, log=lambda s: None)
+    # SfM of another length.
+    z = np.load(collection / "gt" / "train.npz")
+    short = tmp_path / "short.mat"
+    write_sfm(short, SfmAnnotations(z["rot"][:5], z["scale"][:5], z["trans"][:5]))
+    with pytest.raises(CmrError, match="5 cameras but the annotation file has 16"):
+        run_training(resolve_files(collection, "train", None, None, short, None, None, True, True), _opts(),
+                     tmp_path / "r1", **quiet)
+    assert not (tmp_path / "r1").exists()
+    # A category that does not match.
+    with pytest.raises(CmrError, match="keypoints"):
+        run_training(resolve_files(collection, "train", None, None, None, None, "aeroplane", True, True), _opts(),
+                     tmp_path / "r2", **quiet)
+    # Resume with a mean shape of another subdivision: refused, the run untouched.
+    before = (base_run / "latest.pt").read_bytes()
+    ms1 = tmp_path / "ms1.npz"
+    m = symmetric_icosphere(1)
+    np.savez(ms1, verts=m.verts, faces=m.faces, num_indep=m.num_indep, num_sym=m.num_sym, face_uvs=m.face_uvs,
+             mirror=m.mirror, kp_shape=np.zeros((15, 3)), subdivisions=1)
+    f1 = resolve_files(collection, "train", None, None, None, ms1, None, True, True)
+    with pytest.raises(CmrError, match="subdivision 1"):
+        run_training(f1, None, base_run, resume=True, resume_overrides={"epochs": 3}, **quiet)
+    assert (base_run / "latest.pt").read_bytes() == before
+    # A mean shape whose keypoint count is not the category's.
+    ms2 = tmp_path / "ms2.npz"
+    np.savez(ms2, verts=m.verts, faces=m.faces, num_indep=m.num_indep, num_sym=m.num_sym, face_uvs=m.face_uvs,
+             mirror=m.mirror, kp_shape=np.zeros((8, 3)), subdivisions=1)
+    with pytest.raises(CmrError, match="8 keypoints"):
+        run_training(resolve_files(collection, "train", None, None, None, ms2, None, True, True), _opts(),
+                     tmp_path / "r4", **quiet)
+    # --resume with nothing to resume; --resume with --overwrite.
+    with pytest.raises(CmrError, match="no latest.pt"):
+        run_training(f, _opts(), tmp_path / "empty", resume=True, **quiet)
+    with pytest.raises(CmrError, match="exclude"):
+        run_training(f, _opts(), base_run, resume=True, overwrite=True, **quiet)
