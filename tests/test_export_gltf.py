@@ -134,3 +134,23 @@ def test_untextured_glb_has_a_plain_material(tmp_path, meshes):
     assert doc["materials"][1]["name"] == "keypoint_marker" and len(doc["meshes"]) == 2
     kp_nodes = [n for n in doc["nodes"] if n.get("name") in {"Beak", "Tail", "Back"}]
     assert len(kp_nodes) == 3 and all(n["mesh"] == 1 for n in kp_nodes)
+
+
+@needs_validator
+def test_awkward_shapes_still_export_valid_glbs(tmp_path):
+    """Predicted shapes can be noisy, partly collapsed, flat, tiny or huge."""
+    sm = symmetric_icosphere(3)
+    rng = np.random.default_rng(0)
+    img = checker_image()
+    cases = {"noisy": sm.verts + rng.normal(0, 0.15, sm.verts.shape), "flat": sm.verts * [1, 1, 0],
+             "tiny": sm.verts * 1e-4, "huge": sm.verts * 1e3}
+    collapsed = sm.verts.copy()
+    collapsed[:50] = 0.0
+    cases["collapsed"] = collapsed
+    paths = []
+    for name, v in cases.items():
+        tm = bake_atlas(v, sm.faces, sm.face_uvs, img, 256)
+        assert tm.texture.min() > 0  # filled, no black background
+        paths += export_mesh(tm, tmp_path / f"{name}.glb")
+    for rep in validate(*paths):
+        assert rep["issues"]["numErrors"] == 0 and rep["issues"]["numWarnings"] == 0, summary(rep)

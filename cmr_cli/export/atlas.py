@@ -78,6 +78,10 @@ def compute_atlas(verts: np.ndarray, faces: np.ndarray, atlas_size: int = 1024,
         raise ValueError(f"need verts (V, 3) and faces (F, 3), got {v.shape} and {f.shape}")
     if not np.all(np.isfinite(v)):
         raise ValueError("verts contain NaN or infinite values")
+    # xatlas works in absolute units (it fails on very small meshes): chart a copy scaled
+    # to a unit bounding box (UVs are normalised, so the scale does not matter).
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    v = (v - (lo + hi) / 2) / max(float(np.linalg.norm(hi - lo)), 1e-30)
     res = int(atlas_size) if pack_resolution is None else min(int(pack_resolution), int(atlas_size))
     pack = xatlas.PackOptions()
     pack.resolution = res
@@ -96,6 +100,8 @@ def compute_atlas(verts: np.ndarray, faces: np.ndarray, atlas_size: int = 1024,
         atlas.add_mesh(v, f)
         atlas.generate(charts, pack)
     vmapping, new_faces, uv = atlas[0]
+    if not np.all(np.isfinite(uv)):
+        raise ValueError("xatlas failed to parameterise the mesh (non-finite UVs)")
     vmapping = vmapping.astype(np.int64)
     new_faces = new_faces.astype(np.int64)
     if new_faces.shape != f.shape or not np.array_equal(vmapping[new_faces], f.astype(np.int64)):
@@ -194,6 +200,8 @@ def rasterize_atlas(uv: np.ndarray, faces: np.ndarray, size: int | tuple[int, in
     Hs, Ws = (size, size) if np.isscalar(size) else (int(size[0]), int(size[1]))
     f = np.asarray(faces, dtype=np.int64)
     P = np.asarray(uv, dtype=np.float64)[f] * np.array([Ws, Hs])  # (F, 3, 2) texel units
+    if not np.all(np.isfinite(P)):
+        raise ValueError("atlas UVs contain NaN or infinite values")
     x0, y0 = P[:, 0, 0], P[:, 0, 1]
     e1 = P[:, 1] - P[:, 0]
     e2 = P[:, 2] - P[:, 0]
