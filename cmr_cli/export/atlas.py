@@ -9,10 +9,11 @@ Exporting those UVs as they are makes viewers smear the seam (and the poles); in
 into it:
 
 1. :func:`compute_atlas` -- xatlas charts, packed with a few texels of padding;
-2. every atlas texel whose centre is inside a chart triangle (or within ``gutter`` texels
-   outside its edges, so bilinear filtering at chart borders reads the continuation of
-   the surface) gets that triangle's barycentric coordinates -- rasterised in bulk: all
-   triangles' bounding boxes are enumerated at once with numpy, no per-triangle loop;
+2. :func:`rasterize_atlas` -- every atlas texel whose centre is inside a chart triangle
+   (or within ``gutter`` texels outside a chart's border, so bilinear filtering there
+   reads the continuation of the surface) gets that triangle and its barycentric
+   coordinates -- a vectorised scanline rasteriser: all (triangle, row) spans are solved
+   and expanded at once with numpy, no per-triangle loop;
 3. the corners' sphere UVs are interpolated with those barycentrics and the UV image is
    sampled bilinearly, wrapping in ``u`` and clamping in ``v`` (exactly the model's
    lookup, :func:`sample_spherical_image`);
