@@ -19,6 +19,7 @@ Target (issue 6): well under 1 s at a 1024 atlas on 2 CPU cores.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -61,7 +62,9 @@ def main() -> None:
         d = Path(d)
         for size in args.size:
             times: dict[str, list[float]] = {k: [] for k in ("xatlas", "raster", "bake", "png", "glb", "obj", "ply")}
+            cpu = []
             for _ in range(args.runs):
+                c = time.process_time()
                 t = time.perf_counter()
                 atlas = compute_atlas(v, sm.faces, size)
                 times["xatlas"].append(time.perf_counter() - t)
@@ -79,6 +82,7 @@ def main() -> None:
                 t = time.perf_counter()
                 write_glb(tm, d / "bird.glb", png=png)
                 times["glb"].append(time.perf_counter() - t)
+                cpu.append(time.process_time() - c - times["raster"][-1])  # raster is timed twice
                 t = time.perf_counter()
                 export_mesh(tm, d / "bird.obj", png=png)
                 times["obj"].append(time.perf_counter() - t)
@@ -90,7 +94,9 @@ def main() -> None:
             glb_kb = (d / "bird.glb").stat().st_size / 1024
             print(f"atlas {size}: {atlas.chart_count} charts, {len(atlas.vmapping)} atlas vertices, GLB {glb_kb:.0f} KiB")
             print("  " + "  ".join(f"{k} {m:6.1f} ms" for k, m in med.items()))
-            print(f"  export to GLB (xatlas + bake + png + glb): {total:.0f} ms  (median of {args.runs})")
+            print(f"  export to GLB (xatlas + bake + png + glb): {total:.0f} ms wall, "
+                  f"~{statistics.median(cpu) * 1000:.0f} ms CPU (median of {args.runs}; "
+                  f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)")
 
 
 if __name__ == "__main__":
