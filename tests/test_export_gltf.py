@@ -3,12 +3,14 @@ structure (material, frame, keypoint nodes).
 
 The validator is the npm package ``gltf-validator`` (``npm ci`` at the repo root installs
 the pinned version from package-lock.json); these tests skip, saying why, only when node
-or the package is missing.
+or the package is missing -- unless ``CMR_REQUIRE_GLTF_VALIDATOR=1`` (CI), which makes
+that an error.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import struct
 import sys
 from pathlib import Path
@@ -23,6 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from gltf_validate import summary, validate, validator_missing  # noqa: E402
 from test_export import checker_image, deformed_verts  # noqa: E402
 
+# CI sets CMR_REQUIRE_GLTF_VALIDATOR=1 so a missing validator fails instead of skipping.
+if validator_missing() is not None and os.environ.get("CMR_REQUIRE_GLTF_VALIDATOR") == "1":
+    raise RuntimeError(f"CMR_REQUIRE_GLTF_VALIDATOR=1 but {validator_missing()}")
 needs_validator = pytest.mark.skipif(validator_missing() is not None, reason=str(validator_missing()))
 
 
