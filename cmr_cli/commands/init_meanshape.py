@@ -23,14 +23,16 @@ def default_output(sfm_path: Path) -> Path:
 def init_meanshape_cmd(
     sfm_file: Path = typer.Argument(..., metavar="SFM.mat", help="SfM file holding the mean shape S (3 x K)."),
     output: Optional[Path] = typer.Option(None, "-o", "--output",
-                                          help="Mean-shape file to write [default: meanshape_<x>.npz for "
-                                               "sfm_<x>.mat, else <name>_meanshape.npz, beside the SfM file]."),
+                                          help="Mean-shape file to write (default: meanshape_<x>.npz for "
+                                               "sfm_<x>.mat, else <name>_meanshape.npz, beside the SfM file)."),
     subdivisions: int = typer.Option(3, "--subdivisions", help="Icosphere level (3: 642 vertices, 1280 faces)."),
     obj: Optional[Path] = typer.Option(None, "--obj", help="Also write the mesh as an OBJ file."),
     preview: Optional[Path] = typer.Option(None, "--preview", help="Draw the mesh and keypoints to this PNG."),
 ):
-    """Initial mean mesh: the icosphere's vertices moved along their rays onto the convex hull of
-    the SfM keypoint shape (furthest intersection), exactly symmetric."""
+    """Initial mean mesh: the icosphere's vertices moved along their rays onto the convex hull of the SfM keypoint shape.
+
+    The furthest intersection along each ray from the origin is taken (a vertex whose ray misses keeps its place), and the mesh stays exactly symmetric about x = 0. The .npz holds verts, faces, num_indep, num_sym, face_uvs, mirror, kp_shape, subdivisions and conv_tri (see cmr_cli.sfm.meanshape).
+    """
     import time
 
     from ..data.annotations import read_sfm

@@ -91,8 +91,7 @@ def _print_summary(d: dict, keypoint_names) -> None:
         vote = d["handedness_vote"]
         conf = "weak: little visibility information" if vote is not None and vote < 0.1 else "confident"
         t.add_row("mean shape", f"{d['num_keypoints']} keypoints, symmetric, diameter 2")
-        t.add_row("handedness", f"visibility vote {vote:+.2f} ({conf})" + (", mirrored the factorisation"
-                                                                           if d["mirrored"] else ""))
+        t.add_row("handedness", f"settled by visibility: vote {vote:+.2f} ({conf})")
     t.add_row("time", f"{d['seconds']:.2f} s")
     console.print(t)
     if d["worst"]:
@@ -109,9 +108,9 @@ def _print_summary(d: dict, keypoint_names) -> None:
 def sfm(
     annotations: Path = typer.Argument(..., help="CUB-layout annotation file (struct array 'images')."),
     output: Optional[Path] = typer.Option(None, "-o", "--output",
-                                          help="SfM file to write [default: sfm_<name>.mat beside the input]."),
+                                          help="SfM file to write (default: sfm_<name>.mat beside the input)."),
     category: Optional[str] = typer.Option(None, "--category",
-                                           help="cub | aeroplane | car | SPEC.json [default: cub for 15 keypoints]."),
+                                           help="cub | aeroplane | car | SPEC.json (default: cub when the file has 15 keypoints)."),
     shape: Optional[Path] = typer.Option(None, "--shape",
                                          help="Fit only the cameras, against the mean shape S of this SfM file "
                                               "(e.g. the train split's)."),
@@ -123,9 +122,7 @@ def sfm(
 ):
     """Cameras for every image and a symmetric mean keypoint shape, by structure from motion.
 
-    Rigid factorisation with missing data over the images and their mirrored copies, a
-    metric upgrade, a robust joint refinement of shape and cameras; the mirror ambiguity is
-    settled from visibility (hidden keypoints lie behind visible ones).
+    Rigid factorisation with missing data over the images and their mirrored copies, a metric upgrade, and a robust joint refinement of the shape and every camera; the mirror ambiguity is settled from visibility (hidden keypoints lie behind visible ones). Writes the release's SfM layout (sfm_anno rot/scale/trans in pixels, S, conv_tri) plus a per-image error and valid flag.
     """
     from ..data.annotations import read_sfm, write_sfm
     from ..sfm import fit_cameras, run_sfm

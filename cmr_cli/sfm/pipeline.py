@@ -12,20 +12,28 @@ the object's right to its left (the spec's ``x_axis`` pairs point along +X), +Y 
 spec's ``y_axis`` pairs, +Z = X x Y; the shape is exactly symmetric about x = 0, centred,
 and its largest pairwise keypoint distance is 2.
 
-Pipeline of :func:`run_sfm` (all vectorised over images):
+Pipeline of :func:`run_sfm` (all vectorised over images; no per-image Python loops):
 
 1. Normalise each image's keypoints by its bbox (centre, size ``max(w, h)``), and add every
    image's mirrored copy (keypoints permuted by the spec's flip pairs, x negated).
 2. Rigid factorisation with missing data and metric upgrade (:mod:`.factorize`) over the
-   images with 4+ visible keypoints and their mirrors.
-3. Centre; rotate to the canonical frame (symmetry-plane normal = X, ``y_axis`` = Y);
-   symmetrise; settle the mirror ambiguity by visibility (:mod:`.handedness`); scale to
-   diameter 2.
+   images with 4+ visible keypoints (an evenly spread subset of at most
+   :data:`FACT_SUBSET`) and their mirrors; centre, rotate to the canonical frame
+   (symmetry-plane normal = X, ``y_axis`` = Y) and symmetrise the shape; cameras of every
+   image by an affine fit projected onto a scaled rotation.
+3. Starting shape: the factorisation's and :data:`INIT_RANDOM` random symmetric shapes,
+   each refined on an evenly spread subset of :data:`INIT_SUBSET` images by alternating a
+   global per-image camera search (:func:`.refine.init_cameras`) and bundle adjustment; the
+   lowest robust cost wins. On large clean collections the factorisation's shape wins; on
+   small or messy ones this keeps a poor factorisation from trapping the refinement.
 4. Robust (Cauchy) bundle adjustment of the symmetric shape (free-parameter form) and
-   every camera (:func:`.refine.bundle_adjust`) on the original images.
-5. Fix the gauge again (centre, axes, scale) and refit every camera against the final
-   shape, images with only ``min_visible`` (default 3) keypoints included
-   (:func:`.refine.init_cameras`); images with fewer are kept, marked invalid.
+   every camera (:func:`.refine.bundle_adjust`), alternated with a "Necker sweep" that
+   moves cameras stuck in the depth-reversed minimum of their view.
+5. Fix the gauge again (centre, axes, scale 2), settle the mirror ambiguity by the
+   visibility vote (:mod:`.handedness`; the reflection is an exact symmetry of steps 1-4,
+   so deciding last is the same as deciding first, with a better shape to vote with), and
+   refit every camera against the final shape, images with only ``min_visible``
+   (default 3) keypoints included; images with fewer are kept, marked invalid.
 """
 
 from __future__ import annotations
@@ -71,7 +79,8 @@ class SfmResult:
         reason: ``(N,)`` why an image is invalid (empty string when valid).
         handedness: the visibility vote of :func:`.handedness.handedness_score` for the
             final solution (positive; near 0 = little evidence). NaN with a given shape.
-        mirrored: True when the vote mirrored the factorisation's solution.
+        mirrored: True when the vote mirrored the bundle-adjusted solution (either outcome
+            is normal: the factorisation's handedness is arbitrary).
         stats: timings (s) and other figures for reports.
     """
 
@@ -267,7 +276,7 @@ def _necker_sweep(W, vis, S, cams: Cams, c: float):
     return cams, cost, int(flip.sum())
 
 
-def _finish(W, vis, valid, centre, size, S, cams_valid: Cams, stats) -> dict:
+def _finish(W, vis, valid, centre, size, S, cams_valid: Cams) -> dict:
     N = W.shape[0]
     rot = np.tile(np.eye(3), (N, 1, 1))
     scale = size / 2.0
@@ -415,7 +424,7 @@ def _run_sfm(keypoints, bbox, spec, *, min_visible, ba_iters):
         cm, _ = init_cameras(W[b], vis[b], S, c)
         final.put(np.flatnonzero(~has), cm)
     t4 = time.perf_counter()
-    out = _finish(W, vis, valid, centre, size, S, final, {})
+    out = _finish(W, vis, valid, centre, size, S, final)
     reason = _reasons(nvis, valid, min_visible, out["failed"])
     stats = dict(time_total=t4 - t0, time_factorisation=t2 - t1, time_bundle_adjustment=t3 - t2,
                  time_cameras=t4 - t3, factorisation_rms=fac.rms, robust_scale=c,
@@ -469,7 +478,7 @@ def _fit_cameras(keypoints, bbox, S, *, min_visible, conv_tri):
     c = robust_scale(np.sqrt((r ** 2).sum(-1)), vis[vi])
     cams, _ = refine_cameras(W[vi], vis[vi], S, cams, c)
     t1 = time.perf_counter()
-    out = _finish(W, vis, valid, centre, size, S, cams, {})
+    out = _finish(W, vis, valid, centre, size, S, cams)
     reason = _reasons(nvis, valid, min_visible, out["failed"])
     return SfmResult(rot=out["rot"], scale=out["scale"], trans=out["trans"], S=S.copy(),
                      conv_tri=delaunay_faces(S) if conv_tri is None else np.asarray(conv_tri, dtype=np.int64),
