@@ -104,6 +104,21 @@ def _load_split(folder: Path, split: str):
     return kp, bb, dict(np.load(folder / "gt" / f"{split}.npz"))
 
 
+def corrupt(kp, bb, rng, drop=0.2, outliers=0.05):
+    """Drop ``drop`` of the visible keypoints; move one keypoint of ``outliers`` of the
+    images by 0.4 bbox sizes (a grossly wrong annotation)."""
+    bad = kp.copy()
+    vis = bad[..., 2] > 0
+    bad[vis & (rng.random(vis.shape) < drop)] = 0.0
+    size = np.maximum(bb[:, 2] - bb[:, 0] + 1, bb[:, 3] - bb[:, 1] + 1)
+    for i in rng.choice(len(bad), size=max(1, int(round(outliers * len(bad)))), replace=False):
+        ks = np.flatnonzero(bad[i, :, 2] > 0)
+        if len(ks):
+            k = rng.choice(ks)
+            bad[i, k, :2] += rng.choice([-1, 1], 2) * 0.4 * size[i]
+    return bad
+
+
 def bench_synth(folders):
     t = _table("cmr synth collections (train: run_sfm; test: fit_cameras on the train shape)", "split")
     o = Table(title="oracle: cameras fitted to the TRUE template shape (the floor for a rigid mean shape)",
@@ -119,6 +134,12 @@ def bench_synth(folders):
         orc = fit_cameras(kp, bb, gt["mean_keypoints3d"])
         so = score_sfm(orc.rot, orc.S, gt["rot"], gt["mean_keypoints3d"], orc.valid)
         o.add_row(f"{f.name}/train", f"{so.rot_median:.2f} / {so.rot_p90:.2f}", f"{sc.rot_median - so.rot_median:+.2f}")
+        bad = corrupt(kp, bb, np.random.default_rng(0))
+        rb, wall, cpu = _timed(run_sfm, bad, bb, CUB)
+        sb = score_sfm(rb.rot, rb.S, gt["rot"], gt["mean_keypoints3d"], rb.valid)
+        t.add_row(*_row(f"{f.name}/train drop 20% + outliers 5%", len(kp), rb, wall, cpu, sb))
+        o.add_row(f"{f.name}/train drop 20% + outliers 5%", "(clean oracle above)",
+                  f"{sb.rot_median - so.rot_median:+.2f}")
         if (f / "test.mat").is_file():
             kpt, bbt, gtt = _load_split(f, "test")
             rt, wall, cpu = _timed(fit_cameras, kpt, bbt, res.S)

@@ -122,7 +122,7 @@ def test_images_without_enough_keypoints_are_kept_invalid():
     assert not res.valid[5] and not res.valid[17] and res.valid[40]
     assert res.valid.sum() == 118
     np.testing.assert_array_equal(res.rot[5], np.eye(3))
-    assert np.isnan(res.error[5]) and "2 visible keypoints" in res.reason[5]
+    assert np.isnan(res.error[5]) and res.reason[5] == "fewer than 3 visible keypoints"
     assert res.reason[40] == ""
     assert res.error[40] < 0.03  # 3 points fix a camera (up to a Necker flip): it fits them
 

@@ -55,6 +55,7 @@ def summary_dict(res, anns, spec, src: Path, out: Path, shape_from: Optional[Pat
         "category_source": spec.source, "shape_from": str(shape_from) if shape_from else None,
         "num_images": int(len(res)), "num_valid": int(res.valid.sum()),
         "num_skipped": int((~res.valid).sum()), "skipped": dict(skipped),
+        "skipped_images": [int(i) for i in np.flatnonzero(~res.valid)[:50]],
         "error_median": float(np.median(err)) if err.size else None,
         "error_p90": float(np.percentile(err, 90)) if err.size else None,
         "error_unit": "fraction of max(bbox w, h)",
@@ -80,6 +81,9 @@ def _print_summary(d: dict, keypoint_names) -> None:
     if d["skipped"]:
         for why, n in sorted(d["skipped"].items(), key=lambda kv: -kv[1]):
             t.add_row("skipped", f"{n}: {why}")
+        few = d["skipped_images"][:8]
+        t.add_row("", "images " + ", ".join(f"#{i}" for i in few) + (", ..." if d["num_skipped"] > len(few) else "")
+                  + " (kept in the file with valid = 0)")
     else:
         t.add_row("skipped", "none")
     if d["error_median"] is not None:

@@ -296,12 +296,9 @@ def _finish(W, vis, valid, centre, size, S, cams_valid: Cams) -> dict:
 
 
 def _reasons(nvis, valid, min_visible, failed) -> np.ndarray:
-    reason = np.array([""] * len(nvis), dtype=object)
-    few = ~valid
-    for i in np.flatnonzero(few):
-        reason[i] = f"{int(nvis[i])} visible keypoint{'s' if nvis[i] != 1 else ''} (< {min_visible})"
-    for i in failed:
-        reason[i] = "camera fit failed"
+    reason = np.full(len(nvis), "", dtype=object)
+    reason[~valid] = f"fewer than {min_visible} visible keypoints"
+    reason[np.asarray(failed, dtype=np.int64)] = "camera fit failed"
     return reason
 
 
