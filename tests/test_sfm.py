@@ -174,3 +174,23 @@ def test_errors():
         run_sfm(kp, col.bbox, CUB)
     with pytest.raises(CmrError, match="min_visible"):
         run_sfm(col.keypoints, col.bbox, CUB, min_visible=2)
+
+
+def test_mirrored_images_give_mirrored_cameras():
+    """SfM of the horizontally flipped collection (x -> W - 1 - x, keypoints permuted) is
+    the flip of SfM: the same S, R -> D R D, tx -> W - 1 - tx (the release's augmentation)."""
+    perm = CUB.flip_permutation()
+    col = make_toy_collection(100, seed=30, drop=0.1)
+    width = col.image_size[:, 0]
+    kp = col.keypoints[:, perm].copy()
+    vis = kp[..., 2] > 0
+    kp[..., 0] = np.where(vis, width[:, None] - 1 - kp[..., 0], 0.0)
+    bb = col.bbox.copy()
+    bb[:, 0], bb[:, 2] = width - 1 - col.bbox[:, 2], width - 1 - col.bbox[:, 0]
+    a = run_sfm(col.keypoints, col.bbox, CUB)
+    b = run_sfm(kp, bb, CUB)
+    D = np.diag([-1.0, 1.0, 1.0])
+    np.testing.assert_allclose(b.S, a.S, atol=1e-9)
+    np.testing.assert_allclose(b.rot, D @ a.rot @ D, atol=1e-6)
+    np.testing.assert_allclose(b.trans[:, 0], width - 1 - a.trans[:, 0], atol=1e-6)
+    np.testing.assert_allclose(b.scale, a.scale, rtol=1e-9)

@@ -428,7 +428,7 @@ def _run_sfm(keypoints, bbox, spec, *, min_visible, ba_iters):
                  handedness_votes=pairs, necker_flips=flips, ba_steps=ba_stats.get("steps", 0),
                  ba_tries=ba_stats.get("tries", 0), start=int(picked),
                  start_costs=[round(float(v), 6) for v in init_costs],
-                 images_factorised=int(len(fi)))
+                 images_factorised=int(len(fs)), images_adjusted=int(len(fi)))
     return SfmResult(rot=out["rot"], scale=out["scale"], trans=out["trans"], S=S,
                      conv_tri=delaunay_faces(S), error=out["error"], valid=out["valid"],
                      num_visible=nvis, reason=reason, handedness=float(score), mirrored=bool(mirrored),

@@ -84,7 +84,7 @@ def cauchy_cost(e: np.ndarray, c: float) -> np.ndarray:
 
 
 def residuals(W: np.ndarray, X: np.ndarray, cams: Cams) -> tuple[np.ndarray, np.ndarray]:
-    """Residuals ``(N, K, 2)`` (projection minus observation) and depths-free camera points.
+    """Residuals ``(N, K, 2)`` (projection minus observation) and the camera-frame points.
 
     Args:
         W: ``(N, K, 2)`` normalised observations.
