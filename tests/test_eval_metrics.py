@@ -73,6 +73,9 @@ def test_similarity_alignment_recovers_transform():
     w = np.ones(10)
     w[0] = 0
     assert np.allclose(apply_similarity(fit_similarity(X, Y2, w), X[1:]), Y[1:])
+    # Degenerate source (one point repeated): centroid shift only.
+    d = fit_similarity(np.ones((5, 3)), Y[:5])
+    assert d.scale == 1.0 and np.allclose(d.R, np.eye(3)) and np.allclose(d.t, Y[:5].mean(0) - 1)
 
 
 def test_chamfer_known():

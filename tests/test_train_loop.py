@@ -290,3 +290,38 @@ def test_bad_inputs(collection, base_run, tmp_path):
         run_training(f, _opts(), tmp_path / "empty", resume=True, **quiet)
     with pytest.raises(CmrError, match="exclude"):
         run_training(f, _opts(), base_run, resume=True, overwrite=True, **quiet)
+
+
+def test_evaluate_checkpoint_on_test_split(collection, base_run, tmp_path):
+    from cmr_cli.train.cli import print_scores
+    from cmr_cli.train.evaluation import evaluate_checkpoint
+    from cmr_cli.train.plot import plot_curves
+
+    f = resolve_files(collection, "test", None, None, None, None, None, False, False)
+    assert f.gt_dir == collection / "gt" and f.sfm is None
+    res = evaluate_checkpoint(base_run / "latest.pt", f, device="cpu", batch_size=8, max_3d=2,
+                              renderer=SoftRaster())
+    assert res["num_images"] == 8 and set(res["grid"]) == {"full/pred", "mean/pred"}
+    for v in res["grid"].values():
+        assert 0 <= v["mean_iou"] <= 1 and 0 <= v["pck@0.1"] <= v["pck@0.15"] <= 1 and len(v["curve"]) == 50
+    assert 0 <= res["rotation"]["median_deg"] <= 180
+    s3 = res["shape3d"]
+    assert s3["num_images"] == 2 and all(0 <= s3[s]["voxel_iou"] <= 1 and s3[s]["chamfer"] > 0
+                                         for s in ("full", "mean"))
+    json.dumps(res)
+    print_scores(res)
+    plot_curves(tmp_path / "curve.png", res["iou_thresholds"], {k: v["curve"] for k, v in res["grid"].items()})
+    from PIL import Image
+
+    assert Image.open(tmp_path / "curve.png").size == (640, 480)
+    # A split with SfM cameras adds the SfM-camera rows.
+    _sfm_from_gt(collection, "test")
+    f2 = resolve_files(collection, "test", None, None, None, None, None, False, False)
+    res2 = evaluate_checkpoint(base_run / "latest.pt", f2, device="cpu", max_3d=0, renderer=SoftRaster())
+    assert set(res2["grid"]) == {"full/pred", "full/sfm", "mean/pred", "mean/sfm"}
+    (collection / "sfm_test.mat").unlink()
+    # Another category's annotations are refused.
+    with pytest.raises(CmrError, match="keypoints"):
+        evaluate_checkpoint(base_run / "latest.pt", resolve_files(collection, "test", None, None, None, None,
+                                                                  "aeroplane", False, False),
+                            device="cpu", renderer=SoftRaster())

@@ -33,7 +33,8 @@ from ..evaluate import (PCK_THRESHOLDS, apply_similarity, fit_similarity, mask_i
 from ..model import CMRNet
 from .objective import Renderer, resize_masks, to_render_ndc
 
-__all__ = ["Predictions", "predict", "GroundTruth", "load_ground_truth", "score", "SHAPES", "CAMERAS"]
+__all__ = ["Predictions", "predict", "GroundTruth", "load_ground_truth", "score", "SHAPES", "CAMERAS", "load_model",
+           "evaluate_checkpoint"]
 
 SHAPES = ("full", "mean")
 CAMERAS = ("pred", "sfm")
@@ -242,4 +243,82 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
                       for s, v in out.items()}
     res["shape3d"]["num_images"] = int(len(pick))
     res["shape3d"]["voxel_res"] = int(voxel_res)
+    return res
+
+
+def load_model(checkpoint: str | os.PathLike, device: torch.device):
+    """``(net, checkpoint)``: the model of a checkpoint on ``device``, in eval mode."""
+    from ..checkpoint import load_checkpoint
+    from ..model import MeshTopology, ModelConfig
+
+    ck = load_checkpoint(checkpoint)
+    try:
+        net = CMRNet(ModelConfig.from_dict(ck.model_config), MeshTopology.from_dict(ck.mesh))
+        net.load_state_dict(ck.model)
+    except (KeyError, RuntimeError, TypeError, ValueError) as e:
+        raise CmrError(f"checkpoint does not describe a model this cmr can build ({type(e).__name__}: "
+                       f"{str(e).splitlines()[0][:160]})", checkpoint) from e
+    return net.to(device).eval(), ck
+
+
+def evaluate_checkpoint(checkpoint: str | os.PathLike, files, device: str = "auto", batch_size: int = 16,
+                        mask_size: int | None = None, max_images: int | None = None, max_3d: int | None = 100,
+                        renderer: Renderer | None = None, on_progress: Callable[[str, int, int], None] | None = None
+                        ) -> dict:
+    """Score a checkpoint on a split (see :func:`score`); the result also names the files,
+    the checkpoint's options and the image counts.
+
+    Args:
+        files: a :class:`~cmr_cli.train.files.RunFiles` (annotations, images, optional SfM,
+            optional ``gt_dir``).
+        mask_size: silhouette size for the IoU (default: the model's crop size).
+        on_progress: ``(stage, done, total)`` callback.
+    """
+    from ..data.dataset import CropDataset
+    from ..utils import resolve_device
+    from .loop import load_training_data
+    from .objective import RasterRenderer
+
+    dev = resolve_device(device)
+    net, ck = load_model(checkpoint, dev)
+    data = load_training_data(files, need_sfm=False, require_camera=False)
+    want = ck.category.get("keypoints")
+    if want is not None and list(data.spec.keypoints) != list(want):
+        raise CmrError(f"the annotations' category ({data.spec.name}, {data.spec.num_keypoints} keypoints) is not "
+                       f"the model's ({ck.category.get('name')}, {len(want)} keypoints)", files.annotations)
+    opts = ck.options.get("train", {})
+    S = int(ck.model_config["image_size"])
+    ds = CropDataset(data.records, files.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=S,
+                     train=False, padding=float(opts.get("padding", 0.05)))
+    rend = renderer or RasterRenderer(int(opts.get("faces_per_pixel", 8)), float(opts.get("sigma", 1e-4)))
+    n = len(ds) if max_images is None else min(len(ds), max_images)
+    done = [0]
+
+    def tick(k):
+        done[0] += k
+        if on_progress:
+            on_progress("predict", done[0], n)
+
+    pred = predict(net, ds, rend, dev, batch_size, mask_size, max_images, tick)
+    gt = None
+    if files.gt_dir is not None:
+        gt = load_ground_truth(files.gt_dir, files.split, len(data.records), data.spec.num_keypoints)
+    n3 = 0 if gt is None or gt.verts is None else (len(pred.index) if max_3d is None else min(max_3d, len(pred.index)))
+    done3 = [0]
+
+    def tick3(k):
+        done3[0] += k
+        if on_progress:
+            on_progress("3d", done3[0], n3)
+
+    res = score(pred, gt, max_3d=max_3d, on_item=tick3)
+    res["checkpoint"] = str(checkpoint)
+    res["annotations"] = str(files.annotations)
+    res["sfm"] = None if files.sfm is None else str(files.sfm)
+    res["ground_truth"] = None if gt is None else gt.source
+    res["skipped"] = data.skipped
+    res["mask_size"] = int(mask_size or S)
+    res["texture_loss"] = ck.options.get("texture_loss")
+    res["train_steps"] = int(ck.train_state.get("step", 0))
+    res["train_epochs"] = int(ck.train_state.get("epoch", 0))
     return res

@@ -5,7 +5,7 @@ init-meanshape`` with their default output names::
 
     DIR/train.mat  DIR/test.mat  DIR/images/  DIR/category.json  DIR/gt/
     DIR/sfm_train.mat  DIR/sfm_test.mat         (cmr sfm DIR/train.mat, --shape for test)
-    DIR/<...meanshape...>.npz                   (cmr init-meanshape DIR/sfm_train.mat)
+    DIR/meanshape_train.npz                     (cmr init-meanshape DIR/sfm_train.mat)
 
 Explicit flags override what the folder gives.
 """
@@ -34,12 +34,16 @@ class RunFiles:
 
 
 def find_meanshape(folder: Path, sfm: Path | None = None) -> Path | None:
-    """The mean-shape npz of a collection folder: ``meanshape.npz``, ``<sfm stem>_meanshape.npz``,
-    ``meanshape_<sfm stem>.npz``, ``<sfm stem>.npz``, else the one ``*meanshape*.npz`` there."""
-    names = ["meanshape.npz", "mean_shape.npz"]
+    """The mean-shape npz of a collection folder: ``meanshape_<x>.npz`` for ``sfm_<x>.mat``
+    (``cmr init-meanshape``'s default), ``<sfm stem>_meanshape.npz``, ``meanshape.npz``, else
+    the one ``*meanshape*.npz`` there."""
+    names = []
     if sfm is not None:
         st = Path(sfm).stem
-        names += [f"{st}_meanshape.npz", f"meanshape_{st}.npz", f"{st}.npz"]
+        if st.startswith("sfm_") and len(st) > 4:
+            names.append(f"meanshape_{st[4:]}.npz")  # cmr init-meanshape's default for sfm_<x>.mat
+        names += [f"{st}_meanshape.npz", f"meanshape_{st}.npz"]
+    names += ["meanshape.npz", "mean_shape.npz"]
     for n in names:
         if (folder / n).is_file():
             return folder / n

@@ -97,8 +97,10 @@ class TrainData:
     summary: str = ""
 
 
-def load_training_data(files: RunFiles, need_sfm: bool = True, with_masks: bool = True) -> TrainData:
-    """Read and check annotations (skipping bad images), the category and the SfM file.
+def load_training_data(files: RunFiles, need_sfm: bool = True, with_masks: bool = True,
+                       require_camera: bool = True) -> TrainData:
+    """Read and check annotations (skipping bad images), the category and the SfM file;
+    with ``require_camera`` images whose SfM camera is not valid are skipped too.
 
     Raises:
         CmrError: mismatched files (SfM length, category keypoints) or no usable image.
@@ -117,7 +119,7 @@ def load_training_data(files: RunFiles, need_sfm: bool = True, with_masks: bool 
         if sfm.S is not None and sfm.S.shape[1] != spec.num_keypoints:
             raise CmrError(f"SfM shape has {sfm.S.shape[1]} keypoints but the category {spec.name!r} has "
                            f"{spec.num_keypoints}", files.sfm)
-        if sfm.valid is not None:
+        if sfm.valid is not None and require_camera:
             ok = np.asarray(sfm.valid, dtype=bool)[good]
             if (~ok).any():
                 skipped["no_sfm_camera"] = int((~ok).sum())
@@ -349,7 +351,7 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
         raise CmrError("render sizes above 4x the crop size make no sense")
     val_data = None
     if val_files is not None:
-        val_data = load_training_data(val_files, need_sfm=False)
+        val_data = load_training_data(val_files, need_sfm=False, require_camera=False)
         if list(val_data.spec.keypoints) != list(spec.keypoints):
             raise CmrError("the validation split's category differs from the training one", val_files.annotations)
 

@@ -1,0 +1,225 @@
+"""The ``cmr train`` and ``cmr evaluate`` commands (registered by
+``cmr_cli/commands/train.py`` and ``cmr_cli/commands/evaluate.py``)."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ..errors import CmrError
+
+__all__ = ["train_command", "evaluate_command", "register_train", "register_evaluate", "print_scores"]
+
+_PRESET_HELP = ("cpu: 64 px crops, batch 16, Adam 5e-4, 60 epochs, 32 x 64 UV texture, 64 px renders - sized "
+                "for a 2-core machine; paper: the release's 256 px, batch 16, Adam 1e-4, 500 epochs, 128 x 256 UV.")
+
+
+def _uv(value: Optional[str]) -> tuple[int, int] | None:
+    if value is None:
+        return None
+    m = re.fullmatch(r"\s*(\d+)\s*[xX,]\s*(\d+)\s*", value)
+    if not m:
+        raise CmrError(f"--uv-size must be HEIGHTxWIDTH (e.g. 128x256), got {value!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def train_command(
+    collection: Optional[Path] = typer.Argument(None, metavar="[DIR]",
+                                                help="Collection folder (as `cmr synth` writes it, with the "
+                                                     "outputs of `cmr sfm` and `cmr init-meanshape`)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run folder (checkpoints, metrics.jsonl, vis/)."),
+    annotations: Optional[Path] = typer.Option(None, "--annotations", help="Training annotations (.mat)."),
+    images: Optional[Path] = typer.Option(None, "--images", help="Images folder."),
+    sfm: Optional[Path] = typer.Option(None, "--sfm", help="SfM cameras of the training images (.mat)."),
+    meanshape: Optional[Path] = typer.Option(None, "--meanshape", help="Mean shape from `cmr init-meanshape`."),
+    category: Optional[str] = typer.Option(None, "--category", help="cub | aeroplane | car | SPEC.json."),
+    preset: str = typer.Option("cpu", "--preset", help=_PRESET_HELP),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs (preset: cpu 60, paper 500)."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Batch size (16)."),
+    image_size: Optional[int] = typer.Option(None, "--image-size", help="Crop size in pixels (cpu 64, paper 256)."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (cpu 5e-4, paper 1e-4)."),
+    uv_size: Optional[str] = typer.Option(None, "--uv-size", help="UV texture HxW (cpu 32x64, paper 128x256)."),
+    tex_upconv: Optional[int] = typer.Option(None, "--tex-upconv", help="Upsampling blocks of the texture head."),
+    mask_size: Optional[int] = typer.Option(None, "--mask-size", help="Silhouette render size of the mask loss."),
+    tex_size: Optional[int] = typer.Option(None, "--tex-render-size", help="Render size of the texture loss."),
+    subdivisions: Optional[int] = typer.Option(None, "--subdivisions",
+                                               help="Check that the mean shape has this icosphere level."),
+    render_camera: Optional[str] = typer.Option(None, "--render-camera",
+                                                help="Camera of the keypoint, mask and texture losses: sfm "
+                                                     "(default, the release) or pred."),
+    texture_loss: Optional[str] = typer.Option(None, "--texture-loss",
+                                               help="l1-ssim (default; needs nothing) or perceptual (LPIPS, the "
+                                                    "paper's; needs the lpips package and local weights)."),
+    no_texture: bool = typer.Option(False, "--no-texture", help="Train shape and camera only."),
+    weight: list[str] = typer.Option([], "--weight", help="Loss weight TERM=VALUE (kp, mask, cam, deform, smooth, "
+                                                          "vert2kp, tex, tex_dt); repeatable."),
+    backbone_weights: Optional[Path] = typer.Option(None, "--backbone-weights",
+                                                    help="torchvision resnet18 state_dict file to start the "
+                                                         "encoder from (nothing is downloaded)."),
+    val_annotations: Optional[Path] = typer.Option(None, "--val-annotations",
+                                                   help="Validation annotations: mask IoU and PCK every few "
+                                                        "epochs (with DIR: --val uses DIR/test.mat)."),
+    val: bool = typer.Option(False, "--val", help="Validate on the collection folder's test split."),
+    val_sfm: Optional[Path] = typer.Option(None, "--val-sfm", help="SfM cameras of the validation images."),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from latest.pt."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a run in --out."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of initialisation, data order, augmentation (0)."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop after this many steps in all."),
+    num_workers: Optional[int] = typer.Option(None, "--num-workers", help="DataLoader worker processes (0)."),
+    amp: bool = typer.Option(False, "--amp", help="Mixed precision for the network (CUDA only)."),
+):
+    """Train the CMR model on an annotated image collection."""
+    from ..losses import TERMS
+    from .files import resolve_files
+    from .loop import RESUME_OVERRIDABLE, run_training
+    from .options import preset_options
+
+    weights = {}
+    for w in weight:
+        if "=" not in w:
+            raise CmrError(f"--weight must be TERM=VALUE, got {w!r}")
+        k, v = w.split("=", 1)
+        if k.strip() not in TERMS:
+            raise CmrError(f"--weight: unknown term {k!r} (terms: {', '.join(TERMS)})")
+        try:
+            weights[k.strip()] = float(v)
+        except ValueError as e:
+            raise CmrError(f"--weight {k}: {v!r} is not a number") from e
+    uv = _uv(uv_size)
+    given = dict(epochs=epochs, batch_size=batch_size, image_size=image_size, lr=lr, tex_upconv=tex_upconv,
+                 mask_size=mask_size, tex_render_size=tex_size, render_camera=render_camera,
+                 texture_loss=texture_loss, seed=seed, max_steps=max_steps, num_workers=num_workers,
+                 backbone_weights=str(backbone_weights) if backbone_weights else None,
+                 uv_height=uv[0] if uv else None, uv_width=uv[1] if uv else None,
+                 texture=False if no_texture else None, amp=True if amp else None,
+                 weights=weights or None)
+    files = resolve_files(collection, "train", annotations, images, sfm, meanshape, category, True, True)
+    if subdivisions is not None:
+        from .loop import load_meanshape_topology
+
+        topo, _ = load_meanshape_topology(files.meanshape)
+        if topo.subdivisions != subdivisions:
+            raise CmrError(f"the mean shape has subdivision {topo.subdivisions}, not {subdivisions} "
+                           "(make one with `cmr init-meanshape --subdivisions N`)", files.meanshape)
+    val_files = None
+    if val_annotations is not None or val:
+        va = val_annotations
+        if va is None and collection is None:
+            raise CmrError("--val needs a collection folder; otherwise give --val-annotations")
+        val_files = resolve_files(collection if va is None else None, "test", va,
+                                  images if va is not None else None, val_sfm, None, category, False, False)
+    if resume:
+        over = {k: v for k, v in given.items() if v is not None}
+        not_ok = [k for k in over if k not in RESUME_OVERRIDABLE]
+        if not_ok:
+            raise CmrError(f"--resume continues the run with its own options; drop --{not_ok[0].replace('_', '-')}"
+                           f" (changeable: {', '.join(RESUME_OVERRIDABLE)})")
+        if preset != "cpu":
+            raise CmrError("--resume continues the run with its own preset; drop --preset")
+        result = run_training(files, None, out, resume=True, resume_overrides=over, device=device,
+                              val_files=val_files)
+    else:
+        opts = preset_options(preset, **{k: v for k, v in given.items() if v is not None})
+        result = run_training(files, opts, out, overwrite=overwrite, device=device, val_files=val_files)
+    from ..ui import console
+
+    console.print(f"done: {result.steps} steps, {result.epochs} epochs in {result.seconds / 60:.1f} min "
+                  f"({result.images_per_s:.1f} images/s); checkpoint {Path(out) / 'latest.pt'}"
+                  + (f"; {result.nan_skipped} steps skipped (NaN)" if result.nan_skipped else ""), highlight=False)
+
+
+def print_scores(res: dict) -> None:
+    """The rich tables of an evaluation result."""
+    from rich.table import Table
+
+    from ..ui import console
+
+    t = Table(title=f"cmr evaluate: {res['num_images']} images ({res['annotations']})", title_justify="left")
+    for c in ("shape", "camera", "mask IoU", "PCK@0.1", "PCK@0.15", "images"):
+        t.add_column(c, justify="right" if c not in ("shape", "camera") else "left")
+    names = {"full": "predicted", "mean": "mean shape", "pred": "predicted", "sfm": "SfM"}
+    for key, v in res["grid"].items():
+        s, c = key.split("/")
+        t.add_row(names[s], names[c], f"{v['mean_iou']:.3f}", f"{v['pck@0.1']:.3f}", f"{v['pck@0.15']:.3f}",
+                  str(v["num_images"]))
+    console.print(t)
+    if "rotation" in res:
+        r = res["rotation"]
+        line = f"camera rotation error: median {r['median_deg']:.1f} deg, mean {r['mean_deg']:.1f} deg (predicted)"
+        if "median_deg_sfm" in r:
+            line += f"; SfM cameras {r['median_deg_sfm']:.1f} deg"
+        console.print(line, highlight=False)
+    if "shape3d" in res:
+        s3 = res["shape3d"]
+        t3 = Table(title=f"3D shape vs ground truth ({s3['num_images']} images, similarity fitted on 3D keypoints)",
+                   title_justify="left")
+        for c in ("shape", "Chamfer", f"voxel IoU {s3['voxel_res']}^3"):
+            t3.add_column(c, justify="left" if c == "shape" else "right")
+        for s in ("full", "mean"):
+            t3.add_row(names[s], f"{s3[s]['chamfer']:.4f}", f"{s3[s]['voxel_iou']:.3f}")
+        console.print(t3)
+
+
+def evaluate_command(
+    checkpoint: Path = typer.Argument(..., metavar="CHECKPOINT", help="A checkpoint written by `cmr train`."),
+    collection: Optional[Path] = typer.Argument(None, metavar="[DIR]", help="Collection folder (test split)."),
+    annotations: Optional[Path] = typer.Option(None, "--annotations", help="Test annotations (.mat)."),
+    images: Optional[Path] = typer.Option(None, "--images", help="Images folder."),
+    sfm: Optional[Path] = typer.Option(None, "--sfm", help="SfM cameras of the test images (adds the SfM-camera "
+                                                           "rows)."),
+    split: str = typer.Option("test", "--split", help="Split of the collection folder to score."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the figures to this JSON file."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write the IoU-threshold curve to this PNG."),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
+    batch_size: int = typer.Option(16, "--batch-size", help="Images per batch."),
+    mask_size: Optional[int] = typer.Option(None, "--mask-size", help="Silhouette size for the IoU (default: "
+                                                                      "the model's crop size)."),
+    max_images: Optional[int] = typer.Option(None, "--max-images", help="Score only the first N images."),
+    max_3d: int = typer.Option(100, "--max-3d", help="Images for the 3D measures (spread evenly; 0: none)."),
+):
+    """Score a trained model the way the release does (mask IoU, PCK; 3D errors with ground truth)."""
+    from ..ui import console, progress
+    from ..utils import atomic_write_text
+    from .evaluation import evaluate_checkpoint
+    from .files import resolve_files
+    from .plot import plot_curves
+
+    if not checkpoint.is_file():
+        raise CmrError("no such checkpoint file", checkpoint)
+    files = resolve_files(collection, split, annotations, images, sfm, None, None, False, False)
+    if max_3d == 0:
+        files.gt_dir = None
+    with progress() as bar:
+        tasks = {}
+
+        def on(stage, done, total):
+            if stage not in tasks:
+                tasks[stage] = bar.add_task("predicting" if stage == "predict" else "3D measures", total=total,
+                                            info="")
+            bar.update(tasks[stage], completed=done)
+
+        res = evaluate_checkpoint(checkpoint, files, device=device, batch_size=batch_size, mask_size=mask_size,
+                                  max_images=max_images, max_3d=max_3d or None, on_progress=on)
+    print_scores(res)
+    if json_out is not None:
+        atomic_write_text(json_out, json.dumps(res, indent=2, allow_nan=True) + "\n")
+        console.print(f"wrote {json_out}", highlight=False)
+    if plot is not None:
+        names = {"full": "predicted shape", "mean": "mean shape", "pred": "predicted cam", "sfm": "SfM cam"}
+        curves = {f"{names[k.split('/')[0]]}, {names[k.split('/')[1]]}": v["curve"] for k, v in res["grid"].items()}
+        plot_curves(plot, res["iou_thresholds"], curves, title="fraction of instances with mask IoU >= threshold")
+        console.print(f"wrote {plot}", highlight=False)
+
+
+def register_train(app: typer.Typer) -> None:
+    app.command("train")(train_command)
+
+
+def register_evaluate(app: typer.Typer) -> None:
+    app.command("evaluate")(evaluate_command)
