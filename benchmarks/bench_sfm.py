@@ -81,7 +81,7 @@ def bench_toy(sizes):
 
 def bench_handedness(seeds, n):
     t = Table(title=f"handedness on toy seeds ({n} images, 10% dropped, 3% outliers)", title_justify="left")
-    for c in ("seed", "vote", "mirrored the factorisation", "handedness", "shape err %", "rot err med"):
+    for c in ("seed", "vote", "mirrored by the vote", "handedness", "shape err %", "rot err med"):
         t.add_column(c)
     wrong = 0
     for s in seeds:
