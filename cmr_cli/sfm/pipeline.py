@@ -49,7 +49,7 @@ from ..errors import CmrError
 from .factorize import factorize
 from .geometry import (D_Z, ShapeParam, canonical_rotation, delaunay_faces, max_pairwise,
                        symmetrize)
-from ._threads import single_threaded_blas
+from threadpoolctl import threadpool_limits
 from .handedness import handedness_score
 from .refine import (Cams, _cost_per_image, affine_cameras, bundle_adjust, init_cameras, necker, refine_cameras, residuals,
                      robust_scale)
@@ -320,7 +320,7 @@ def run_sfm(keypoints: np.ndarray, bbox: np.ndarray | None, spec: CategorySpec, 
             invisible, fewer than :data:`MIN_IMAGES` images with 4+ visible keypoints, or
             a keypoint never seen (not even through its mirror partner).
     """
-    with single_threaded_blas():
+    with threadpool_limits(limits=1, user_api="blas"):
         return _run_sfm(keypoints, bbox, spec, min_visible=min_visible, ba_iters=ba_iters)
 
 
@@ -448,7 +448,7 @@ def fit_cameras(keypoints: np.ndarray, bbox: np.ndarray | None, S: np.ndarray, *
     Raises:
         CmrError: on a keypoint count that differs from S's or every keypoint invisible.
     """
-    with single_threaded_blas():
+    with threadpool_limits(limits=1, user_api="blas"):
         return _fit_cameras(keypoints, bbox, S, min_visible=min_visible, conv_tri=conv_tri)
 
 
