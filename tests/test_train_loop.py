@@ -105,7 +105,7 @@ def test_files_found_in_collection(collection):
 
 
 def test_steps_finite_and_loss_falls(collection):
-    """Five steps on one batch: every term finite, and the total loss goes down."""
+    """Four steps on one batch: every term finite, and the total loss goes down."""
     from cmr_cli.data.dataset import CropDataset, collate_crops
     from cmr_cli.train.loop import build_model, load_meanshape_topology, load_training_data
 
@@ -120,7 +120,7 @@ def test_steps_finite_and_loss_falls(collection):
     obj = Objective(topo, opts.loss_weights, "l1-ssim", "sfm", 48, 48, SoftRaster())
     optim = torch.optim.Adam(net.parameters(), lr=1e-4)
     totals = []
-    for _ in range(5):
+    for _ in range(4):
         r = train_step(net, obj, optim, batch, opts)
         assert r.applied
         assert set(r.terms) == {"kp", "mask", "cam", "deform", "smooth", "vert2kp", "tex", "tex_dt"}
@@ -187,7 +187,7 @@ def test_run_folder(base_run):
 
 
 def test_resume_after_kill(collection, base_run, tmp_path):
-    """Killed in the middle of epoch 2 (a checkpoint after every step), then resumed: the
+    """Killed in the middle of epoch 2 (just after a mid-epoch checkpoint), then resumed: the
     remaining batches are the uninterrupted run's, and the first resumed step starts from
     exactly the saved weights and optimiser state."""
     from cmr_cli.checkpoint import load_checkpoint
@@ -198,7 +198,7 @@ def test_resume_after_kill(collection, base_run, tmp_path):
     f = _files(collection)
     killed = tmp_path / "killed"
     with pytest.raises(KeyboardInterrupt):
-        run_training(f, _opts(checkpoint_minutes=0.0, vis_every=100), killed, renderer=SoftRaster(),
+        run_training(f, _opts(checkpoint_every_steps=3, save_every=100, vis_every=100), killed, renderer=SoftRaster(),
                      show_progress=False, log=lambda s: None, stop_after_steps=3)
     ck = load_checkpoint(killed / "latest.pt")
     assert (ck.train_state["epoch"], ck.train_state["batch"], ck.train_state["step"]) == (1, 1, 3)

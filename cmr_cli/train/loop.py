@@ -4,7 +4,7 @@ One run lives in ``RUN_DIR``::
 
     RUN_DIR/options.json      the resolved options and input files
     RUN_DIR/latest.pt         the newest checkpoint (end of each epoch, and every
-                              ``checkpoint_minutes`` mid-epoch)
+                              ``checkpoint_minutes`` / ``checkpoint_every_steps`` mid-epoch)
     RUN_DIR/epoch_NNNN.pt     every ``save_every`` epochs, and the last one
     RUN_DIR/metrics.jsonl     one JSON object per line: ``{"type": "step" | "epoch" | "val", ...}``
     RUN_DIR/vis/epoch_NNNN.png  every ``vis_every`` epochs (see :mod:`cmr_cli.train.vis`)
@@ -47,7 +47,8 @@ __all__ = ["TrainData", "load_training_data", "load_meanshape_topology", "build_
            "train_step", "epoch_batches", "TrainResult", "run_training", "RUN_FILES", "check_run_dir"]
 
 RUN_FILES = ("latest.pt", "metrics.jsonl", "options.json")
-RESUME_OVERRIDABLE = ("epochs", "max_steps", "max_nan_steps", "checkpoint_minutes", "log_every", "vis_every",
+RESUME_OVERRIDABLE = ("epochs", "max_steps", "max_nan_steps", "checkpoint_minutes", "checkpoint_every_steps",
+                      "log_every", "vis_every",
                       "save_every", "val_every", "val_max_images", "num_workers")
 """Options that ``--resume`` may change; every other option is the run's own."""
 
@@ -499,7 +500,8 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                     save(run_dir / "latest.pt", epoch, bi + 1, elapsed0 + time.perf_counter() - t_run)
                     stopped = True
                     break
-                if time.monotonic() - last_save > opts.checkpoint_minutes * 60:
+                every = opts.checkpoint_every_steps
+                if time.monotonic() - last_save > opts.checkpoint_minutes * 60 or (every and step % every == 0):
                     save(run_dir / "latest.pt", epoch, bi + 1, elapsed0 + time.perf_counter() - t_run)
                     last_save = time.monotonic()
                 if stop_after_steps is not None and steps_this_call >= stop_after_steps:

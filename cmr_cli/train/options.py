@@ -63,6 +63,7 @@ class TrainOptions:
     val_max_images: int = 200
     log_every: int = 10
     checkpoint_minutes: float = 10.0
+    checkpoint_every_steps: int | None = None
     max_nan_steps: int = 5
     grad_clip: float = 0.0
     amp: bool = False

@@ -1,0 +1,168 @@
+"""Training throughput of ``cmr train`` on this machine, and where a step's time goes.
+
+For ``--preset cpu`` and ``--preset paper`` (or the ones named with ``--presets``) it times
+full training steps on random-content crops of the preset's size with the preset's model
+and renderer settings and prints images per second, then a breakdown of one step:
+
+- data: building a batch from the crop cache (:class:`cmr_cli.data.dataset.CropDataset`
+  on a small synthetic collection, or random tensors with ``--no-data``);
+- encoder: the network forward (ResNet-18, heads, texture flow);
+- renderer: the silhouette and textured renders of the objective (forward);
+- losses: the rest of the objective;
+- backward: autograd through all of it;
+- optimiser: the Adam step.
+
+Usage::
+
+    python benchmarks/bench_train.py                 # cpu and paper presets, 5 steps each
+    python benchmarks/bench_train.py --presets cpu --steps 20 --device cuda
+
+The machine's other load is printed next to the figures (timings on a shared machine are
+noisy; compare runs made at the same time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cmr_cli.mesh import symmetric_icosphere  # noqa: E402
+from cmr_cli.model import MeshTopology  # noqa: E402
+from cmr_cli.train.loop import build_model, train_step  # noqa: E402
+from cmr_cli.train.objective import Objective, RasterRenderer  # noqa: E402
+from cmr_cli.train.options import preset_options  # noqa: E402
+
+
+class TimedRenderer(RasterRenderer):
+    """RasterRenderer that adds its forward time to ``self.seconds``."""
+
+    def __init__(self, *a, **k):
+        super().__init__(*a, **k)
+        self.seconds = 0.0
+
+    def _timed(self, fn, *a):
+        t = time.perf_counter()
+        r = fn(*a)
+        if torch.is_tensor(r) and r.is_cuda:
+            torch.cuda.synchronize()
+        self.seconds += time.perf_counter() - t
+        return r
+
+    def silhouette(self, *a):
+        return self._timed(super().silhouette, *a)
+
+    def textured(self, *a):
+        return self._timed(super().textured, *a)
+
+
+def make_batches(opts, n_batches: int, use_data: bool, device):
+    """``(batches, seconds per batch to build)`` of CropBatch-like objects."""
+    from cmr_cli.data.dataset import CropBatch
+
+    S, B = opts.image_size, opts.batch_size
+    if not use_data:
+        g = torch.Generator().manual_seed(0)
+        out = []
+        for _ in range(n_batches):
+            img = torch.rand(B, 3, S, S, generator=g)
+            yy, xx = torch.meshgrid(torch.linspace(-1, 1, S), torch.linspace(-1, 1, S), indexing="ij")
+            mask = ((xx / 0.6) ** 2 + (yy / 0.4) ** 2 < 1).float().expand(B, S, S).contiguous()
+            kp = torch.cat([torch.rand(B, 15, 2, generator=g) - 0.5, torch.ones(B, 15, 1)], -1)
+            cam = torch.tensor([0.7, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]).expand(B, 7).contiguous()
+            out.append(CropBatch(img, mask, kp, cam, torch.ones(B, dtype=torch.bool), torch.ones(B, dtype=torch.bool),
+                                 torch.arange(B), torch.zeros(B, dtype=torch.bool), torch.zeros(B, 3)).to(device))
+        return out, 0.0
+    from cmr_cli.data import read_annotations, read_sfm
+    from cmr_cli.data.dataset import CropDataset, collate_crops
+    from cmr_cli.synth import generate
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench_train_"))
+    generate(tmp, 2 * B, 1, image_size=max(128, S), seed=0, workers=1, force=True)
+    import numpy as np
+    from cmr_cli.data import SfmAnnotations, write_sfm
+
+    z = np.load(tmp / "gt" / "train.npz")
+    write_sfm(tmp / "sfm_train.mat", SfmAnnotations(z["rot"], z["scale"], z["trans"]))
+    recs = read_annotations(tmp / "train.mat")
+    ds = CropDataset(recs, tmp / "images", "cub", sfm=read_sfm(tmp / "sfm_train.mat"), crop_size=S, train=True,
+                     seed=0)
+    ds.build_cache()
+    out, times = [], []
+    for k in range(n_batches):
+        t = time.perf_counter()
+        out.append(collate_crops([ds[(k * B + i) % len(ds)] for i in range(B)]).to(device))
+        times.append(time.perf_counter() - t)
+    return out, statistics.median(times)
+
+
+def bench(preset: str, steps: int, device, use_data: bool) -> dict:
+    opts = preset_options(preset)
+    m = symmetric_icosphere(3)
+    topo = MeshTopology.from_any(m, 3)
+    torch.manual_seed(0)
+    net = build_model(opts, topo, 15).to(device)
+    rend = TimedRenderer(opts.faces_per_pixel, opts.sigma)
+    obj = Objective(topo, opts.loss_weights, opts.texture_loss, opts.render_camera, opts.mask_size,
+                    opts.tex_render_size, rend).to(device)
+    optim = torch.optim.Adam(net.parameters(), lr=opts.lr)
+    batches, data_s = make_batches(opts, min(steps, 4), use_data, device)
+    scaler = torch.amp.GradScaler("cuda") if (opts.amp and device.type == "cuda") else None
+    train_step(net, obj, optim, batches[0], opts, scaler)  # warm-up
+    rows = []
+    for k in range(steps):
+        tm: dict = {}
+        rend.seconds = 0.0
+        t = time.perf_counter()
+        train_step(net, obj, optim, batches[k % len(batches)], opts, scaler, timings=tm)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        total = time.perf_counter() - t
+        tm["renderer"] = rend.seconds
+        tm["losses"] = tm.get("losses", 0.0) - rend.seconds
+        tm["total"] = total
+        rows.append(tm)
+    med = {k: statistics.median(r.get(k, 0.0) for r in rows) for k in rows[0]}
+    med["data"] = data_s
+    B = opts.batch_size
+    return {"preset": preset, "size": opts.image_size, "batch": B, "images_per_s": B / (med["total"] + data_s),
+            **med}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--presets", default="cpu,paper")
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--no-data", action="store_true", help="random tensors instead of real crops")
+    a = ap.parse_args()
+    from cmr_cli.utils import resolve_device
+
+    dev = resolve_device(a.device)
+    try:
+        from cmr_cli.render import render_silhouette, render_textured  # noqa: F401
+    except ImportError:
+        sys.exit("cmr_cli.render has no render_silhouette / render_textured yet: nothing to benchmark")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"device {dev}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
+          f"load average {load:.2f} on {os.cpu_count()} cores")
+    cols = ("data", "encoder", "renderer", "losses", "backward", "optimiser", "total")
+    print(f"{'preset':8} {'px':>4} {'B':>3} {'img/s':>7} " + " ".join(f"{c:>9}" for c in cols) + "   (seconds per step)")
+    for p in a.presets.split(","):
+        r = bench(p.strip(), a.steps, dev, not a.no_data)
+        print(f"{r['preset']:8} {r['size']:4d} {r['batch']:3d} {r['images_per_s']:7.1f} "
+              + " ".join(f"{r.get(c, 0.0):9.3f}" for c in cols))
+    load2 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"load average at the end {load2:.2f}")
+
+
+if __name__ == "__main__":
+    main()
