@@ -26,7 +26,7 @@ except ImportError:  # pragma: no cover - older typer uses the click package
 
 from . import __version__
 from .errors import CmrError
-from .ui import err_console
+from .ui import err_console, styled
 
 app = typer.Typer(
     name="cmr",
@@ -88,17 +88,17 @@ def main(argv: list[str] | None = None) -> int:
     except CmrError as e:
         if debug:
             traceback.print_exc()
-        err_console.print(f"[bold red]error:[/] {e}", highlight=False, markup=True, soft_wrap=True)
+        err_console.print(styled(("error:", "bold red"), f" {e}"), soft_wrap=True)
         code = 1
     except typer.Exit as e:
         code = e.exit_code
     except typer.Abort:
-        err_console.print("[bold red]interrupted[/]")
+        err_console.print(styled(("interrupted", "bold red")))
         code = 130
     except KeyboardInterrupt:
         if debug:
             traceback.print_exc()
-        err_console.print("[bold red]interrupted[/]")
+        err_console.print(styled(("interrupted", "bold red")))
         code = 130
     except _ClickException as e:
         e.show()
@@ -106,14 +106,13 @@ def main(argv: list[str] | None = None) -> int:
     except MemoryError:
         if debug:
             traceback.print_exc()
-        err_console.print("[bold red]error:[/] out of memory")
+        err_console.print(styled(("error:", "bold red"), " out of memory"))
         code = 1
     except Exception as e:  # a bug, not bad input: still one line unless --debug
         if debug:
             traceback.print_exc()
-        err_console.print(f"[bold red]internal error:[/] {type(e).__name__}: {e} "
-                          "(run again with --debug for the traceback)", markup=True, highlight=False,
-                          soft_wrap=True)
+        err_console.print(styled(("internal error:", "bold red"), f" {type(e).__name__}: {e} "
+                                 "(run again with --debug for the traceback)"), soft_wrap=True)
         code = 1
     sys.stdout.flush()
     return code

@@ -56,6 +56,13 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise CmrError(f"cannot write output: {e.strerror or e}", path) from e
     os.close(fd)
     tmp = Path(tmp)
+    # mkstemp makes the file 0600; give it the mode a plain open() would (0666 & ~umask).
+    umask = os.umask(0)
+    os.umask(umask)
+    try:
+        os.chmod(tmp, 0o666 & ~umask)
+    except OSError:
+        pass
     try:
         yield tmp
         os.replace(tmp, path)

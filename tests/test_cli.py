@@ -57,3 +57,22 @@ def test_console_script_subprocess(tmp_path):
     assert len(lines) == 1 and "no such annotation file" in lines[0] and "Traceback" not in r.stderr
     r = subprocess.run([sys.executable, "-m", "cmr_cli", "--version"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == f"cmr {__version__}"
+
+
+def test_square_brackets_in_paths_and_messages_print_verbatim(tmp_path, capsys):
+    """Paths and messages are user text: rich markup in them must neither crash nor vanish."""
+    import numpy as np
+
+    from cmr_cli.data import ImageAnnotation, write_annotations
+
+    d = tmp_path / "a[red]b[bold]"
+    (d / "images").mkdir(parents=True)
+    parts = np.zeros((3, 15))
+    rec = ImageAnnotation("train/[/]x[/red].jpg", np.array([1.0, 1, 10, 10]), parts, None, 20, 20)
+    write_annotations(d / "t[/].mat".replace("/", "_"), [rec])
+    code = main(["check", str(d / "t[_].mat"), "--images", str(d / "images")])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "Traceback" not in err and "internal error" not in err
+    flat = err.replace("\n", "")
+    assert "a[red]b[bold]" in flat and "[/]x[/red].jpg" in flat

@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from ..errors import CmrError
-from ..ui import console, err_console, progress
+from ..ui import console, err_console, progress, styled
 
 
 def register(app: typer.Typer) -> None:
@@ -56,8 +56,8 @@ def run_check(annotations: Path, images: Path, category: str | None, skip_bad: b
     t.add_column("value", justify="right")
     t.add_row("category", f"{spec.name} ({spec.source}, {spec.num_keypoints} keypoints)")
     t.add_row("images", str(result.num_images))
-    t.add_row("good", f"[green]{result.num_good}[/]")
-    t.add_row("bad", f"[red]{result.num_bad}[/]" if result.num_bad else "0")
+    t.add_row("good", styled((str(result.num_good), "green")))
+    t.add_row("bad", styled((str(result.num_bad), "red")) if result.num_bad else "0")
     for r, n in result.counts().items():
         t.add_row(f"  {REASONS[r]}", str(n))
     good = np.asarray(result.good, dtype=np.int64)
@@ -80,9 +80,9 @@ def run_check(annotations: Path, images: Path, category: str | None, skip_bad: b
     if result.bad:
         shown = result.bad[:10]
         for b in shown:
-            console.print(f"[yellow]skipped[/] {b.message}", highlight=False, markup=True, soft_wrap=True)
+            console.print(styled(("skipped", "yellow"), f" {b.message}"), soft_wrap=True)
         if len(result.bad) > len(shown):
-            console.print(f"[yellow]... and {len(result.bad) - len(shown)} more[/]")
+            console.print(styled((f"... and {len(result.bad) - len(shown)} more", "yellow")))
     console.print(result.summary(), highlight=False)
     if not good.size:
         raise CmrError(f"no usable images: {result.summary()}", annotations)
