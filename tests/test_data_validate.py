@@ -46,6 +46,11 @@ def _bbox_wholly_outside(c):
     c.records[BAD].bbox = np.array([70.0, 50.0, 90.0, 60.0])
 
 
+def _kp_outside(c):
+    r = c.records[BAD]
+    r.parts[:, 1] = [-500.0, 20.0, 1.0]  # visible, far left of the 64 x 48 image
+
+
 def _mask_size(c):
     c.records[BAD].mask = np.zeros((47, 64), np.uint8)
 
@@ -79,6 +84,7 @@ CASES = {
     "keypoints": (_keypoints, "keypoints", "has 12 keypoints but the category 'bird' has 15"),
     "bbox_outside": (_bbox_outside, "bbox", "reaches beyond the 64 x 48 image"),
     "bbox_wholly_outside": (_bbox_wholly_outside, "bbox", "lies wholly outside the 64 x 48 image"),
+    "kp_outside": (_kp_outside, "kp_outside", "visible keypoint Beak at (-500, 20) (1-indexed) lies outside"),
     "mask_size": (_mask_size, "mask_size", "mask is 64 x 47 (W x H) but the image is 64 x 48"),
     "escaping": (_escaping, "bad_path", "escapes the images folder through '..'"),
     "absolute": (_absolute, "bad_path", "rel_path is absolute"),

@@ -14,6 +14,7 @@ missing        the image file does not exist
 undecodable    the image file does not decode (corrupt, truncated, not an image)
 too_large      the image is above the decompression-bomb bound (100 megapixels)
 bbox           the bbox lies outside the image (wholly, or past the border tolerance)
+kp_outside     a visible keypoint lies outside the image (past the same tolerance)
 mask_size      the annotation's mask is not the size of the (displayed) image
 ============== ==========================================================================
 
@@ -72,6 +73,7 @@ REASONS: dict[str, str] = {
     "undecodable": "image fails to decode",
     "too_large": "image too large",
     "bbox": "bbox outside the image",
+    "kp_outside": "visible keypoint outside the image",
     "mask_size": "mask size differs from the image",
 }
 """Reason codes of :class:`BadImage`, in checking order, with their table labels."""
@@ -156,8 +158,22 @@ def _bbox_problem(bbox: np.ndarray, w: int, h: int, tol_frac: float) -> str | No
     return None
 
 
+def _keypoint_problem(parts: np.ndarray, w: int, h: int, tol_frac: float, names) -> str | None:
+    """A message if a visible keypoint (1-indexed pixels) lies outside the image by more than
+    the bbox tolerance."""
+    tx, ty = max(2.0, tol_frac * w), max(2.0, tol_frac * h)
+    x, y, vis = parts
+    out = (vis > 0) & ((x < 1 - tx) | (y < 1 - ty) | (x > w + tx) | (y > h + ty))
+    if not out.any():
+        return None
+    k = int(np.flatnonzero(out)[0])
+    name = names[k] if names is not None and k < len(names) else f"#{k + 1}"
+    return (f"visible keypoint {name} at ({x[k]:g}, {y[k]:g}) (1-indexed) lies outside the "
+            f"{w} x {h} image" + (f" ({int(out.sum())} keypoints in all)" if out.sum() > 1 else ""))
+
+
 def _check_file(images_dir: Path, rec: ImageAnnotation, i: int, ann_path, decode: str, max_pixels: int,
-                tol_frac: float):
+                tol_frac: float, names=None):
     """The file checks for one image. Returns (BadImage | None, (w, h))."""
     rel = rec.rel_path
     try:
@@ -177,6 +193,9 @@ def _check_file(images_dir: Path, rec: ImageAnnotation, i: int, ann_path, decode
     msg = _bbox_problem(rec.bbox, w, h, tol_frac)
     if msg:
         return BadImage(i, rel, "bbox", str(DataError(msg, where, i, rel))), (w, h)
+    msg = _keypoint_problem(rec.parts, w, h, tol_frac, names)
+    if msg:
+        return BadImage(i, rel, "kp_outside", str(DataError(msg, where, i, rel))), (w, h)
     ms = rec.mask_shape if rec.mask is None else tuple(rec.mask.shape)
     if ms is not None and tuple(ms) != (h, w):
         msg = f"mask is {ms[1]} x {ms[0]} (W x H) but the image is {w} x {h}"
@@ -275,7 +294,7 @@ def validate_annotations(
         for start in range(0, len(todo), chunk):
             idx = todo[start:start + chunk]
             results = pool.map(lambda i: _check_file(images_dir, records[i], i, annotation_path, decode,
-                                                     max_pixels, bbox_tolerance), idx)
+                                                     max_pixels, bbox_tolerance, spec.keypoints), idx)
             found: dict[int, BadImage] = {}
             for i, (b, wh) in zip(idx, results):
                 sizes[i] = wh
