@@ -23,24 +23,53 @@ def default_output(annotations: Path) -> Path:
     return annotations.with_name(f"sfm_{annotations.stem}.mat")
 
 
-def _load(annotations: Path, category: Optional[str]):
-    from ..data.annotations import read_annotations
+def _load(annotations: Path, category: Optional[str], skip_bad: bool = False):
+    """Read the annotations. Returns ``(anns, spec, kp (N,K,3) 0-indexed, bbox (N,4) 0-indexed,
+    bad)`` where ``bad`` maps the index of each skipped image to its reason (only with
+    ``skip_bad``: malformed elements and images with the wrong keypoint count are kept in
+    order with no visible keypoints, so SfM gives them ``valid = 0``)."""
+    from ..data.annotations import ImageAnnotation, parse_image, read_images_array
     from ..data.category import category_for_keypoints, load_category
+    from ..errors import DataError
 
-    anns = read_annotations(annotations, None, with_masks=False)
-    ks = Counter(a.num_keypoints for a in anns)
-    K = anns[0].num_keypoints
-    if len(ks) > 1:
-        i = next(i for i, a in enumerate(anns) if a.num_keypoints != K)
-        raise CmrError(f"image {i} has {anns[i].num_keypoints} keypoints but image 0 has {K}: "
-                       "every image must have the same keypoints", annotations)
+    els = read_images_array(annotations)
+    parsed: list = []
+    bad: dict[int, str] = {}
+    for i, el in enumerate(els):
+        try:
+            parsed.append(parse_image(el, annotations, i, None, with_masks=False))
+        except DataError:
+            if not skip_bad:
+                raise
+            parsed.append(None)
+            bad[i] = "malformed annotation"
+    good = [a for a in parsed if a is not None]
+    if not good:
+        raise CmrError("no image in the file has a well-formed annotation", annotations)
+    ks = Counter(a.num_keypoints for a in good)
+    K = ks.most_common(1)[0][0] if skip_bad else good[0].num_keypoints
     spec = load_category(category) if category else category_for_keypoints(K, str(annotations))
+    if skip_bad:
+        K = spec.num_keypoints
+    elif len(ks) > 1:
+        i = next(i for i, a in enumerate(parsed) if a.num_keypoints != K)
+        raise CmrError(f"image {i} has {parsed[i].num_keypoints} keypoints but image 0 has {K}: "
+                       "every image must have the same keypoints (--skip-bad skips such images)", annotations)
     if spec.num_keypoints != K:
         raise CmrError(f"the category '{spec.name}' ({spec.source}) has {spec.num_keypoints} keypoints but "
                        f"the file has {K} per image: pick the matching --category", annotations)
+    anns = []
+    for i, a in enumerate(parsed):
+        if a is not None and a.num_keypoints != K:
+            bad[i] = "wrong number of keypoints"
+            a = None
+        if a is None:
+            rel = getattr(els[i], "rel_path", "")
+            a = ImageAnnotation(rel if isinstance(rel, str) else "", np.zeros(4), np.zeros((3, K)))
+        anns.append(a)
     kp = np.stack([a.keypoints0() for a in anns])
     bbox = np.stack([a.bbox0() for a in anns])
-    return anns, spec, kp, bbox
+    return anns, spec, kp, bbox, bad
 
 
 def summary_dict(res, anns, spec, src: Path, out: Path, shape_from: Optional[Path], worst: int = 5) -> dict:
@@ -123,6 +152,9 @@ def sfm(
                                            help="Draw the mean shape (three views, labelled keypoints, hull) to this PNG."),
     min_visible: int = typer.Option(3, "--min-visible",
                                     help="Images with fewer visible keypoints get valid = 0 (at least 3)."),
+    skip_bad: bool = typer.Option(False, "--skip-bad",
+                                  help="Keep going past malformed entries and images with the wrong keypoint "
+                                       "count: they get valid = 0 and are reported."),
 ):
     """Cameras for every image and a symmetric mean keypoint shape, by structure from motion.
 
@@ -134,7 +166,7 @@ def sfm(
     from ..utils import atomic_write_text
 
     out = output or default_output(annotations)
-    anns, spec, kp, bbox = _load(annotations, category)
+    anns, spec, kp, bbox, bad = _load(annotations, category, skip_bad)
     if shape is not None:
         known = read_sfm(shape)
         if known.S is None:
@@ -145,6 +177,8 @@ def sfm(
         res = fit_cameras(kp, bbox, known.S.T, min_visible=min_visible, conv_tri=known.conv_tri)
     else:
         res = run_sfm(kp, bbox, spec, min_visible=min_visible)
+    for i, why in bad.items():
+        res.reason[i] = why
     write_sfm(out, res.to_annotations())
     d = summary_dict(res, anns, spec, annotations, out, shape)
     _print_summary(d, spec.keypoints)

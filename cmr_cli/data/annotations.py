@@ -137,9 +137,9 @@ def _as_list(x) -> list:
     return [x]
 
 
-def _get(el, name: str, path, i: int, rel: str | None = None):
+def _get(el, name: str, path, i: int, rel: str | None = None, prefix: str = ""):
     if not hasattr(el, name):
-        raise DataError(f"missing field '{name}'", path, i, rel)
+        raise DataError(f"missing field '{prefix}{name}'", path, i, rel)
     return getattr(el, name)
 
 
@@ -196,7 +196,7 @@ def parse_image(el, path, i: int, num_keypoints: int | None = None,
         raise DataError("field 'rel_path' must be a non-empty string", path, i)
     rel = rel.replace("\\", "/")
     bb = _get(el, "bbox", path, i, rel)
-    bbox = np.array([_num(_get(bb, k, path, i, rel), f"bbox.{k}", path, i, rel)
+    bbox = np.array([_num(_get(bb, k, path, i, rel, "bbox."), f"bbox.{k}", path, i, rel)
                      for k in ("x1", "y1", "x2", "y2")])
     if bbox[2] < bbox[0] or bbox[3] < bbox[1]:
         raise DataError(f"bbox {bbox.tolist()} has x2 < x1 or y2 < y1", path, i, rel)
