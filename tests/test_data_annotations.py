@@ -186,3 +186,15 @@ def test_not_a_mat_file(tmp_path):
     scipy.io.savemat(str(p), {"other": np.zeros(3)})
     with pytest.raises(CmrError, match="no 'images' struct array"):
         read_annotations(p)
+
+
+def test_example_custom_category_loads():
+    from pathlib import Path
+
+    from cmr_cli.data import load_category
+
+    spec = load_category(Path(__file__).parents[1] / "examples" / "quadruped.json")
+    assert spec.num_keypoints == 11
+    perm = spec.flip_permutation()
+    assert sorted(perm.tolist()) == list(range(11)) and (perm[perm] == range(11)).all()
+    assert spec.keypoints[perm[spec.index("LEar")]] == "REar"
