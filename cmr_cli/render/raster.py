@@ -8,41 +8,50 @@ Conventions
   ``verts[..., 2]`` is depth, smaller is nearer.
 * Pixel ``(i, j)`` of an ``H x W`` image has its centre at
   ``x = (j + 0.5) / W * 2 - 1``, ``y = (i + 0.5) / H * 2 - 1``.
-* The camera is weak perspective, so depth and barycentrics are affine in screen
-  space: no perspective correction is needed.
-* ``dists`` is the squared NDC distance from the pixel centre to the triangle's
-  boundary, negative when the centre lies inside the triangle (PyTorch3D's sign).
-* A face is a *candidate* for a pixel when ``dists <= blur_radius ** 2``; of the
-  candidates the ``K`` nearest in depth are kept, front to back. Empty slots have
-  ``pix_to_face == -1`` and ``-1`` in ``bary``, ``zbuf`` and ``dists``.
-* Faces are two-sided unless ``cull_backfaces``; a face is front-facing when its
-  projected corners run clockwise on screen with y down (``cross(v1 - v0, v2 - v0) < 0``),
-  which is what outward, counter-clockwise-from-outside winding gives.
-  Degenerate faces (zero projected area) cover nothing.
+* The camera is weak perspective, so depth and barycentrics are affine in screen space
+  and need no perspective correction.
+* ``dists`` is the squared NDC distance from the pixel centre to the face's boundary,
+  negative when the centre lies inside the face (PyTorch3D's sign convention).
+* *Candidates* of a pixel: the faces whose blur region holds the pixel centre. The blur
+  region is the face grown by ``r = blur_radius`` with bevelled corners (every signed
+  distance to an edge line and to a corner's bevel line is at least ``-r``): it holds
+  every point within ``r`` of the face and none further than ``r * sqrt(2)``, and it
+  costs far less to test than the rounded region. Extra candidates from the corners have
+  ``dists > r ** 2``, so their soft-silhouette weight is below ``eps``. With ``r = 0``
+  the region is the face itself.
+* ``zbuf`` is the depth of the face's plane at the pixel centre clamped to the face's
+  depth range (outside the face the plane is extrapolated, and the clamp keeps
+  nearly edge-on faces from claiming absurd depths). The ``K`` candidates with the
+  smallest ``zbuf`` are kept, front to back; ties within float32 rounding go to the lower
+  face index. Empty slots have ``pix_to_face == -1`` and ``-1`` in ``bary``, ``zbuf`` and
+  ``dists``.
+* Faces are two-sided unless ``cull_backfaces``. A face is front-facing when its
+  projected corners turn clockwise on the screen (x right, y down), that is
+  ``cross(v1 - v0, v2 - v0) < 0``: what outward winding gives. Degenerate faces (zero
+  projected area) have no candidates.
 
 Algorithm
 ---------
-1. *Face tables* (:func:`face_tables`, plain autograd): every quantity the rasteriser
-   needs is an affine function of the pixel position ``(x, y)`` with per-face
-   coefficients: the signed distance to each edge's line, the position along each edge,
-   and depth.
-2. *Binning*: the image is cut into ``tile_size`` squared tiles. A face is listed in
-   the tiles that its blur-expanded bounding box touches and that pass a
-   separating-axis test against its blur-expanded edge lines. The (tile, face) pairs are
-   sorted by tile.
-3. *Selection*, in chunks of tiles sized to stay in cache: one batched matmul evaluates
-   the affine functions for every pixel of a tile and every face listed in it, the
-   exact signed distance follows elementwise, ``torch.topk`` keeps the ``K`` nearest
-   candidates, and their values are written into the ``(B, H, W, K)`` buffers. Cost
-   grows with the pixels times the faces listed in their tiles, not ``H * W * F``.
-4. *Backward* (analytic, chunked the same way): the gradient of every kept value with
-   respect to its face's affine coefficients is ``dvalue * [x, y, 1]``, scattered with
+1. *Face tables* (:func:`face_tables`, plain autograd): everything the rasteriser needs
+   is an affine function of the pixel position ``(x, y)`` with per-face coefficients:
+   signed distances to the edge lines and bevels, positions along the edges, depth.
+2. *Binning*: the image is cut into square tiles. A face is listed in the tiles that its
+   grown bounding box touches and that pass a separating-axis test against its blur
+   region; the (tile, face) pairs are sorted by tile.
+3. *Selection*, in chunks of tiles sized to stay in cache and padded to the longest list
+   of the chunk (tiles are taken longest list first): one batched matmul evaluates the
+   affine functions at every pixel of a tile for every face listed in it, the region
+   test and the clamp follow elementwise, ``torch.topk`` keeps the ``K`` nearest, and
+   the kept faces' distances, barycentrics and depths are computed exactly. The cost
+   grows with the pixels times the faces listed in their tiles, not with ``H * W * F``.
+4. *Backward* (analytic, in the same chunks): the gradient of a kept value with respect
+   to its face's affine coefficients is ``dvalue * [x, y, 1]``, summed per face with
    ``index_add_``; autograd carries it from the tables to the vertices.
 
 Face selection is not differentiable; ``bary``, ``zbuf`` and ``dists`` of the kept
-faces are, with respect to the vertices. Each call synchronises with the device twice
-to size buffers (the number of (tile, face) pairs and the per-tile counts, one small
-transfer each); nothing else leaves the device, and there are no per-pixel loops.
+faces are, with respect to the vertices. Each call synchronises with the device twice,
+to size buffers: for the number of (tile, face) pairs and for the per-tile counts (one
+small transfer each). Nothing else leaves the device and there are no per-pixel loops.
 """
 
 from __future__ import annotations
@@ -55,10 +64,10 @@ import torch
 from torch import Tensor
 
 __all__ = ["RasterSettings", "Fragments", "FaceTables", "face_tables", "rasterize",
-           "rasterize_dense", "pixel_centres"]
+           "rasterize_dense", "rasterize_silhouette", "pixel_centres"]
 
-# Line offset of the padding face that fills short candidate lists: every pixel is far
-# outside it, so it is never a candidate.
+# Line offset of the padding face that fills short candidate lists (every pixel is far
+# outside it).
 _FAR = 1.0e4
 
 
@@ -71,14 +80,14 @@ class RasterSettings:
         faces_per_pixel: ``K``, the faces kept per pixel, nearest first.
         sigma: sharpness of the soft silhouette in squared NDC distance (PyTorch3D's
             unit; SoftRas uses 1e-5).
-        eps: faces whose soft-silhouette weight ``sigmoid(-d / sigma)`` would be below
-            ``eps`` are skipped; sets the default :attr:`radius`.
-        blur_radius: the candidate radius in NDC (a distance, not squared); ``None``
-            gives ``sqrt(ln(1 / eps - 1) * sigma)``; ``0`` gives a hard rasteriser.
-        tile_size: side of the square pixel tiles faces are binned into.
-        chunk_size: about how many (pixel, face, edge) terms one step evaluates; bounds
-            the working memory (about ``40 * chunk_size`` bytes in float32).
-        cull_backfaces: skip faces that face away from the camera (needs consistent
+        eps: faces whose soft-silhouette weight ``sigmoid(-d / sigma)`` is below ``eps``
+            everywhere may be skipped; sets the default :attr:`radius`.
+        blur_radius: the candidate radius ``r`` in NDC (a distance, not squared);
+            ``None`` gives ``sqrt(ln(1 / eps - 1) * sigma)``, ``0`` a hard rasteriser.
+        tile_size: side in pixels of the square tiles faces are binned into.
+        chunk_size: about how many (pixel, face) pairs one step evaluates; ``None``
+            picks ``2 ** 15`` on CPU (cache sized) and ``2 ** 22`` on other devices.
+        cull_backfaces: skip faces turned away from the camera (needs consistent
             outward winding; the default is two-sided).
     """
 
@@ -87,8 +96,8 @@ class RasterSettings:
     sigma: float = 1e-4
     eps: float = 1e-4
     blur_radius: float | None = None
-    tile_size: int = 8
-    chunk_size: int = 1 << 15
+    tile_size: int = 4
+    chunk_size: int | None = None
     cull_backfaces: bool = False
 
     def __post_init__(self):
@@ -101,7 +110,7 @@ class RasterSettings:
             raise ValueError(f"need sigma > 0 and 0 < eps < 0.5, got {self.sigma}, {self.eps}")
         if self.blur_radius is not None and self.blur_radius < 0:
             raise ValueError(f"blur_radius must be >= 0, got {self.blur_radius}")
-        if self.tile_size < 1 or self.chunk_size < 1:
+        if self.tile_size < 1 or (self.chunk_size is not None and self.chunk_size < 1):
             raise ValueError("tile_size and chunk_size must be >= 1")
 
     @property
@@ -112,23 +121,23 @@ class RasterSettings:
 
     @property
     def radius(self) -> float:
-        """The candidate radius in NDC units."""
+        """The candidate radius ``r`` in NDC units."""
         if self.blur_radius is not None:
             return float(self.blur_radius)
         return math.sqrt(math.log(1.0 / self.eps - 1.0) * self.sigma)
 
 
 class Fragments(NamedTuple):
-    """The ``K`` nearest faces of every pixel, front to back.
+    """The ``K`` nearest candidate faces of every pixel, front to back.
 
     Attributes:
-        pix_to_face: ``(B, H, W, K)`` long, index into the shared ``(F, 3)`` face list
+        pix_to_face: ``(B, H, W, K)`` long index into the shared ``(F, 3)`` face list
             (not offset by the batch index), ``-1`` where empty.
         bary: ``(B, H, W, K, 3)`` barycentric coordinates of the pixel centre in the
-            face (they sum to 1; outside the face, within the blur radius, some are
-            negative); ``-1`` where empty.
-        zbuf: ``(B, H, W, K)`` depth of the face's plane at the pixel centre; ``-1``
-            where empty.
+            face's plane (they sum to 1 and some are negative outside the face);
+            ``-1`` where empty.
+        zbuf: ``(B, H, W, K)`` depth: the face's plane at the pixel centre, clamped to
+            the face's depth range; ``-1`` where empty.
         dists: ``(B, H, W, K)`` signed squared NDC distance from the pixel centre to the
             face's boundary, negative inside; ``-1`` where empty.
     """
@@ -147,15 +156,15 @@ class FaceTables(NamedTuple):
 
     Attributes:
         line: ``(B, F, 3, 3)`` signed distance to edge ``k``'s line, positive on the
-            triangle's side whatever its winding.
+            face's side whatever its winding.
         along: ``(B, F, 3, 3)`` position along edge ``k``, 0 at its midpoint.
         half: ``(B, F, 3)`` half the length of edge ``k``.
         height: ``(B, F, 3)`` distance from corner ``k`` to edge ``k``'s line (so the
             barycentric coordinate ``k`` is ``line_k / height_k``).
         depth: ``(B, F, 3)`` depth of the face's plane.
-        bevel: ``(B, F, 3, 3)`` (no gradient) distance from corner ``k`` along its outward
-            bisector; with ``line`` it bounds the face grown by the blur radius with
-            bevelled corners (``min(line, bevel) >= -r``), the candidate region.
+        corner_depth: ``(B, F, 3)`` depth of the corners.
+        bevel: ``(B, F, 3, 3)`` (no gradient) signed distance to the line through corner
+            ``k`` normal to its outward bisector, positive on the face's side.
         keep: ``(B, F)`` bool, False for degenerate and culled faces.
         bbox: ``(B, F, 4)`` ``[xmin, xmax, ymin, ymax]`` of the projected face.
     """
@@ -165,6 +174,7 @@ class FaceTables(NamedTuple):
     half: Tensor
     height: Tensor
     depth: Tensor
+    corner_depth: Tensor
     bevel: Tensor
     keep: Tensor
     bbox: Tensor
@@ -183,7 +193,7 @@ def face_tables(verts: Tensor, faces: Tensor, cull_backfaces: bool = False) -> F
     a = xy.roll(-1, dims=2)  # a_k = corner k + 1
     e = xy.roll(-2, dims=2) - a  # edge k: corner k + 1 -> corner k + 2
     d1, d2 = xy[:, :, 1] - xy[:, :, 0], xy[:, :, 2] - xy[:, :, 0]
-    area2 = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]  # (B, F), twice the signed area
+    area2 = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]  # twice the signed area
     tiny = torch.finfo(verts.dtype).tiny ** 0.5
     keep = area2.abs() > tiny
     if cull_backfaces:
@@ -200,11 +210,11 @@ def face_tables(verts: Tensor, faces: Tensor, cull_backfaces: bool = False) -> F
     with torch.no_grad():
         x, y = xy[..., 0], xy[..., 1]
         bbox = torch.stack([x.amin(-1), x.amax(-1), y.amin(-1), y.amax(-1)], dim=-1)
-        u = e / length[..., None]  # unit edge directions; corner k sits between edges k+1, k+2
+        u = e / length[..., None]  # corner k sits between edges k + 1 and k + 2
         out = u.roll(-1, dims=2) - u.roll(-2, dims=2)  # away from the face at corner k
         out = out / out.norm(dim=-1, keepdim=True).clamp_min(tiny)
         bevel = torch.stack([-out[..., 0], -out[..., 1], (out * xy).sum(-1)], dim=-1)
-    return FaceTables(line, along, length / 2, height, depth, bevel, keep, bbox)
+    return FaceTables(line, along, length / 2, height, depth, z, bevel, keep, bbox)
 
 
 def pixel_centres(n: int, device=None, dtype=torch.float32) -> Tensor:
@@ -212,47 +222,50 @@ def pixel_centres(n: int, device=None, dtype=torch.float32) -> Tensor:
     return (torch.arange(n, device=device, dtype=dtype) + 0.5) * (2.0 / n) - 1.0
 
 
-class _Bins(NamedTuple):
-    """The (tile, face) pairs of one call, sorted by tile.
-
-    ``face``: ``(P,)`` flat face index ``b * F + f`` of each pair; ``start``/``count``:
-    ``(B * T,)`` where each tile's run begins and how long it is; ``chunks``: list of
-    ``(tiles (C,), width)`` with the tiles of a chunk in ``width`` padded columns.
-    """
-
-    face: Tensor
-    start: Tensor
-    count: Tensor
-    chunks: list
-
-
 class _Grid(NamedTuple):
+    """Sizes of one call: batch, faces, image, tile side, tiles down and across, ``K``,
+    blur radius and (pixel, face) pairs per chunk."""
+
     B: int
     F: int
     H: int
     W: int
-    T: int  # tile side
-    ty: int  # tiles down
-    tx: int  # tiles across
+    T: int
+    ty: int
+    tx: int
     K: int
     r: float
     chunk: int
 
     @property
-    def Hp(self) -> int:
-        return self.ty * self.T
+    def tiles(self) -> int:
+        return self.B * self.ty * self.tx
 
-    @property
-    def Wp(self) -> int:
-        return self.tx * self.T
+
+class _Plan(NamedTuple):
+    """One chunk of tiles: ``tiles (C,)``, their candidates ``cand (C, M)`` (flat face
+    index ``b * F + f``, the padding face ``B * F`` past a tile's list) and the NDC centre
+    ``x0``, ``y0`` ``(C, 1)`` of each tile's first pixel."""
+
+    tiles: Tensor
+    cand: Tensor
+    x0: Tensor
+    y0: Tensor
+
+
+class _Bins(NamedTuple):
+    """The chunks of one call (longest candidate lists first) and ``empty (E,)``, the
+    tiles no face reaches."""
+
+    plans: list
+    empty: Tensor
 
 
 def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
-    """List every kept face in the tiles it may reach (see the module doc, step 2)."""
+    """List every kept face in the tiles its blur region may reach (module doc, step 2)."""
     B, F, H, W, T = g.B, g.F, g.H, g.W, g.T
-    dev = t.line.device
-    r = g.r
-    grow = r * math.sqrt(2.0)  # the bevelled region reaches r * sqrt(2) past the corners
+    dev, dt = t.line.device, t.line.dtype
+    grow = g.r * math.sqrt(2.0)  # the bevelled region reaches r * sqrt(2) past the corners
     xmin, xmax, ymin, ymax = t.bbox.unbind(-1)
     j0 = torch.ceil((xmin - grow + 1) * (W / 2) - 0.5).clamp_min(0)
     j1 = torch.floor((xmax + grow + 1) * (W / 2) - 0.5).clamp_max(W - 1)
@@ -261,53 +274,45 @@ def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
     ok = t.keep & (j0 <= j1) & (i0 <= i1) & torch.isfinite(xmin + xmax + ymin + ymax)
     j0, j1, i0, i1 = (torch.where(ok, q, 0).long() for q in (j0, j1, i0, i1))
     tx0, ty0 = j0 // T, i0 // T
-    nx = torch.where(ok, j1 // T - tx0 + 1, 0)
-    ny = torch.where(ok, i1 // T - ty0 + 1, 0)
-    n = (nx * ny).flatten()
-    total = int(n.sum())  # host sync 1: number of (tile, face) pairs
+    nx = torch.where(ok, j1 // T - tx0 + 1, 0).flatten()
+    n = nx * torch.where(ok, i1 // T - ty0 + 1, 0).flatten()
+    total = int(n.sum())  # host sync 1: the number of (tile, face) pairs
     face = torch.repeat_interleave(torch.arange(B * F, device=dev), n, output_size=total)
-    local = torch.arange(total, device=dev) - (torch.cumsum(n, 0) - n)[face]
-    nxf = nx.flatten()[face]
-    ty = ty0.flatten()[face] + local // nxf
-    tx = tx0.flatten()[face] + local % nxf
-    # Separating-axis test of the tile's pixel centres against the candidate region.
-    dt = t.line.dtype
-    cx = (tx.to(dt) * T + (T - 1) / 2 + 0.5) * (2.0 / W) - 1
-    cy = (ty.to(dt) * T + (T - 1) / 2 + 0.5) * (2.0 / H) - 1
-    ln = torch.cat([t.line.detach(), t.bevel], dim=2).reshape(B * F, 6, 3)[face]  # (P, 6, 3)
-    reach = (ln[..., 0] * cx[:, None] + ln[..., 1] * cy[:, None] + ln[..., 2]
-             + ln[..., 0].abs() * ((T - 1) / W) + ln[..., 1].abs() * ((T - 1) / H))
-    hit = (reach >= -r).all(dim=-1)
-    ntiles = B * g.ty * g.tx
-    key = torch.where(hit, (face // F) * (g.ty * g.tx) + ty * g.tx + tx, ntiles)
+    local = torch.arange(total, device=dev) - (torch.cumsum(n, 0) - n).index_select(0, face)
+    nxf = nx.index_select(0, face)
+    ty = ty0.flatten().index_select(0, face) + local // nxf
+    tx = tx0.flatten().index_select(0, face) + local % nxf
+    # Separating-axis test of the tile's pixel centres against the region's six lines,
+    # with the coefficients rescaled to tile units first: reach = a' tx + b' ty + c'.
+    ln = torch.cat([t.line.detach(), t.bevel], dim=2).reshape(B * F, 6, 3)
+    hx, hy = (T - 1) / W, (T - 1) / H  # half extent of a tile's pixel centres
+    a, b = ln[..., 0], ln[..., 1]
+    c = ln[..., 2] + a * (hx + 1.0 / W - 1) + b * (hy + 1.0 / H - 1) + a.abs() * hx + b.abs() * hy
+    lt = torch.stack([a * (2.0 * T / W), b * (2.0 * T / H), c], dim=0).index_select(1, face)
+    reach = torch.addcmul(torch.addcmul(lt[2], lt[0], tx[:, None].to(dt)), lt[1], ty[:, None].to(dt))
+    hit = (reach >= -g.r).all(dim=-1)
+    key = torch.where(hit, (face // F) * (g.ty * g.tx) + ty * g.tx + tx, g.tiles)
     key, order = torch.sort(key, stable=True)
-    face = face[order]
-    count = torch.bincount(key, minlength=ntiles + 1)[:ntiles]
+    face = face.index_select(0, order)
+    count = torch.bincount(key, minlength=g.tiles + 1)[:g.tiles]
     start = torch.cumsum(count, 0) - count
     tile_order = torch.argsort(count, descending=True, stable=True)
-    counts = count[tile_order].tolist()  # host sync 2: candidates per tile, to plan chunks
-    chunks, i, P = [], 0, T * T
+    counts = count.index_select(0, tile_order).tolist()  # host sync 2: to plan the chunks
+    plans, i, P = [], 0, T * T
     while i < len(counts) and counts[i] > 0:
-        width = counts[i]
-        n_tiles = max(1, g.chunk // (P * width))
-        chunks.append((tile_order[i:i + n_tiles], width))
-        i += n_tiles
-    return _Bins(face, start, count, chunks)
-
-
-def _tile_pixels(tiles: Tensor, g: _Grid, dtype) -> tuple[Tensor, Tensor, Tensor]:
-    """Pixels of ``tiles (C,)``: flat index into ``(B, Hp, Wp)`` and NDC ``x``, ``y``,
-    each ``(C, T * T)``."""
-    T = g.T
-    per_image = g.ty * g.tx
-    b, t = tiles // per_image, tiles % per_image
-    p = torch.arange(T * T, device=tiles.device)
-    i = (t // g.tx * T)[:, None] + p // T
-    j = (t % g.tx * T)[:, None] + p % T
-    flat = (b[:, None] * g.Hp + i) * g.Wp + j
-    x = (j.to(dtype) + 0.5) * (2.0 / g.W) - 1
-    y = (i.to(dtype) + 0.5) * (2.0 / g.H) - 1
-    return flat, x, y
+        M = counts[i]
+        if M >= 1 << _INDEX_BITS:
+            raise ValueError(f"{M} faces reach one tile; use a smaller tile_size")
+        tiles = tile_order[i:i + max(1, g.chunk // (P * M))]
+        i += tiles.shape[0]
+        col = torch.arange(M, device=dev)
+        slot = (start.index_select(0, tiles)[:, None] + col).clamp_max(total - 1)
+        cand = torch.where(col < count.index_select(0, tiles)[:, None], face[slot], B * F)
+        local_tile = tiles % (g.ty * g.tx)
+        x0 = ((local_tile % g.tx * T).to(dt) + 0.5) * (2.0 / W) - 1
+        y0 = ((local_tile // g.tx * T).to(dt) + 0.5) * (2.0 / H) - 1
+        plans.append(_Plan(tiles, cand, x0[:, None], y0[:, None]))
+    return _Bins(plans, tile_order[i:])
 
 
 def _padded(t: Tensor, fill: float) -> Tensor:
@@ -316,199 +321,353 @@ def _padded(t: Tensor, fill: float) -> Tensor:
     return torch.cat([flat, torch.full_like(flat[:1], fill)])
 
 
-def _dist_terms(l: Tensor, c: Tensor, h: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Signed squared distance and its derivatives from edge terms ``(..., 3, n)``.
+_SIG_CLAMP = 40.0  # |d / sigma| beyond this changes sigmoid by under exp(-40)
+_INDEX_BITS = 20  # candidate (and, in the dense reference, face) indices are below this
+_OUTSIDE = 1 << 53  # key offset of candidates that do not cover the pixel centre
+_INVALID = 1 << 62  # key offset of faces whose blur region misses the pixel centre
+
+
+def _order_key(line_min: Tensor, region_min: Tensor, z: Tensor, index: Tensor, r: float) -> Tensor:
+    """int64 keys in slot order: faces covering the pixel centre by depth, then the other
+    candidates by region distance, then non-candidates; ties by ``index``.
+
+    Args:
+        line_min: smallest signed distance to the face's edge lines (``> 0`` inside).
+        region_min: smallest signed distance to its edge lines and corner bevels.
+        z: depth of the face's plane. All three of one shape; compared after rounding to
+            float32.
+        index: non-negative ints below ``2 ** _INDEX_BITS``, broadcastable to ``z``.
+        r: blur radius; candidates have ``region_min >= -r``.
+    """
+    inside = line_min > 0
+    value = torch.where(inside, z, -region_min)
+    s = value.float().view(torch.int32).long()
+    key = ((s ^ ((s >> 31) & 0x7FFFFFFF)) << _INDEX_BITS) | index  # monotone in value
+    key.add_(~inside, alpha=_OUTSIDE)
+    return key.add_(region_min < -r, alpha=_INVALID)
+
+
+def _argmin3(v: Tensor) -> tuple[Tensor, Tensor]:
+    """Minimum over dim 0 (size 3) of ``v`` and a float one-hot mask ``(3, ...)`` of the
+    first entry attaining it."""
+    v0, v1, v2 = v.unbind(0)
+    first = (v0 <= v1) & (v0 <= v2)
+    second = ~first & (v1 <= v2)
+    onehot = torch.stack([first, second, ~(first | second)]).to(v.dtype)
+    return v.amin(0), onehot
+
+
+def _segments(l: Tensor, c: Tensor, h: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Signed squared distances from edge terms stacked on dim 0 (size 3).
+
+    With ``ex_k = relu(|c_k| - h_k)`` the squared distance to edge segment ``k`` is
+    ``seg_k = l_k ** 2 + ex_k ** 2``; the signed squared distance to the face is
+    ``d = s * min_k seg_k`` with ``s = -1`` inside (every ``l_k > 0``), else ``+1``.
 
     Args:
         l: signed distances to the edges' lines (positive inside).
         c: positions along the edges (0 at their midpoints).
-        h: half edge lengths.
+        h: half edge lengths (broadcastable).
 
     Returns:
-        ``d (..., n)``: ``-min(l) ** 2`` inside (every ``l > 0``), else the squared
-        distance to the nearest edge segment ``min(l ** 2 + relu(|c| - h) ** 2)``;
-        ``edge (..., n)`` long: the edge that attains it; ``grad (..., n, 3)``: the
-        derivatives of ``d`` with respect to that edge's ``l``, ``c`` and ``h``.
+        ``d``, ``s``, ``ex (3, ...)`` and the one-hot ``(3, ...)`` of the nearest edge.
     """
-    ex = (c.abs() - h).clamp_min(0)
-    seg = l * l + ex * ex
+    ex = (c.abs() - h).clamp_min_(0)
+    dmin, onehot = _argmin3(torch.addcmul(ex * ex, l, l))
+    s = torch.copysign(torch.ones_like(dmin), -l.amin(0))
+    return dmin * s, s, ex, onehot
 
-    def argmin3(v):  # min over the 3 edges and which one, by elementwise steps
-        v0, v1, v2 = v.unbind(-2)
-        first = v1 < v0
-        low = torch.minimum(v0, v1)
-        last = v2 < low
-        return torch.minimum(low, v2), torch.where(last, 2, first.long())
 
-    d_out, k_out = argmin3(seg)
-    m, k_in = argmin3(l)
-    inside = m > 0
-    d = torch.where(inside, -m * m, d_out)
-    edge = torch.where(inside, k_in, k_out)
-    pick = edge.unsqueeze(-2)
-    le, exe = l.gather(-2, pick).squeeze(-2), ex.gather(-2, pick).squeeze(-2)
-    se = c.gather(-2, pick).squeeze(-2).sign()
-    out = (~inside).to(l.dtype)
-    grad = torch.stack([(2 * out - 1) * 2 * le, out * 2 * exe * se, -out * 2 * exe], dim=-1)
-    return d, edge, grad
+class _Setup(NamedTuple):
+    """What every chunk of one call reads.
+
+    ``bins``; ``coef (10, B F + 1, 3)``: coefficients of the bevels (3), line distances
+    (3), positions along the edges (3) and depth; ``sizes (8, B F + 1)``: half lengths
+    (3), heights (3), lowest and highest corner depth; row ``B F`` is the padding face;
+    ``local (3, T * T)``: pixel offsets ``[dx; dy; 1]`` from a tile's first pixel.
+    """
+
+    bins: _Bins
+    coef: Tensor
+    sizes: Tensor
+    local: Tensor
+
+
+def _setup(t: FaceTables, g: _Grid) -> _Setup:
+    pad_line = _padded(t.line, 0.0)
+    pad_line[-1, :, 2] = -_FAR
+    coef = torch.cat([_padded(t.bevel, 0.0), pad_line, _padded(t.along, 0.0),
+                      _padded(t.depth, 0.0)[:, None]], dim=1).transpose(0, 1).contiguous()
+    zc = _padded(t.corner_depth, 0.0)
+    sizes = torch.cat([_padded(t.half, 0.0), _padded(t.height, 1.0),
+                       zc.amin(1, keepdim=True), zc.amax(1, keepdim=True)], dim=1).t().contiguous()
+    p = torch.arange(g.T * g.T, device=coef.device)
+    local = torch.stack([(p % g.T).to(coef.dtype) * (2.0 / g.W),
+                         (p // g.T).to(coef.dtype) * (2.0 / g.H), torch.ones_like(coef[0, :1, 0]).expand(p.shape[0])])
+    return _Setup(_bin_faces(t, g), coef, sizes, local)
+
+
+def _affine(su: _Setup, plan: _Plan, channels: slice) -> Tensor:
+    """The affine functions ``coef[channels]`` at every pixel of the plan's tiles for each
+    of their candidates: ``(n_channels, C, M, T * T)`` (one matmul in tile-local
+    coordinates)."""
+    C, M = plan.cand.shape
+    cf = su.coef[channels].index_select(1, plan.cand.flatten()).view(-1, C, M, 3)
+    a, b = cf[..., 0], cf[..., 1]
+    base = torch.addcmul(torch.addcmul(cf[..., 2], a, plan.x0), b, plan.y0)
+    return (torch.stack([a, b, base], dim=-1).view(-1, 3) @ su.local).view(-1, C, M, su.local.shape[1])
+
+
+def _affine_grad(w: Tensor, plan: _Plan, su: _Setup) -> Tensor:
+    """Transpose of :func:`_affine`: ``w (n, C, M, T * T)`` to the gradient ``(3, n, C, M)``
+    of the coefficient triples ``(a, b, c)`` of ``sum(w * (a x + b y + c))``."""
+    n, C, M, P = w.shape
+    s = (w.reshape(-1, P) @ su.local.t()).view(n, C, M, 3)  # sums of w dx, w dy, w
+    return torch.stack([torch.addcmul(s[..., 0], plan.x0, s[..., 2]),
+                        torch.addcmul(s[..., 1], plan.y0, s[..., 2]), s[..., 2]])
 
 
 class _Chunk(NamedTuple):
-    """What the backward pass needs of one chunk of tiles; ``(C * T * T, K)`` rows.
+    """What the backward pass needs of one chunk of fragments ``(C, kk, T * T)``.
 
-    ``pixels``: flat pixel index into ``(B, Hp, Wp)`` of each row; ``edge``: int32
-    ``face * 3 + edge`` (flat face, padding face for empty slots) of the edge nearest to
-    the pixel; ``dist_grad``: ``(.., K, 3)`` derivatives of ``dists`` with respect to that
-    edge's line distance, position along it and half length (zero for empty slots).
+    ``edge``: flat index ``face * 3 + k`` of the edge that sets ``dists`` (the padding face
+    for empty slots); ``dist_grad (3, C, kk, T * T)``: derivatives of ``dists`` with
+    respect to that edge's line distance, position along it and half length (zero for
+    empty slots); ``zsrc`` int8: which of the face's plane (0), lowest corner (1) or
+    highest corner (2) sets ``zbuf``.
     """
 
-    pixels: Tensor
     edge: Tensor
     dist_grad: Tensor
+    zsrc: Tensor
 
 
 class _Rasterize(torch.autograd.Function):
     """Selection and values in ``forward``; the analytic gradient in ``backward``."""
 
     @staticmethod
-    def forward(ctx, line, along, half, height, depth, tables: FaceTables, g: _Grid):
+    def forward(ctx, line, along, half, height, depth, corner_depth, tables: FaceTables,
+                g: _Grid):
         B, F, K, P = g.B, g.F, g.K, g.T * g.T
         dev, dt = line.device, line.dtype
-        bins = _bin_faces(tables, g)
+        su = _setup(tables, g)
         sink = B * F
-        pad_line = _padded(line, 0.0)
-        pad_line[sink, :, 2] = -_FAR
-        # (B F + 1, 3, 10): coefficients of the bevels (3), line distances (3), positions
-        # along the edges (3) and depth, in the order the matmul below wants.
-        coef = torch.cat([_padded(tables.bevel, 0.0), pad_line, _padded(along, 0.0),
-                          _padded(depth, 0.0)[:, None]], dim=1).transpose(1, 2).contiguous()
-        sizes = torch.cat([_padded(half, 0.0), _padded(height, 1.0)], dim=1)  # (B F + 1, 6)
-
-        flat_shape = (B * g.Hp * g.Wp, K)
-        pix_to_face = torch.full(flat_shape, -1, dtype=torch.long, device=dev)
-        zbuf = torch.full(flat_shape, -1.0, dtype=dt, device=dev)
-        dists = torch.full(flat_shape, -1.0, dtype=dt, device=dev)
-        bary = torch.full(flat_shape + (3,), -1.0, dtype=dt, device=dev)
+        # Tile-major buffers ([3,] tiles, K, T * T), turned into images at the end.
+        pix_to_face = torch.empty((g.tiles, K, P), dtype=torch.long, device=dev)
+        zbuf = torch.empty((g.tiles, K, P), dtype=dt, device=dev)
+        dists = torch.empty((g.tiles, K, P), dtype=dt, device=dev)
+        bary = torch.empty((3, g.tiles, K, P), dtype=dt, device=dev)
+        for buf in (pix_to_face, zbuf, dists):
+            buf.index_fill_(0, su.bins.empty, -1)
+        bary.index_fill_(1, su.bins.empty, -1)
         saved = []
-        for tiles, width in bins.chunks:
-            C, M = tiles.shape[0], width
-            col = torch.arange(M, device=dev)
-            slot = (bins.start[tiles][:, None] + col).clamp_max(max(bins.face.shape[0] - 1, 0))
-            cand = torch.where(col < bins.count[tiles][:, None], bins.face[slot], sink)  # (C, M)
-            flat, x, y = _tile_pixels(tiles, g, dt)
-            xy1 = torch.stack([x, y, torch.ones_like(x)], dim=-1)  # (C, P, 3)
-            vals = torch.bmm(xy1, coef[cand].permute(0, 2, 3, 1).reshape(C, 3, 10 * M))
-            vals = vals.view(C, P, 10, M)
-            # Candidates: inside the face grown by r with bevelled corners; nearest first.
-            outside = vals[:, :, :6].amin(2) < -g.r
-            key = torch.add(vals[:, :, 9], outside, alpha=_FAR)  # (C, P, M)
+        for plan in su.bins.plans:
+            C, M = plan.cand.shape
+            vals = _affine(su, plan, slice(0, 10))  # (10, C, M, P)
+            line_min = vals[3:6].amin(0)
+            key = _order_key(line_min, torch.minimum(vals[0:3].amin(0), line_min), vals[9],
+                             torch.arange(M, device=dev)[:, None], g.r)
             kk = min(K, M)
-            kz, ki = key.topk(kk, dim=-1, largest=False, sorted=True)  # (C, P, kk)
-            hit = kz < _FAR / 2
-            f = torch.where(hit, cand[:, None, :].expand(C, P, M).gather(2, ki), sink)
-            lc = vals[:, :, 3:9].gather(3, ki[:, :, None].expand(C, P, 6, kk))
-            hh = sizes[cand].transpose(1, 2)[:, None].expand(C, P, 6, M)
-            hh = hh.gather(3, ki[:, :, None].expand(C, P, 6, kk))  # (C, P, 6, kk)
-            dk, e, grad = _dist_terms(lc[:, :, 0:3], lc[:, :, 3:6], hh[:, :, 0:3])
-            grad = grad * hit[..., None]
-            bk = (lc[:, :, 0:3] / hh[:, :, 3:6]).transpose(2, 3)  # (C, P, kk, 3)
-
-            flat = flat.flatten()
-            local = f - (tiles // (g.ty * g.tx) * F)[:, None, None]
-            pix_to_face[flat, :kk] = torch.where(hit, local, -1).view(-1, kk)
-            zbuf[flat, :kk] = torch.where(hit, kz, -1.0).view(-1, kk)
-            dists[flat, :kk] = torch.where(hit, dk, -1.0).view(-1, kk)
-            bary[flat, :kk] = torch.where(hit[..., None], bk, -1.0).view(-1, kk, 3)
-            saved.append(_Chunk(flat, (f * 3 + e).view(-1, kk), grad.view(-1, kk, 3)))
-        ctx.g = g
-        ctx.chunks = saved
+            kz, ki = key.topk(kk, dim=1, largest=False, sorted=True)  # (C, kk, P)
+            hit = kz < _INVALID // 2
+            f = torch.where(hit, plan.cand.gather(1, ki.view(C, kk * P)).view(C, kk, P), sink)
+            got = vals[3:10].gather(2, ki[None].expand(7, C, kk, P))  # (7, C, kk, P)
+            sz = su.sizes.index_select(1, f.flatten()).view(8, C, kk, P)
+            l, c, zp = got[0:3], got[3:6], got[6]
+            dk, s, ex, onehot = _segments(l, c, sz[0:3])
+            edge = (onehot[1] + 2 * onehot[2]).long()
+            ds = 2 * s * hit
+            grad = torch.stack([ds * (onehot * l).sum(0),
+                                ds * (onehot * ex * c.sign()).sum(0),
+                                -ds * (onehot * ex).sum(0)])
+            zk = torch.minimum(torch.maximum(zp, sz[6]), sz[7])
+            zsrc = (zp < sz[6]).to(torch.int8) + 2 * (zp > sz[7]).to(torch.int8)
+            bk = l / sz[3:6]
+            if kk < K:
+                pad = (0, 0, 0, K - kk)
+                f = torch.nn.functional.pad(f, pad, value=sink)
+                dk, zk, bk = (torch.nn.functional.pad(q, pad) for q in (dk, zk, bk))
+                hit = torch.nn.functional.pad(hit, pad, value=False)
+            b = (plan.tiles // (g.ty * g.tx) * F)[:, None, None]
+            pix_to_face.index_copy_(0, plan.tiles, torch.where(hit, f - b, -1))
+            zbuf.index_copy_(0, plan.tiles, torch.where(hit, zk, -1.0))
+            dists.index_copy_(0, plan.tiles, torch.where(hit, dk, -1.0))
+            bary.index_copy_(1, plan.tiles, torch.where(hit, bk, -1.0))
+            saved.append(_Chunk(f[:, :kk] * 3 + edge, grad, zsrc))
+        ctx.g, ctx.su, ctx.chunks = g, su, saved
         ctx.set_materialize_grads(False)
-        ctx.save_for_backward(height, pix_to_face, bary)
-        H, W = g.H, g.W
-        shape = (B, g.Hp, g.Wp, K)
-        out = (pix_to_face.view(shape)[:, :H, :W], bary.view(shape + (3,))[:, :H, :W],
-               zbuf.view(shape)[:, :H, :W], dists.view(shape)[:, :H, :W])
+        ctx.save_for_backward(height, corner_depth, bary)
+        out = (_to_image(pix_to_face, g), _to_image(bary, g), _to_image(zbuf, g),
+               _to_image(dists, g))
         ctx.mark_non_differentiable(out[0])
         return out
 
     @staticmethod
     def backward(ctx, _g_face, g_bary, g_z, g_d):
-        height, pix_to_face, bary = ctx.saved_tensors
-        g = ctx.g
-        B, F, K, H, W = g.B, g.F, g.K, g.H, g.W
-        dt, sink = height.dtype, B * F
-
-        def flat_grad(gr, tail=()):
-            if gr is None:
-                return None
-            if g.Hp != H or g.Wp != W:
-                out = gr.new_zeros((B, g.Hp, g.Wp, K) + tail)
-                out[:, :H, :W] = gr
-                gr = out
-            return gr.reshape((-1, K) + tail)
-
-        g_bary, g_z, g_d = flat_grad(g_bary, (3,)), flat_grad(g_z), flat_grad(g_d)
+        height, corner_depth, bary = ctx.saved_tensors
+        g, su = ctx.g, ctx.su
+        B, F, P = g.B, g.F, g.T * g.T
+        sink = B * F
+        g_bary, g_z, g_d = (None if q is None else _to_tiles(q, g) for q in (g_bary, g_z, g_d))
         p_height = _padded(height, 1.0)
-        # Per (face, edge): line coef (3), along coef (3), half, from dists; per face:
-        # line coef (3 x 3), height (3) and depth coef (3), from bary and zbuf. One flat
-        # accumulator per column: 1-D index_add_ is much faster than a 2-D one on CPU.
-        acc_edge = height.new_zeros(7, (sink + 1) * 3)
-        acc_face = height.new_zeros(15, sink + 1)
-        for ch in ctx.chunks:
+        zc = _padded(corner_depth, 0.0)
+        z_arg = torch.stack([zc.argmin(1), zc.argmax(1)], dim=1)  # (B F + 1, 2)
+        # Flat accumulators (one 1-D index_add_ per chunk is much faster than 2-D ones):
+        # per (face, edge) 7 columns: line and along coefficient triples and half length;
+        # per face 15 columns: barycentric line triples (3 x 3), heights (3) and depth
+        # triple (3); per (face, corner) the corner depth.
+        n_edge = (sink + 1) * 3
+        acc_edge = height.new_zeros(7 * n_edge)
+        acc_face = height.new_zeros(15 * (sink + 1))
+        acc_corner = height.new_zeros(n_edge)
+        col7 = torch.arange(7, device=height.device)[:, None] * n_edge
+        col15 = torch.arange(15, device=height.device)[:, None] * (sink + 1)
+        for plan, ch in zip(su.bins.plans, ctx.chunks):
             kk = ch.edge.shape[1]
-            j = ch.pixels % g.Wp
-            i = ch.pixels // g.Wp % g.Hp
-            x = ((j.to(dt) + 0.5) * (2.0 / W) - 1)[:, None]  # (N, 1)
-            y = ((i.to(dt) + 0.5) * (2.0 / H) - 1)[:, None]
+            x = plan.x0[:, :, None] + su.local[0]  # (C, 1, P)
+            y = plan.y0[:, :, None] + su.local[1]
             if g_d is not None:
-                idx = ch.edge.flatten()
-                w = g_d[ch.pixels, :kk][..., None] * ch.dist_grad  # (N, kk, 3)
-                wl, wc, wh = w.unbind(-1)
-                for col, val in enumerate((wl * x, wl * y, wl, wc * x, wc * y, wc, wh)):
-                    acc_edge[col].index_add_(0, idx, val.flatten())
-            if g_bary is not None or g_z is not None:
-                idx = (ch.edge // 3).flatten()
-                cols = []
-                if g_bary is not None:
-                    f = idx.view(-1, kk)
-                    q = g_bary[ch.pixels, :kk] / p_height[f]  # (N, kk, 3)
-                    qb = -q * bary[ch.pixels, :kk]
-                    for k in range(3):
-                        cols += [(k * 4 + 0, q[..., k] * x), (k * 4 + 1, q[..., k] * y),
-                                 (k * 4 + 2, q[..., k]), (k * 4 + 3, qb[..., k])]
-                if g_z is not None:
-                    w = g_z[ch.pixels, :kk]
-                    cols += [(12, w * x), (13, w * y), (14, w)]
-                for col, val in cols:
-                    acc_face[col].index_add_(0, idx, val.flatten())
-        acc_edge = acc_edge.t().reshape(sink + 1, 3, 7)[:sink]
-        acc_face = acc_face.t()[:sink]
+                w = g_d.index_select(0, plan.tiles)[:, :kk] * ch.dist_grad  # (3, C, kk, P)
+                wl, wc, wh = w.unbind(0)
+                vals = torch.stack([wl * x, wl * y, wl, wc * x, wc * y, wc, wh]).view(7, -1)
+                acc_edge.index_add_(0, (ch.edge.view(1, -1) + col7).flatten(), vals.flatten())
+            if g_bary is None and g_z is None:
+                continue
+            f = ch.edge // 3
+            cols = []
+            if g_bary is not None:
+                q = g_bary.index_select(1, plan.tiles)[:, :, :kk] / p_height.index_select(
+                    0, f.flatten()).t().view(3, *f.shape)  # (3, C, kk, P)
+                qb = -q * bary.index_select(1, plan.tiles)[:, :, :kk]
+                for k in range(3):
+                    cols += [q[k] * x, q[k] * y, q[k], qb[k]]
+            else:
+                cols += [torch.zeros_like(f, dtype=height.dtype)] * 12
+            if g_z is not None:
+                w = g_z.index_select(0, plan.tiles)[:, :kk]
+                plane = w * (ch.zsrc == 0)
+                cols += [plane * x, plane * y, plane]
+                corner = z_arg[f, (ch.zsrc.long() - 1).clamp_min(0)]
+                acc_corner.index_add_(0, (f * 3 + corner).flatten(), (w * (ch.zsrc > 0)).flatten())
+            else:
+                cols += [torch.zeros_like(f, dtype=height.dtype)] * 3
+            vals = torch.stack(cols).view(15, -1)
+            acc_face.index_add_(0, (f.view(1, -1) + col15).flatten(), vals.flatten())
+        acc_edge = acc_edge.view(7, sink + 1, 3)[:, :sink]  # (7, B F, 3 edges)
+        acc_face = acc_face.view(15, sink + 1)[:, :sink]
         shape = (B, F, 3)
-        gf = acc_face[:, :12].view(sink, 3, 4)
-        g_line = (acc_edge[..., :3] + gf[..., :3]).view(shape + (3,))
-        g_along = acc_edge[..., 3:6].reshape(shape + (3,))
-        g_half = acc_edge[..., 6].reshape(shape)
-        g_height = gf[..., 3].reshape(shape)
-        g_depth = acc_face[:, 12:].reshape(shape)
-        return g_line, g_along, g_half, g_height, g_depth, None, None
+        gl = acc_face[:12].view(3, 4, sink).permute(2, 0, 1)  # (B F, 3 edges, 4)
+        g_line = (acc_edge[0:3].permute(1, 2, 0) + gl[..., :3]).reshape(shape + (3,))
+        g_along = acc_edge[3:6].permute(1, 2, 0).reshape(shape + (3,))
+        g_half = acc_edge[6].reshape(shape)
+        g_height = gl[..., 3].reshape(shape)
+        g_depth = acc_face[12:].t().reshape(shape)
+        g_corner = acc_corner.view(sink + 1, 3)[:sink].reshape(shape)
+        return g_line, g_along, g_half, g_height, g_depth, g_corner, None, None
+
+
+class _SoftSilhouette(torch.autograd.Function):
+    """The soft silhouette over every face within the blur radius, fused with selection:
+    the faces with ``d <= r ** 2`` each leave a pixel empty with probability
+    ``q = sigmoid(d / sigma)``, and ``alpha = 1 - prod q``."""
+
+    @staticmethod
+    def forward(ctx, line, along, half, tables: FaceTables, g: _Grid, sigma: float):
+        su = _setup(tables, g)
+        r2 = g.r * g.r
+        empty = line.new_ones(g.tiles, g.T * g.T)  # prod of q
+        for plan in su.bins.plans:
+            C, M = plan.cand.shape
+            vals = _affine(su, plan, slice(3, 9))  # (6, C, M, P)
+            l, c = vals[:3], vals[3:]
+            h = su.sizes[:3].index_select(1, plan.cand.flatten()).view(3, C, M, 1)
+            ex = c.abs_().sub_(h).clamp_min_(0)
+            d = torch.copysign(torch.addcmul(ex.mul_(ex), l, l).amin(0), -l.amin(0))
+            q = torch.sigmoid((d * (1 / sigma)).clamp_(-_SIG_CLAMP, _SIG_CLAMP))
+            empty.index_copy_(0, plan.tiles, q.masked_fill_(d > r2, 1.0).prod(1))
+        alpha = 1 - empty
+        ctx.g, ctx.sigma, ctx.su = g, sigma, su
+        ctx.save_for_backward(alpha)
+        return _to_image(alpha[:, None], g, k=1)[..., 0]
+
+    @staticmethod
+    def backward(ctx, g_alpha):
+        (alpha,) = ctx.saved_tensors
+        g, sigma, su = ctx.g, ctx.sigma, ctx.su
+        sink, r2 = g.B * g.F, g.r * g.r
+        # d alpha / d d_m = -(1 - alpha) (1 - q_m) / sigma.
+        w_pix = _to_tiles(g_alpha[..., None], g, k=1)[:, 0] * (alpha - 1) * (1 / sigma)
+        n_edge = (sink + 1) * 3
+        acc = alpha.new_zeros(7 * n_edge)  # per (face, edge): line, along triples, half
+        col7 = torch.arange(7, device=alpha.device)[:, None, None, None] * n_edge
+        edges = torch.arange(3, device=alpha.device)[:, None, None]
+        for plan in su.bins.plans:
+            C, M = plan.cand.shape
+            vals = _affine(su, plan, slice(3, 9))
+            l, c = vals[:3], vals[3:]
+            h = su.sizes[:3].index_select(1, plan.cand.flatten()).view(3, C, M, 1)
+            d, s, ex, onehot = _segments(l, c, h)
+            q = torch.sigmoid((d * (1 / sigma)).clamp_(-_SIG_CLAMP, _SIG_CLAMP))
+            w = w_pix.index_select(0, plan.tiles)[:, None] * (1 - q.masked_fill_(d > r2, 1.0))
+            e = onehot.mul_(2 * w * s)  # d loss / d seg_k, (3, C, M, P)
+            wx = ex.mul_(e)  # d loss / d |c_k| = -d loss / d h_k
+            grads = _affine_grad(torch.cat([l * e, wx * c.sign()]), plan, su)  # (3, 6, C, M)
+            grads = grads.view(3, 2, 3, C, M).transpose(0, 1).reshape(6, 3, C, M)
+            vals = torch.cat([grads, -wx.sum(-1)[None]])  # (7 columns, 3 edges, C, M)
+            idx = plan.cand[None] * 3 + edges  # (3, C, M)
+            acc.index_add_(0, (idx[None] + col7).flatten(), vals.flatten())
+        acc = acc.view(7, sink + 1, 3)[:, :sink].permute(1, 2, 0)  # (B F, 3 edges, 7)
+        shape = (g.B, g.F, 3)
+        return (acc[..., :3].reshape(shape + (3,)), acc[..., 3:6].reshape(shape + (3,)),
+                acc[..., 6].reshape(shape), None, None, None)
+
+
+def _to_image(t: Tensor, g: _Grid, k: int | None = None) -> Tensor:
+    """Tile-major ``([3,] tiles, k, T * T)`` to ``(B, H, W, k[, 3])`` (``k`` defaults to
+    ``K``)."""
+    T, k = g.T, g.K if k is None else k
+    if t.dim() == 3:
+        img = t.reshape(g.B, g.ty, g.tx, k, T, T).permute(0, 1, 4, 2, 5, 3)
+        img = img.reshape(g.B, g.ty * T, g.tx * T, k)
+    else:
+        img = t.reshape(3, g.B, g.ty, g.tx, k, T, T).permute(1, 2, 5, 3, 6, 4, 0)
+        img = img.reshape(g.B, g.ty * T, g.tx * T, k, 3)
+    return img[:, :g.H, :g.W]
+
+
+def _to_tiles(t: Tensor, g: _Grid, k: int | None = None) -> Tensor:
+    """``(B, H, W, k[, 3])`` to tile-major ``([3,] tiles, k, T * T)`` (inverse of
+    :func:`_to_image`, zero padded)."""
+    T, k = g.T, g.K if k is None else k
+    Hp, Wp = g.ty * T, g.tx * T
+    if Hp != g.H or Wp != g.W:
+        t = torch.nn.functional.pad(t, (0, 0) * (t.dim() - 3) + (0, Wp - g.W, 0, Hp - g.H))
+    if t.dim() == 4:
+        return t.reshape(g.B, g.ty, T, g.tx, T, k).permute(0, 1, 3, 5, 2, 4).reshape(
+            g.tiles, k, T * T)
+    return t.reshape(g.B, g.ty, T, g.tx, T, k, 3).permute(6, 0, 1, 3, 5, 2, 4).reshape(
+        3, g.tiles, k, T * T)
 
 
 def _grid(verts: Tensor, faces: Tensor, s: RasterSettings) -> _Grid:
     H, W = s.size
     T = s.tile_size
+    chunk = s.chunk_size or (1 << 16 if verts.device.type == "cpu" else 1 << 22)
     return _Grid(verts.shape[0], faces.shape[0], H, W, T, -(-H // T), -(-W // T),
-                 s.faces_per_pixel, s.radius, s.chunk_size)
+                 s.faces_per_pixel, s.radius, chunk)
 
 
-def _check(verts: Tensor, faces: Tensor) -> None:
+def _check(verts: Tensor, faces: Tensor) -> Tensor:
     if verts.dim() != 3 or verts.shape[-1] != 3:
         raise ValueError(f"verts must be (B, V, 3), got {tuple(verts.shape)}")
     if faces.dim() != 2 or faces.shape[-1] != 3 or faces.dtype not in (torch.int32, torch.int64):
-        raise ValueError(f"faces must be an integer (F, 3) tensor, got {tuple(faces.shape)} {faces.dtype}")
+        raise ValueError(f"faces must be an integer (F, 3) tensor, got {tuple(faces.shape)} "
+                         f"{faces.dtype}")
+    return faces.long().to(verts.device)
 
 
 def rasterize(verts: Tensor, faces: Tensor, settings: RasterSettings = RasterSettings()) -> Fragments:
-    """The ``K`` nearest faces of every pixel (tile-binned; see the module doc).
+    """The ``K`` first candidate faces of every pixel (tile-binned; see the module doc).
 
     Args:
         verts: ``(B, V, 3)`` projected vertices ``[x, y, depth]`` in NDC (x right, y
@@ -517,35 +676,60 @@ def rasterize(verts: Tensor, faces: Tensor, settings: RasterSettings = RasterSet
         settings: a :class:`RasterSettings`.
 
     Returns:
-        :class:`Fragments` with ``(B, H, W, K)`` tensors; ``bary``, ``zbuf`` and ``dists``
+        :class:`Fragments` of ``(B, H, W, K)`` tensors; ``bary``, ``zbuf`` and ``dists``
         are differentiable with respect to ``verts``.
     """
-    _check(verts, faces)
-    faces = faces.long().to(verts.device)
+    faces = _check(verts, faces)
     t = face_tables(verts, faces, settings.cull_backfaces)
-    return Fragments(*_Rasterize.apply(t.line, t.along, t.half, t.height, t.depth, t,
-                                       _grid(verts, faces, settings)))
+    return Fragments(*_Rasterize.apply(t.line, t.along, t.half, t.height, t.depth,
+                                       t.corner_depth, t, _grid(verts, faces, settings)))
+
+
+def rasterize_silhouette(verts: Tensor, faces: Tensor,
+                         settings: RasterSettings = RasterSettings()) -> Tensor:
+    """Soft silhouette ``1 - prod(1 - sigmoid(-d / sigma))`` over *every* face within the
+    blur radius of each pixel (no ``K`` limit), without materialising fragments.
+
+    It matches ``soft_silhouette(rasterize(verts, faces, settings), settings.sigma)`` when
+    ``faces_per_pixel`` covers every candidate, except for the bevelled corners' extra
+    candidates (``dists > r ** 2``, weight below ``eps``), which it leaves out; it costs
+    less than either (no top-``K`` selection, one value kept per pixel, the backward pass
+    recomputes the distances).
+
+    Args:
+        verts: ``(B, V, 3)`` projected vertices ``[x, y, depth]`` in NDC.
+        faces: ``(F, 3)`` long vertex indices shared by the batch.
+        settings: a :class:`RasterSettings` (``faces_per_pixel`` is not used).
+
+    Returns:
+        ``(B, H, W)`` silhouette in [0, 1], differentiable with respect to ``verts``.
+    """
+    faces = _check(verts, faces)
+    t = face_tables(verts, faces, settings.cull_backfaces)
+    return _SoftSilhouette.apply(t.line, t.along, t.half, t, _grid(verts, faces, settings),
+                                 float(settings.sigma))
 
 
 def rasterize_dense(verts: Tensor, faces: Tensor, settings: RasterSettings = RasterSettings(),
                     rows_per_step: int = 8) -> Fragments:
     """Reference rasteriser: every face against every pixel (tests and benchmarks only).
 
-    Same rule and outputs as :func:`rasterize`, computed directly from the corners with
+    The rule and outputs of :func:`rasterize`, computed directly from the corners with
     plain autograd (point-to-segment distances, edge-function barycentrics): the
     ``H x W x F`` selection runs without gradients, ``rows_per_step`` image rows at a
-    time, and the values of the kept faces are then recomputed with gradients.
+    time, then the values of the kept faces are recomputed with gradients.
 
     Args:
         verts: ``(B, V, 3)`` projected vertices.
         faces: ``(F, 3)`` long vertex indices.
         settings: a :class:`RasterSettings` (tiles and chunks are ignored).
-        rows_per_step: image rows per selection step (memory ``B * rows * W * F``).
+        rows_per_step: image rows per selection step (memory ``~ B * rows * W * F``).
     """
-    _check(verts, faces)
-    faces = faces.long().to(verts.device)
+    faces = _check(verts, faces)
     H, W = settings.size
     B, F, K = verts.shape[0], faces.shape[0], settings.faces_per_pixel
+    if F >= 1 << _INDEX_BITS:
+        raise ValueError(f"the dense reference takes fewer than {1 << _INDEX_BITS} faces")
     v = verts[:, faces]  # (B, F, 3, 3)
     d1, d2 = v[:, :, 1, :2] - v[:, :, 0, :2], v[:, :, 2, :2] - v[:, :, 0, :2]
     area2 = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
@@ -555,9 +739,13 @@ def rasterize_dense(verts: Tensor, faces: Tensor, settings: RasterSettings = Ras
     xs = pixel_centres(W, verts.device, verts.dtype)
     ys = pixel_centres(H, verts.device, verts.dtype)
 
+    def area2_of(q):
+        e1, e2 = q[..., 1, :] - q[..., 0, :], q[..., 2, :] - q[..., 0, :]
+        return e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
+
     def values(p, tri):
-        """Signed squared distance, barycentrics and depth of points ``p (..., 2)`` in
-        triangles ``tri (..., 3, 3)``: ``(...)``, ``(..., 3)``, ``(...)``."""
+        """Signed squared distance, barycentrics and clamped depth of points
+        ``p (..., 2)`` in triangles ``tri (..., 3, 3)``: ``(...)``, ``(..., 3)``, ``(...)``."""
         q = tri[..., :2]
         a, b = q.roll(-1, dims=-2), q.roll(-2, dims=-2)  # edge k: corner k+1 -> k+2
         e, pa = b - a, p[..., None, :] - a
@@ -568,25 +756,27 @@ def rasterize_dense(verts: Tensor, faces: Tensor, settings: RasterSettings = Ras
         area = (e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0])[..., None]
         w = cross / torch.where(area.abs() > 0, area, 1.0)
         inside = (w > 0).all(-1)
-        return torch.where(inside, -seg, seg), w, (w * tri[..., 2]).sum(-1)
+        zc = tri[..., 2]
+        z = torch.minimum(torch.maximum((w * zc).sum(-1), zc.amin(-1)), zc.amax(-1))
+        return torch.where(inside, -seg, seg), w, z
 
     def region(p, tri):
-        """Smallest of the signed distances (positive inside) from ``p (..., 2)`` to the
-        edge lines and corner bevels of ``tri (..., 3, 3)``: the candidate test is
-        ``region >= -r``."""
+        """Smallest signed distances (positive inside) from ``p (..., 2)`` to the edge
+        lines and to the corner bevels of ``tri (..., 3, 3)``, and the depth of its plane,
+        each ``(...)``."""
         q = tri[..., :2]
         a, b = q.roll(-1, dims=-2), q.roll(-2, dims=-2)
         e = b - a
         length = e.norm(dim=-1).clamp_min(1e-30)
-        e1, e2 = q[..., 1, :] - q[..., 0, :], q[..., 2, :] - q[..., 0, :]
-        sign = torch.where(e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0] < 0, -1.0, 1.0)
+        sign = torch.where(area2_of(q) < 0, -1.0, 1.0)
         pa = p[..., None, :] - a
         lines = sign[..., None] * (e[..., 0] * pa[..., 1] - e[..., 1] * pa[..., 0]) / length
         u = e / length[..., None]
         out = u.roll(-1, dims=-2) - u.roll(-2, dims=-2)
         out = out / out.norm(dim=-1, keepdim=True).clamp_min(1e-30)
         bevels = -((p[..., None, :] - q) * out).sum(-1)
-        return torch.minimum(lines.amin(-1), bevels.amin(-1))
+        w = lines / (area2_of(q).abs()[..., None] / length)
+        return lines.amin(-1), bevels.amin(-1), (w * tri[..., 2]).sum(-1)
 
     chosen = []
     with torch.no_grad():
@@ -594,10 +784,12 @@ def rasterize_dense(verts: Tensor, faces: Tensor, settings: RasterSettings = Ras
             yy = ys[i0:i0 + rows_per_step]
             p = torch.stack(torch.broadcast_tensors(xs[None, :], yy[:, None]), -1)  # (h, W, 2)
             p, tri = p[None, :, :, None], v[:, None, None]
-            valid = (region(p, tri) >= -settings.radius) & keep[:, None, None]  # (B, h, W, F)
-            key = torch.where(valid, values(p, tri)[2], math.inf)
+            line_min, bevel_min, z = region(p, tri)  # (B, h, W, F)
+            bevel_min = torch.where(keep[:, None, None], bevel_min, -math.inf)
+            key = _order_key(line_min, torch.minimum(line_min, bevel_min), z,
+                             torch.arange(F, device=verts.device), settings.radius)
             kz, ki = key.topk(min(K, F), dim=-1, largest=False, sorted=True)
-            chosen.append(torch.where(kz < math.inf, ki, -1))
+            chosen.append(torch.where(kz < _INVALID // 2, ki, -1))
     pix_to_face = torch.cat(chosen, dim=1)
     if pix_to_face.shape[-1] < K:
         pix_to_face = torch.cat([pix_to_face, pix_to_face.new_full(
@@ -608,3 +800,5 @@ def rasterize_dense(verts: Tensor, faces: Tensor, settings: RasterSettings = Ras
     d, w, z = values(p, tri)
     return Fragments(pix_to_face, torch.where(hit[..., None], w, -1.0),
                      torch.where(hit, z, -1.0), torch.where(hit, d, -1.0))
+
+
