@@ -291,8 +291,8 @@ def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
     lt = torch.stack([a * (2.0 * T / W), b * (2.0 * T / H), c], dim=0).index_select(1, face)
     reach = torch.addcmul(torch.addcmul(lt[2], lt[0], tx[:, None].to(dt)), lt[1], ty[:, None].to(dt))
     hit = (reach >= -g.r).all(dim=-1)
-    key = torch.where(hit, (face // F) * (g.ty * g.tx) + ty * g.tx + tx, g.tiles)
-    key, order = torch.sort(key, stable=True)
+    key = torch.where(hit, (face // F) * (g.ty * g.tx) + ty * g.tx + tx, g.tiles).int()
+    key, order = torch.sort(key, stable=True)  # int32 sorts about twice as fast as int64
     face = face.index_select(0, order)
     count = torch.bincount(key, minlength=g.tiles + 1)[:g.tiles]
     start = torch.cumsum(count, 0) - count

@@ -1,0 +1,174 @@
+"""Silhouettes and textured images from rasterised fragments.
+
+Conventions are those of :mod:`cmr_cli.render.raster`: vertices projected to NDC
+(x right, y down, smaller depth nearer), images ``(B, C, H, W)`` with pixel ``(i, j)``
+centred at ``((j + 0.5) / W * 2 - 1, (i + 0.5) / H * 2 - 1)``.
+
+Colour (:func:`render_textured`) comes from the *front* face: the first fragment of a
+pixel, which is the nearest face covering the pixel centre when there is one (fragments
+list covering faces first). Its barycentrics, clipped to the face, interpolate the
+face's corner UVs, and :func:`cmr_cli.mesh.sample_uv_texture` reads the UV image there.
+The colour is composited over the background with the silhouette as alpha; with the soft
+silhouette the vertices also get gradients from the image at the outline, and with any
+alpha through the interpolated UVs.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..mesh import sample_uv_texture
+from .raster import Fragments, RasterSettings, rasterize, rasterize_silhouette
+
+__all__ = ["soft_silhouette", "hard_silhouette", "render_silhouette", "RenderResult",
+           "render_textured"]
+
+_SIG_CLAMP = 40.0  # |d / sigma| beyond this changes sigmoid by under exp(-40)
+
+
+def soft_silhouette(fragments: Fragments, sigma: float = 1e-4) -> Tensor:
+    """Soft silhouette ``1 - prod_k (1 - sigmoid(-d_k / sigma))`` over the ``K`` fragments.
+
+    Args:
+        fragments: :class:`Fragments` of ``(B, H, W, K)`` tensors.
+        sigma: sharpness in squared NDC distance (use the rasteriser's
+            ``RasterSettings.sigma``, which set its blur radius).
+
+    Returns:
+        ``(B, H, W)`` in [0, 1], differentiable through ``fragments.dists``.
+    """
+    x = (fragments.dists * (1.0 / sigma)).clamp(-_SIG_CLAMP, _SIG_CLAMP)
+    keep = torch.where(fragments.pix_to_face >= 0, torch.sigmoid(x), 1.0)  # 1 - p
+    return 1 - keep.prod(dim=-1)
+
+
+def hard_silhouette(fragments: Fragments) -> Tensor:
+    """``(B, H, W)`` float mask, 1 where some face covers the pixel centre (the first
+    fragment is a covering face, ``dists <= 0``); not differentiable."""
+    first = fragments.pix_to_face[..., 0] >= 0
+    return (first & (fragments.dists[..., 0] <= 0)).to(fragments.dists.dtype)
+
+
+def render_silhouette(verts: Tensor, faces: Tensor,
+                      settings: RasterSettings = RasterSettings()) -> Tensor:
+    """Soft silhouettes of projected meshes, over every face within the blur radius.
+
+    Args:
+        verts: ``(B, V, 3)`` projected vertices ``[x, y, depth]`` in NDC.
+        faces: ``(F, 3)`` long vertex indices shared by the batch (any winding).
+        settings: a :class:`RasterSettings`; ``sigma`` and the blur radius matter,
+            ``faces_per_pixel`` does not (see :func:`rasterize_silhouette`, the fused
+            rasteriser this calls).
+
+    Returns:
+        ``(B, H, W)`` in [0, 1], differentiable with respect to ``verts``.
+    """
+    return rasterize_silhouette(verts, faces, settings)
+
+
+class RenderResult(NamedTuple):
+    """What :func:`render_textured` returns.
+
+    Attributes:
+        image: ``(B, C, H, W)`` colour composited over the background.
+        alpha: ``(B, H, W)`` the silhouette used as alpha (soft or hard).
+        depth: ``(B, H, W)`` depth of the front face where a face covers the pixel, 0
+            elsewhere.
+        normals: ``(B, 3, H, W)`` unit normals in the projected frame (x right, y down,
+            z away from the camera), turned towards the camera; 0 where no face covers
+            the pixel.
+        fragments: the :class:`Fragments` the image was shaded from.
+    """
+
+    image: Tensor
+    alpha: Tensor
+    depth: Tensor
+    normals: Tensor
+    fragments: Fragments
+
+
+def _gather_faces(values: Tensor, face: Tensor) -> Tensor:
+    """Per-face data ``values (B, F, ...)`` at ``face (B, H, W)`` (``-1`` reads face 0):
+    ``(B, H, W, ...)``."""
+    B, H, W = face.shape
+    idx = face.clamp_min(0).reshape(B, H * W)
+    out = values.gather(1, idx.view(B, H * W, *([1] * (values.dim() - 2))).expand(
+        B, H * W, *values.shape[2:]))
+    return out.view(B, H, W, *values.shape[2:])
+
+
+def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Tensor,
+                    settings: RasterSettings = RasterSettings(),
+                    background: tuple[float, ...] | Tensor = (1.0, 1.0, 1.0),
+                    shading: str = "none", light_dir: tuple[float, float, float] = (0.0, -1.0, -1.0),
+                    ambient: float = 0.5, alpha: str = "soft") -> RenderResult:
+    """Render meshes textured by a UV image.
+
+    Args:
+        verts: ``(B, V, 3)`` projected vertices ``[x, y, depth]`` in NDC.
+        faces: ``(F, 3)`` long vertex indices shared by the batch.
+        face_uvs: ``(F, 3, 2)`` per-corner UVs in [-1, 1] (``u`` along the texture's
+            width, may pass 1 at the seam: it wraps), e.g. ``SymmetricMesh.face_uvs``.
+        texture: ``(B, C, Huv, Wuv)`` UV images.
+        settings: a :class:`RasterSettings`.
+        background: ``C`` floats or a ``(C,)`` / ``(B, C, H, W)`` tensor.
+        shading: ``"none"`` (texture only), ``"flat"`` (face normals) or ``"lambert"``
+            (interpolated vertex normals, which need outward winding); both shadings are
+            ``ambient + (1 - ambient) * max(0, n . l)``, two-sided, for previews.
+        light_dir: direction towards the light in the projected frame (x right, y down,
+            z away from the camera); the default lights from above the camera.
+        ambient: ambient share of the shading.
+        alpha: ``"soft"`` (:func:`soft_silhouette` of the fragments, differentiable in
+            the vertices) or ``"hard"`` (:func:`hard_silhouette`).
+
+    Returns:
+        A :class:`RenderResult`; ``image`` is differentiable with respect to ``texture``
+        and ``verts``.
+    """
+    if shading not in ("none", "flat", "lambert"):
+        raise ValueError(f"shading must be 'none', 'flat' or 'lambert', got {shading!r}")
+    if alpha not in ("soft", "hard"):
+        raise ValueError(f"alpha must be 'soft' or 'hard', got {alpha!r}")
+    faces = faces.long().to(verts.device)
+    B, C = texture.shape[:2]
+    if texture.shape[0] != verts.shape[0]:
+        raise ValueError(f"texture batch {texture.shape[0]} != verts batch {verts.shape[0]}")
+    frags = rasterize(verts, faces, settings)
+    H, W = frags.pix_to_face.shape[1:3]
+    face = frags.pix_to_face[..., 0]  # (B, H, W) front face
+    covered = (face >= 0) & (frags.dists[..., 0] <= 0)
+    bary = frags.bary[..., 0, :].clamp_min(0)
+    bary = bary / bary.sum(-1, keepdim=True).clamp_min(1e-12)  # clipped to the face
+    uvs = face_uvs.to(verts)[face.clamp_min(0)]  # (B, H, W, 3, 2)
+    uv = (bary[..., None] * uvs).sum(-2)
+    colour = sample_uv_texture(texture, uv.reshape(B, H * W, 2)).view(B, C, H, W)
+
+    tri = verts[:, faces]  # (B, F, 3, 3)
+    n_face = F.normalize(torch.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0],
+                                     dim=-1), dim=-1)
+    if shading == "lambert":
+        from ..mesh import vertex_normals
+
+        n_corner = vertex_normals(verts, faces)[:, faces]  # (B, F, 3, 3)
+        normal = (bary[..., None] * _gather_faces(n_corner, face)).sum(-2)
+    else:
+        normal = _gather_faces(n_face, face)
+    normal = F.normalize(normal, dim=-1)
+    normal = normal * torch.where(normal[..., 2:] > 0, -1.0, 1.0)  # two-sided: face the camera
+    normal = torch.where(covered[..., None], normal, 0.0)
+    if shading != "none":
+        light = F.normalize(verts.new_tensor(light_dir), dim=0)
+        lit = ambient + (1 - ambient) * (normal * light).sum(-1).clamp_min(0)
+        colour = colour * lit[:, None]
+
+    a = soft_silhouette(frags, settings.sigma) if alpha == "soft" else hard_silhouette(frags)
+    bg = torch.as_tensor(background, dtype=colour.dtype, device=colour.device)
+    if bg.dim() == 1:
+        bg = bg.view(1, -1, 1, 1)
+    image = colour * a[:, None] + bg * (1 - a[:, None])
+    depth = torch.where(covered, frags.zbuf[..., 0], 0.0)
+    return RenderResult(image, a, depth, normal.permute(0, 3, 1, 2), frags)
