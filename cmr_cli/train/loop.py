@@ -152,8 +152,13 @@ def _float_output(out: ModelOutput) -> ModelOutput:
 
 
 def train_step(net: CMRNet, objective: Objective, optimizer: torch.optim.Optimizer, batch, opts: TrainOptions,
-               scaler=None, dt=None, timings: dict | None = None) -> StepOutcome:
-    """Forward, loss, backward and (if everything is finite) the optimiser step."""
+               scaler=None, dt=None, timings: dict | None = None, forward=None) -> StepOutcome:
+    """Forward, loss, backward and (if everything is finite on every rank) the optimiser
+    step. ``forward`` is the module to call (a DistributedDataParallel wrapper of ``net``);
+    ``terms`` and ``total`` are averaged over ranks."""
+    from .distributed import all_mean, all_true
+
+    fwd = forward or net
     def tick(name, t0):
         if timings is not None:
             if batch.image.is_cuda:
@@ -166,17 +171,19 @@ def train_step(net: CMRNet, objective: Objective, optimizer: torch.optim.Optimiz
     optimizer.zero_grad(set_to_none=True)
     if scaler is not None:
         with torch.autocast(device_type="cuda", dtype=torch.float16):
-            out = net(batch.image, texture=opts.texture)
+            out = fwd(batch.image, texture=opts.texture)
         out = _float_output(out)
     else:
-        out = net(batch.image, texture=opts.texture)
+        out = fwd(batch.image, texture=opts.texture)
     t = tick("encoder", t)
     res = objective(out, batch.image, batch.mask, batch.keypoints, batch.camera, dt)
     t = tick("losses", t)
-    terms = {k: float(v.detach()) for k, v in res.terms.items()}
-    total = float(res.total.detach())
+    names = list(res.terms)
+    vals = all_mean(torch.stack([res.terms[k].detach() for k in names] + [res.total.detach()]).float()).tolist()
+    terms = dict(zip(names, vals[:-1]))
+    total = vals[-1]
     bad = tuple(k for k, v in terms.items() if not math.isfinite(v))
-    if not math.isfinite(total):
+    if not all_true(math.isfinite(float(res.total.detach())), res.total.device) or not math.isfinite(total):
         optimizer.zero_grad(set_to_none=True)
         return StepOutcome(False, total, terms, bad or ("total",))
     if scaler is not None:
@@ -251,10 +258,13 @@ def _truncate_metrics(path: Path, step: int) -> None:
 
 
 class _Metrics:
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, enabled: bool = True):
         self.path = path
+        self.enabled = enabled
 
     def write(self, obj: dict) -> None:
+        if not self.enabled:
+            return
         with open(self.path, "a", encoding="utf-8") as f:
             f.write(json.dumps(obj, allow_nan=True) + "\n")
 
@@ -312,10 +322,19 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
     from ..data.dataset import CropDataset, collate_crops
     from ..ui import console, progress
 
+    from . import distributed as D
+
     run_dir = Path(run_dir)
+    info = D.env_info()
     check_run_dir(run_dir, resume, overwrite)
-    say = log or (lambda s: console.print(s, highlight=False))
+    main_rank = info.is_main
+    say = (log or (lambda s: console.print(s, highlight=False))) if main_rank else (lambda s: None)
     dev = resolve_device(device)
+    if info.active and dev.type == "cuda":
+        dev = torch.device(f"cuda:{info.local_rank}")
+        torch.cuda.set_device(dev)
+    D.init(info, dev)
+    D.barrier()  # every rank has checked the folder before rank 0 writes to it
 
     # ---------------------------------------------------------------- everything checked first
     ckpt = None
@@ -356,6 +375,9 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
         if list(val_data.spec.keypoints) != list(spec.keypoints):
             raise CmrError("the validation split's category differs from the training one", val_files.annotations)
 
+    if info.active and opts.batch_size % info.world:
+        raise CmrError(f"--batch-size {opts.batch_size} (the total over all processes) is not a multiple of the "
+                       f"{info.world} processes")
     torch.manual_seed(opts.seed)
     net = build_model(opts, topo, spec.num_keypoints).to(dev)
     backbone = "random"
@@ -365,6 +387,15 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
         say(f"encoder: ResNet-18 from {backbone} ({rep.loaded} tensors)")
     elif ckpt is None:
         say("encoder: ResNet-18 from random weights (no --backbone-weights given)")
+    forward = None
+    if info.active:
+        from torch.nn.parallel import DistributedDataParallel
+
+        D.sync_batchnorm(net)
+        forward = DistributedDataParallel(net, device_ids=[dev.index] if dev.type == "cuda" else None,
+                                          broadcast_buffers=False)
+        say(f"data parallel: {info.world} processes ({'nccl' if dev.type == 'cuda' else 'gloo'}), "
+            f"{opts.batch_size // info.world} images each per step")
     optimizer = torch.optim.Adam(net.parameters(), lr=opts.lr, betas=(opts.beta1, 0.999),
                                  weight_decay=opts.weight_decay)
     scaler = torch.amp.GradScaler("cuda") if (opts.amp and dev.type == "cuda") else None
@@ -409,21 +440,26 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
         say(f"training on {n} images")
 
     # ---------------------------------------------------------------- the folder
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if overwrite:
-        _clear_run(run_dir)
-    (run_dir / "vis").mkdir(exist_ok=True)
+    if main_rank:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if overwrite:
+            _clear_run(run_dir)
+        (run_dir / "vis").mkdir(exist_ok=True)
     meta_opts = {"train": opts.to_dict(), "texture_loss": opts.texture_loss, "backbone": backbone,
                  "files": {k: (str(v) if v is not None else None) for k, v in vars(files).items()},
                  "device": str(dev)}
-    if ckpt is None:
-        atomic_write_text(run_dir / "options.json", json.dumps(meta_opts, indent=2) + "\n")
-    else:
-        _truncate_metrics(run_dir / "metrics.jsonl", step)
-    metrics = _Metrics(run_dir / "metrics.jsonl")
+    if main_rank:
+        if ckpt is None:
+            atomic_write_text(run_dir / "options.json", json.dumps(meta_opts, indent=2) + "\n")
+        else:
+            _truncate_metrics(run_dir / "metrics.jsonl", step)
+    metrics = _Metrics(run_dir / "metrics.jsonl", enabled=main_rank)
     ds.build_cache()
+    D.barrier()
 
     def save(path: Path, epoch: int, batch: int, seconds: float):
+        if not main_rank:
+            return
         ts = {"epoch": epoch, "batch": batch, "step": step, "nan_skipped": nan_total, "seconds": seconds,
               "rng": _rng_state()}
         if scaler is not None:
@@ -444,7 +480,7 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
     epoch_terms: dict = {}
     val_scores = None
     epoch = start_epoch
-    bar = progress() if show_progress else None
+    bar = progress() if (show_progress and main_rank) else None
     task = bar.add_task("train", total=total_steps, completed=min(step, total_steps), info="") if bar else None
     out_say = (lambda s: bar.console.print(s, highlight=False)) if bar else say
     try:
@@ -456,6 +492,9 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                 break
             ds.set_epoch(epoch)
             batches = epoch_batches(n, opts.batch_size, opts.seed, epoch)
+            if info.active:  # this rank's contiguous part of every global batch
+                per = opts.batch_size // info.world
+                batches = [b[info.rank * per:(info.rank + 1) * per] for b in batches]
             first = start_batch if epoch == start_epoch else 0
             loader = torch.utils.data.DataLoader(ds, batch_sampler=batches[first:], collate_fn=collate_crops,
                                                  num_workers=opts.num_workers)
@@ -465,11 +504,11 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
             for bi, batch in enumerate(loader, start=first):
                 batch = batch.to(dev, non_blocking=True)
                 t0 = time.perf_counter()
-                res = train_step(net, objective, optimizer, batch, opts, scaler)
+                res = train_step(net, objective, optimizer, batch, opts, scaler, forward=forward)
                 dt_step = time.perf_counter() - t0
                 step += 1
                 steps_this_call += 1
-                images_seen += batch.image.shape[0]
+                images_seen += batch.image.shape[0] * info.world
                 if not res.applied:
                     nan_total += 1
                     consecutive_nan += 1
@@ -485,7 +524,7 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                         sums[k] = sums.get(k, 0.0) + v
                     sums["total"] = sums.get("total", 0.0) + res.total
                     count += 1
-                ips = batch.image.shape[0] / max(dt_step, 1e-9)
+                ips = batch.image.shape[0] * info.world / max(dt_step, 1e-9)
                 if bar:
                     info = (f"epoch {epoch + 1}/{opts.epochs} step {bi + 1}/{nb} {ips:5.1f} img/s "
                             f"loss {res.total:.3f} " + " ".join(f"{k} {v:.3g}" for k, v in res.terms.items()))
@@ -494,7 +533,7 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                     metrics.write({"type": "step", "step": step, "epoch": epoch + 1, "batch": bi + 1,
                                    "loss": res.total, **res.terms, "images_per_s": ips,
                                    "time": elapsed0 + time.perf_counter() - t_run,
-                                   "images": batch.index.tolist()})
+                                   "images": batch.index.tolist() if not info.active else None})
                 if step >= total_steps and bi + 1 < nb:
                     # --max-steps reached inside the epoch: keep the position and stop.
                     save(run_dir / "latest.pt", epoch, bi + 1, elapsed0 + time.perf_counter() - t_run)
@@ -515,7 +554,7 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                    "images_per_s": count * opts.batch_size / max(secs, 1e-9), "seconds": secs,
                    "time": elapsed0 + time.perf_counter() - t_run}
             done = epoch + 1
-            if val_ds is not None and (done % opts.val_every == 0 or done == opts.epochs):
+            if val_ds is not None and main_rank and (done % opts.val_every == 0 or done == opts.epochs):
                 from .evaluation import predict, score
 
                 pr = predict(net, val_ds, rend, dev, batch_size=opts.batch_size)
@@ -527,7 +566,7 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                 out_say(f"  validation: mask IoU {vp.get('mean_iou', float('nan')):.3f}, PCK@0.1 "
                         f"{vp.get('pck@0.1', float('nan')):.3f} (predicted camera)")
             metrics.write(rec)
-            if done % opts.vis_every == 0 or done == opts.epochs or done == 1:
+            if main_rank and (done % opts.vis_every == 0 or done == opts.epochs or done == 1):
                 from ..data.dataset import collate_crops as _c
                 from .vis import render_grid, save_grid
 
@@ -535,7 +574,7 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                 save_grid(run_dir / "vis" / f"epoch_{done:04d}.png", render_grid(net, vb.image, vb.mask, rend))
             save(run_dir / "latest.pt", done, 0, elapsed0 + time.perf_counter() - t_run)
             last_save = time.monotonic()
-            if done % opts.save_every == 0 or done == opts.epochs:
+            if main_rank and (done % opts.save_every == 0 or done == opts.epochs):
                 shutil.copyfile(run_dir / "latest.pt", run_dir / f".epoch_{done:04d}.pt.tmp")
                 os.replace(run_dir / f".epoch_{done:04d}.pt.tmp", run_dir / f"epoch_{done:04d}.pt")
             out_say(f"epoch {done}/{opts.epochs}: loss {epoch_terms.get('total', float('nan')):.4f} "
@@ -544,6 +583,7 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
     finally:
         if bar:
             bar.stop()
+    D.barrier()
     secs = time.perf_counter() - t_run
     epochs_done = step // nb
     return TrainResult(run_dir, epochs_done, step, epoch_terms, val_scores, elapsed0 + secs,
