@@ -1,0 +1,235 @@
+"""Correctness of the renderer: ray-cast masks, the dense reference, finite differences."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from cmr_cli.camera import euler_to_rotmat, project_with_depth, rotmat_to_quat
+from cmr_cli.mesh import symmetric_icosphere
+from cmr_cli.render import (Fragments, RasterSettings, hard_silhouette, pixel_centres,
+                            rasterize, rasterize_dense, render_silhouette, render_textured,
+                            soft_silhouette)
+
+
+def cameras(angles, scale=0.8, trans=(0.0, 0.0), dtype=torch.float64):
+    """``(N, 7)`` cameras from ``(azimuth, elevation, roll)`` triples in radians."""
+    a = torch.tensor(angles, dtype=dtype)
+    q = rotmat_to_quat(euler_to_rotmat(a[:, 0], a[:, 1], a[:, 2]))
+    n = a.shape[0]
+    return torch.cat([torch.full((n, 1), scale, dtype=dtype),
+                      torch.tensor(trans, dtype=dtype).expand(n, 2), q], dim=1)
+
+
+def project(verts: np.ndarray, cams: torch.Tensor) -> torch.Tensor:
+    """``(N, V, 3)`` projected copies of ``verts (V, 3)`` under ``cams (N, 7)``."""
+    v = torch.as_tensor(verts, dtype=cams.dtype)[None].expand(cams.shape[0], -1, -1)
+    return project_with_depth(v, cams)
+
+
+def bumpy_sphere(level=3, seed=0):
+    """A non-convex, asymmetric star-shaped mesh: the icosphere with a bumpy radius."""
+    m = symmetric_icosphere(level)
+    v = m.verts
+    rng = np.random.default_rng(seed)
+    k = rng.normal(size=(3, 3))
+    r = 1 + 0.25 * np.sin(v @ k[0] * 3) * np.cos(v @ k[1] * 2) + 0.1 * (v @ k[2])
+    return v * r[:, None], m.faces
+
+
+def meshes():
+    sphere = symmetric_icosphere(3)
+    torus = trimesh.creation.torus(0.7, 0.3)
+    box = trimesh.creation.box((1.2, 0.8, 1.0))
+    return {"icosphere": (sphere.verts, sphere.faces), "bumpy": bumpy_sphere(),
+            "torus": (np.asarray(torus.vertices), np.asarray(torus.faces)),
+            "box": (np.asarray(box.vertices), np.asarray(box.faces))}
+
+
+def raycast_mask(projected: np.ndarray, faces: np.ndarray, H: int, W: int) -> np.ndarray:
+    """``(H, W)`` bool: orthographic rays along +depth through the pixel centres that hit
+    the mesh, cast by trimesh (independent of the renderer)."""
+    mesh = trimesh.Trimesh(projected, faces, process=False)
+    xs = (np.arange(W) + 0.5) / W * 2 - 1
+    ys = (np.arange(H) + 0.5) / H * 2 - 1
+    gx, gy = np.meshgrid(xs, ys)
+    origins = np.stack([gx.ravel(), gy.ravel(), np.full(H * W, -100.0)], axis=1)
+    dirs = np.tile([0.0, 0.0, 1.0], (H * W, 1))
+    return mesh.ray.intersects_any(origins, dirs).reshape(H, W)
+
+
+def iou(a, b):
+    a, b = np.asarray(a, bool), np.asarray(b, bool)
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+VIEWS = [(0.3, 0.4, 0.1), (2.0, -0.7, 0.5), (-1.2, 1.1, -0.3)]
+
+
+@pytest.mark.parametrize("name", ["icosphere", "bumpy", "torus", "box"])
+def test_hard_silhouette_matches_raycast(name):
+    verts, faces = meshes()[name]
+    cams = cameras(VIEWS, scale=0.7, trans=(0.05, -0.03))
+    pv = project(verts, cams)
+    f = torch.as_tensor(faces)
+    hard = hard_silhouette(rasterize(pv.float(), f, RasterSettings(256, faces_per_pixel=1,
+                                                                    blur_radius=0.0)))
+    blurred = hard_silhouette(rasterize(pv.float(), f, RasterSettings(256, faces_per_pixel=4)))
+    for b in range(len(VIEWS)):
+        ref = raycast_mask(pv[b].numpy(), faces, 256, 256)
+        assert ref.sum() > 2000
+        assert iou(hard[b].numpy(), ref) >= 0.995
+        assert iou(blurred[b].numpy(), ref) >= 0.995
+
+
+def test_culling_keeps_front_faces():
+    m = symmetric_icosphere(3)
+    pv = project(m.verts, cameras(VIEWS)).float()
+    f = torch.as_tensor(m.faces)
+    s = RasterSettings(96, faces_per_pixel=2, blur_radius=0.0)
+    both = rasterize(pv, f, s)
+    front = rasterize(pv, f, RasterSettings(96, faces_per_pixel=2, blur_radius=0.0,
+                                            cull_backfaces=True))
+    # The convex closed mesh has two layers; culling leaves the nearer one.
+    assert torch.equal(hard_silhouette(both), hard_silhouette(front))
+    inside = hard_silhouette(both) > 0
+    assert torch.equal(both.pix_to_face[..., 0][inside], front.pix_to_face[..., 0][inside])
+    assert (front.pix_to_face[..., 1] == -1).all()
+    assert (both.zbuf[..., 0][inside] < both.zbuf[..., 1][inside]).all()
+
+
+def _fragments_close(a: Fragments, b: Fragments):
+    assert torch.equal(a.pix_to_face, b.pix_to_face)
+    for x, y in zip(a[1:], b[1:]):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5)
+
+
+def _random_weights(frags: Fragments, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return [torch.randn(x.shape, generator=g, dtype=x.dtype) for x in frags[1:]]
+
+
+@pytest.mark.parametrize("settings", [
+    RasterSettings((37, 45), faces_per_pixel=5, sigma=3e-4),
+    RasterSettings((32, 32), faces_per_pixel=2, blur_radius=0.0, tile_size=8),
+    RasterSettings((29, 40), faces_per_pixel=12, sigma=1e-4, cull_backfaces=True, tile_size=3),
+])
+def test_dense_reference_agrees(settings):
+    verts, faces = bumpy_sphere(level=2)
+    cams = cameras([(0.4, 0.3, 0.2), (2.5, -0.4, 1.0)], scale=0.75, trans=(0.1, 0.0))
+    pv = project(verts, cams).requires_grad_()
+    f = torch.as_tensor(faces)
+    fast, dense = rasterize(pv, f, settings), rasterize_dense(pv, f, settings)
+    assert (fast.pix_to_face >= 0).sum() > 500
+    _fragments_close(fast, dense)
+    for w, name in zip(_random_weights(fast), ("bary", "zbuf", "dists")):
+        gf, = torch.autograd.grad((getattr(fast, name) * w).sum(), pv, retain_graph=True)
+        gd, = torch.autograd.grad((getattr(dense, name) * w).sum(), pv, retain_graph=True)
+        scale = gd.abs().max()
+        assert scale > 0, name
+        torch.testing.assert_close(gf, gd, rtol=1e-4, atol=1e-4 * scale)
+
+
+def _dense_soft_silhouette(verts, faces, settings):
+    """Reference for render_silhouette: every face within the blur radius, from the dense
+    rasteriser with enough slots for every candidate."""
+    s = RasterSettings(settings.image_size, faces_per_pixel=faces.shape[0], sigma=settings.sigma,
+                       eps=settings.eps, blur_radius=settings.blur_radius)
+    fr = rasterize_dense(verts, faces, s)
+    keep = (fr.pix_to_face >= 0) & (fr.dists <= s.radius ** 2)
+    p = torch.sigmoid(-fr.dists / s.sigma)
+    return 1 - torch.where(keep, 1 - p, 1.0).prod(-1)
+
+
+def test_render_silhouette_matches_dense_reference():
+    verts, faces = bumpy_sphere(level=1)
+    f = torch.as_tensor(faces)
+    pv = project(verts, cameras([(0.4, 0.3, 0.2), (2.5, -0.4, 1.0)])).requires_grad_()
+    s = RasterSettings((30, 34), sigma=4e-4)
+    fast, ref = render_silhouette(pv, f, s), _dense_soft_silhouette(pv, f, s)
+    assert ((fast > 0.01) & (fast < 0.99)).sum() > 50
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5)
+    w = torch.randn_like(fast)
+    gf, = torch.autograd.grad((fast * w).sum(), pv)
+    gd, = torch.autograd.grad((ref * w).sum(), pv)
+    torch.testing.assert_close(gf, gd, rtol=1e-4, atol=1e-4 * gd.abs().max())
+    # From fragments: the same up to the bevelled corners' sub-eps weights.
+    frag = soft_silhouette(rasterize(pv, f, RasterSettings((30, 34), faces_per_pixel=40,
+                                                           sigma=4e-4)), 4e-4)
+    assert (frag - fast).abs().max() < 2e-3
+
+
+def _two_triangles():
+    v = torch.tensor([[[-0.6, -0.5, 0.2], [0.55, -0.35, 0.3], [-0.1, 0.6, 0.1],
+                       [0.1, -0.6, 0.5], [0.7, 0.5, 0.0], [-0.5, 0.3, 0.4]]], dtype=torch.float64)
+    return v, torch.tensor([[0, 1, 2], [3, 4, 5]])
+
+
+def test_soft_silhouette_gradcheck():
+    v, f = _two_triangles()
+    s = RasterSettings((9, 11), faces_per_pixel=4, sigma=2e-2)
+    assert torch.autograd.gradcheck(lambda x: render_silhouette(x, f, s), (v.requires_grad_(),))
+    assert torch.autograd.gradcheck(lambda x: soft_silhouette(rasterize(x, f, s), s.sigma),
+                                    (v,))
+
+
+def test_textured_image_gradcheck():
+    v, f = _two_triangles()
+    uvs = torch.tensor([[[-0.9, -0.8], [0.7, -0.6], [0.0, 0.9]],
+                        [[0.2, 0.1], [0.9, 0.8], [-0.5, 0.4]]], dtype=torch.float64)
+    tex = torch.rand(1, 2, 4, 6, dtype=torch.float64, requires_grad=True)
+    s = RasterSettings((8, 9), faces_per_pixel=3, sigma=2e-2)
+
+    def image(x, t):
+        return render_textured(x, f, uvs, t, s, background=(0.3, 0.6), shading="flat").image
+
+    assert torch.autograd.gradcheck(image, (v.requires_grad_(), tex))
+
+
+def test_textured_colour_and_layout():
+    # A square facing the camera, UVs spanning the texture: the image is the texture.
+    v = torch.tensor([[[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]]])
+    f = torch.tensor([[0, 1, 2], [0, 2, 3]])
+    uvs = v[0, :, :2][f]
+    tex = torch.rand(1, 3, 16, 16)
+    r = render_textured(v, f, uvs, tex, RasterSettings(16, blur_radius=0.0), alpha="hard")
+    torch.testing.assert_close(r.image, tex, rtol=1e-4, atol=1e-4)
+    assert (r.alpha == 1).all() and (r.depth == 0).all()
+    torch.testing.assert_close(r.normals[0, :, 5, 5], torch.tensor([0.0, 0.0, -1.0]))
+    # Off the mesh: background.
+    small = v * torch.tensor([0.5, 0.5, 1.0])
+    r = render_textured(small, f, uvs, tex, RasterSettings(16, blur_radius=0.0), alpha="hard",
+                        background=(0.25, 0.5, 0.75))
+    torch.testing.assert_close(r.image[0, :, 0, 0], torch.tensor([0.25, 0.5, 0.75]))
+    torch.testing.assert_close(r.image[0, :, 0, 0], torch.tensor([0.25, 0.5, 0.75]))
+
+
+def test_pixel_convention_and_empty_views():
+    # One small triangle around the centre of pixel (2, 5) of a 4 x 8 image.
+    x, y = pixel_centres(8)[5].item(), pixel_centres(4)[2].item()
+    v = torch.tensor([[[x - 0.05, y - 0.05, 0.0], [x + 0.05, y - 0.05, 0.0],
+                       [x, y + 0.05, 0.0]]])
+    f = torch.tensor([[0, 1, 2]], dtype=torch.int32)
+    fr = rasterize(v, f, RasterSettings((4, 8), faces_per_pixel=2, blur_radius=0.0))
+    assert fr.pix_to_face.shape == (1, 4, 8, 2)
+    hit = (fr.pix_to_face[..., 0] == 0).nonzero().tolist()
+    assert hit == [[0, 2, 5]]
+    assert torch.allclose(fr.bary[0, 2, 5, 0].sum(), torch.tensor(1.0))
+    # Outside the image, or degenerate: nothing.
+    for w in (v + 5.0, v * torch.tensor([1.0, 0.0, 1.0])):
+        fr = rasterize(w, f, RasterSettings((4, 8)))
+        assert (fr.pix_to_face == -1).all() and (fr.dists == -1).all()
+        assert (render_silhouette(w, f, RasterSettings((4, 8))) == 0).all()
+
+
+def test_float32_matches_float64():
+    verts, faces = bumpy_sphere(level=3)
+    pv = project(verts, cameras(VIEWS[:2]))
+    f = torch.as_tensor(faces)
+    s = RasterSettings(64)
+    a64, a32 = render_silhouette(pv, f, s), render_silhouette(pv.float(), f, s)
+    assert (a64 - a32.double()).abs().max() < 1e-4
+    h64, h32 = hard_silhouette(rasterize(pv, f, s)), hard_silhouette(rasterize(pv.float(), f, s))
+    assert (h64 != h32.double()).float().mean() < 1e-3
