@@ -157,9 +157,9 @@ def fit_similarity(src, dst, weights=None) -> Similarity:
     """Least-squares similarity mapping ``src (K, 3)`` onto ``dst (K, 3)`` (Umeyama 1991,
     proper rotation). ``weights (K,)`` (e.g. visibility) weight the points; at least three
     non-collinear points with positive weight are needed for a unique rotation. A
-    degenerate ``src`` (all points within 1e-6 of the target's size of one another, e.g. an
-    untrained uniform keypoint assignment) gets the identity rotation and scale and only
-    the centroid shift."""
+    degenerate ``src`` (spread below 1 % of the target's, e.g. the keypoints of an
+    untrained, near-uniform keypoint assignment) gets the identity rotation and scale and
+    only the centroid shift."""
     X, Y = _np(src), _np(dst)
     w = np.ones(len(X)) if weights is None else _np(weights).ravel()
     w = w / max(w.sum(), 1e-12)
@@ -173,7 +173,7 @@ def fit_similarity(src, dst, weights=None) -> Similarity:
     R = U @ D @ Vt
     var = (w * (Xc ** 2).sum(1)).sum()
     var_dst = (w * (Yc ** 2).sum(1)).sum()
-    if var <= 1e-12 * max(var_dst, 1e-12):
+    if var <= 1e-4 * max(var_dst, 1e-12):
         return Similarity(1.0, np.eye(3), my - mx)
     s = float(np.trace(np.diag(S) @ D) / var)
     t = my - s * R @ mx

@@ -1,10 +1,8 @@
 """Training on a tiny synthetic collection: finite terms, falling loss, checkpoints,
 resume after a kill, the NaN guard and bad input.
 
-The renderer here is a small stand-in built on :func:`cmr_cli.render.rasterize` (soft
-silhouette aggregation and nearest-face UV lookup), so these tests only need the
-rasteriser; SfM cameras come from the collection's ground truth and the mean shape is
-an icosphere stretched over the keypoints.
+SfM cameras come from the collection's ground truth and the mean shape is an icosphere
+stretched over the keypoints, so these tests do not depend on ``cmr sfm``.
 """
 
 import json
@@ -19,41 +17,24 @@ import torch
 
 from cmr_cli.data import SfmAnnotations, write_sfm
 from cmr_cli.errors import CmrError
-from cmr_cli.mesh import sample_uv_texture, symmetric_icosphere
-from cmr_cli.render import RasterSettings, rasterize
+from cmr_cli.mesh import symmetric_icosphere
 from cmr_cli.train.files import resolve_files
 from cmr_cli.train.loop import epoch_batches, run_training, train_step
-from cmr_cli.train.objective import Objective, Renderer
+from cmr_cli.train.objective import Objective, RasterRenderer
 from cmr_cli.train.options import preset_options
 
 
-class SoftRaster(Renderer):
-    """Stand-in renderer: soft silhouette ``1 - prod(1 - sigmoid(-d / sigma))`` and the
-    nearest face's UV texture colour."""
+class SoftRaster(RasterRenderer):
+    """The real renderer (4 faces per pixel); ``poison`` turns its silhouettes into NaN
+    (for the NaN guard)."""
 
-    def __init__(self, k=4, sigma=1e-4):
-        self.k, self.sigma = k, sigma
+    def __init__(self):
+        super().__init__(faces_per_pixel=4)
         self.poison = False
 
-    def _frag(self, verts, faces, size):
-        return rasterize(verts, faces, RasterSettings(image_size=size, faces_per_pixel=self.k, sigma=self.sigma))
-
-    def _sil(self, fr):
-        prob = torch.sigmoid(-fr.dists / self.sigma) * (fr.pix_to_face >= 0)
-        return 1 - torch.prod(1 - prob, dim=-1)
-
     def silhouette(self, verts, faces, size):
-        s = self._sil(self._frag(verts, faces, size))
+        s = super().silhouette(verts, faces, size)
         return s * float("nan") if self.poison else s
-
-    def textured(self, verts, faces, face_uvs, texture, size):
-        fr = self._frag(verts, faces, size)
-        B, H, W, _ = fr.pix_to_face.shape
-        f0 = fr.pix_to_face[..., 0]
-        uv = face_uvs[f0.clamp_min(0)]
-        p = (fr.bary[..., 0, :].clamp(0, 1)[..., None] * uv).sum(-2)
-        col = sample_uv_texture(texture, p.reshape(B, -1, 2)).reshape(B, -1, H, W)
-        return col * (f0 >= 0).to(col.dtype)[:, None], self._sil(fr)
 
 
 def _sfm_from_gt(folder: Path, split: str) -> Path:
@@ -238,7 +219,9 @@ def test_nan_guard_stops_and_keeps_checkpoint(collection, base_run, tmp_path):
     import shutil
 
     run = tmp_path / "nan"
-    shutil.copytree(base_run, run)
+    run.mkdir()
+    for name in ("latest.pt", "options.json", "metrics.jsonl"):
+        shutil.copyfile(base_run / name, run / name)
     before = (run / "latest.pt").read_bytes()
     bad = SoftRaster()
     bad.poison = True

@@ -526,9 +526,9 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                     count += 1
                 ips = batch.image.shape[0] * info.world / max(dt_step, 1e-9)
                 if bar:
-                    info = (f"epoch {epoch + 1}/{opts.epochs} step {bi + 1}/{nb} {ips:5.1f} img/s "
+                    line = (f"epoch {epoch + 1}/{opts.epochs} step {bi + 1}/{nb} {ips:5.1f} img/s "
                             f"loss {res.total:.3f} " + " ".join(f"{k} {v:.3g}" for k, v in res.terms.items()))
-                    bar.update(task, completed=step, info=info)
+                    bar.update(task, completed=step, info=line)
                 if step % opts.log_every == 0:
                     metrics.write({"type": "step", "step": step, "epoch": epoch + 1, "batch": bi + 1,
                                    "loss": res.total, **res.terms, "images_per_s": ips,

@@ -63,15 +63,16 @@ class Renderer:
     """What the objective needs from a renderer (verts already in render NDC).
 
     ``silhouette(verts (B, V, 3), faces (F, 3), size) -> (B, size, size)`` soft mask;
-    ``textured(verts, faces, face_uvs (F, 3, 2), texture (B, C, Huv, Wuv), size) ->
-    (image (B, C, size, size), alpha (B, size, size))``.
+    ``textured(verts, faces, face_uvs (F, 3, 2), texture (B, C, Huv, Wuv), size, shading) ->
+    (image (B, C, size, size) composited over white, alpha (B, size, size))`` with
+    ``shading`` ``"none"`` (texture only, for the loss) or ``"lambert"`` (previews).
     """
 
     def silhouette(self, verts: Tensor, faces: Tensor, size: int) -> Tensor:  # pragma: no cover
         raise NotImplementedError
 
     def textured(self, verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Tensor,
-                 size: int) -> tuple[Tensor, Tensor]:  # pragma: no cover
+                 size: int, shading: str = "none") -> tuple[Tensor, Tensor]:  # pragma: no cover
         raise NotImplementedError
 
 
@@ -98,14 +99,12 @@ class RasterRenderer(Renderer):
 
         return render_silhouette(verts, faces, self.settings(size))
 
-    def textured(self, verts, faces, face_uvs, texture, size):
+    def textured(self, verts, faces, face_uvs, texture, size, shading="none"):
         from ..render import render_textured
 
-        r = render_textured(verts, faces, face_uvs, texture, self.settings(size))
-        img = r.image
-        if img.dim() == 4 and img.shape[1] != texture.shape[1] and img.shape[-1] == texture.shape[1]:
-            img = img.permute(0, 3, 1, 2)
-        return img, r.alpha
+        r = render_textured(verts, faces, face_uvs, texture, self.settings(size), shading=shading,
+                            ambient=0.55)
+        return r.image, r.alpha
 
 
 class LossResult(NamedTuple):

@@ -5,8 +5,8 @@ Each row is one image; the columns are
 1. the input crop;
 2. the rendered mask over the true mask (green: both, red: rendered only, blue: true only);
 3. the textured mesh rendered from the *predicted* camera, over white;
-4. and 5. the textured mesh from two novel views: the predicted camera turned by
-   +90 and 180 degrees about the image's vertical axis, centred.
+4. and 5. the textured mesh, lightly shaded, from two novel views: the predicted camera
+   turned by +90 and 180 degrees about the image's vertical axis, centred.
 """
 
 from __future__ import annotations
@@ -58,10 +58,11 @@ def render_grid(net, image: Tensor, mask: Tensor, renderer: Renderer, size: int 
     overlay = torch.stack([sil * (1 - gt), sil * gt, gt * (1 - sil)], dim=1)
     cols.append(overlay.clamp(0, 1))
     tex = out.uv_image if out.uv_image is not None else torch.full((B, 3, 8, 16), 0.7, device=image.device)
-    for cam in (out.cam, novel_view_cameras(out.cam, out.verts, 90.0), novel_view_cameras(out.cam, out.verts, 180.0)):
-        img, alpha = renderer.textured(to_render_ndc(out.verts, cam, S), faces, net.face_uvs, tex, size)
-        a = alpha[:, None].clamp(0, 1)
-        cols.append((img * a + (1 - a)).clamp(0, 1))
+    views = ((out.cam, "none"), (novel_view_cameras(out.cam, out.verts, 90.0), "lambert"),
+             (novel_view_cameras(out.cam, out.verts, 180.0), "lambert"))
+    for cam, shading in views:
+        img, _ = renderer.textured(to_render_ndc(out.verts, cam, S), faces, net.face_uvs, tex, size, shading)
+        cols.append(img.clamp(0, 1))
     grid = torch.cat([torch.cat(list(c), dim=1) for c in cols], dim=2)  # (3, B*size, 5*size)
     return (grid.permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
 
