@@ -14,6 +14,15 @@ from cmr_cli.render import (Fragments, RasterSettings, hard_silhouette, pixel_ce
                             soft_silhouette)
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small workloads: on a shared 2-core machine one thread is faster (and steadier)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def cameras(angles, scale=0.8, trans=(0.0, 0.0), dtype=torch.float64):
     """``(N, 7)`` cameras from ``(azimuth, elevation, roll)`` triples in radians."""
     a = torch.tensor(angles, dtype=dtype)
