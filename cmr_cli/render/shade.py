@@ -105,7 +105,8 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
                     settings: RasterSettings = RasterSettings(),
                     background: tuple[float, ...] | Tensor = (1.0, 1.0, 1.0),
                     shading: str = "none", light_dir: tuple[float, float, float] = (0.0, -1.0, -1.0),
-                    ambient: float = 0.5, alpha: str = "soft") -> RenderResult:
+                    ambient: float = 0.5, alpha: str = "soft",
+                    fragments: Fragments | None = None) -> RenderResult:
     """Render meshes textured by a UV image.
 
     Args:
@@ -124,6 +125,9 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
         ambient: ambient share of the shading.
         alpha: ``"soft"`` (:func:`soft_silhouette` of the fragments, differentiable in
             the vertices) or ``"hard"`` (:func:`hard_silhouette`).
+        fragments: fragments of these vertices rasterised with ``settings`` (e.g. by
+            :func:`rasterize_dense`, or shared with a silhouette); ``None`` calls
+            :func:`rasterize`.
 
     Returns:
         A :class:`RenderResult`; ``image`` is differentiable with respect to ``texture``
@@ -137,7 +141,7 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
     B, C = texture.shape[:2]
     if texture.shape[0] != verts.shape[0]:
         raise ValueError(f"texture batch {texture.shape[0]} != verts batch {verts.shape[0]}")
-    frags = rasterize(verts, faces, settings)
+    frags = rasterize(verts, faces, settings) if fragments is None else fragments
     H, W = frags.pix_to_face.shape[1:3]
     face = frags.pix_to_face[..., 0]  # (B, H, W) front face
     covered = (face >= 0) & (frags.dists[..., 0] <= 0)
