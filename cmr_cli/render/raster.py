@@ -49,9 +49,10 @@ Algorithm
    ``index_add_``; autograd carries it from the tables to the vertices.
 
 Face selection is not differentiable; ``bary``, ``zbuf`` and ``dists`` of the kept
-faces are, with respect to the vertices. Each call synchronises with the device twice,
-to size buffers: for the number of (tile, face) pairs and for the per-tile counts (one
-small transfer each). Nothing else leaves the device and there are no per-pixel loops.
+faces are, with respect to the vertices. Each call synchronises with the device three
+times, to size buffers: for the number of (face, tile row) and of (tile, face) pairs and
+for the per-tile counts (one small transfer each). Nothing else leaves the device and
+there are no per-pixel loops.
 """
 
 from __future__ import annotations
@@ -262,7 +263,13 @@ class _Bins(NamedTuple):
 
 
 def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
-    """List every kept face in the tiles its blur region may reach (module doc, step 2)."""
+    """List every kept face in the tiles its blur region may reach (module doc, step 2).
+
+    For each face and each tile row of its grown bounding box, the separating-axis test
+    of a tile's pixel centres against the region's six lines is linear in the tile
+    column, so the passing tiles of the row form an interval, found without visiting the
+    tiles (rounded outwards: a superset is harmless, the pixel test decides).
+    """
     B, F, H, W, T = g.B, g.F, g.H, g.W, g.T
     dev, dt = t.line.device, t.line.dtype
     grow = g.r * math.sqrt(2.0)  # the bevelled region reaches r * sqrt(2) past the corners
@@ -272,46 +279,54 @@ def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
     i0 = torch.ceil((ymin - grow + 1) * (H / 2) - 0.5).clamp_min(0)
     i1 = torch.floor((ymax + grow + 1) * (H / 2) - 0.5).clamp_max(H - 1)
     ok = t.keep & (j0 <= j1) & (i0 <= i1) & torch.isfinite(xmin + xmax + ymin + ymax)
-    j0, j1, i0, i1 = (torch.where(ok, q, 0).long() for q in (j0, j1, i0, i1))
-    tx0, ty0 = j0 // T, i0 // T
-    nx = torch.where(ok, j1 // T - tx0 + 1, 0).flatten()
-    n = nx * torch.where(ok, i1 // T - ty0 + 1, 0).flatten()
-    total = int(n.sum())  # host sync 1: the number of (tile, face) pairs
-    face = torch.repeat_interleave(torch.arange(B * F, device=dev), n, output_size=total)
-    local = torch.arange(total, device=dev) - (torch.cumsum(n, 0) - n).index_select(0, face)
-    nxf = nx.index_select(0, face)
-    ty = ty0.flatten().index_select(0, face) + local // nxf
-    tx = tx0.flatten().index_select(0, face) + local % nxf
-    # Separating-axis test of the tile's pixel centres against the region's six lines,
-    # with the coefficients rescaled to tile units first: reach = a' tx + b' ty + c'.
+    j0, j1, i0, i1 = (torch.where(ok, q, 0).long().flatten() for q in (j0, j1, i0, i1))
+    ny = torch.where(ok.flatten(), i1 // T - i0 // T + 1, 0)
+    rows = int(ny.sum())  # host sync 1: the number of (face, tile row) pairs
+    face = torch.repeat_interleave(torch.arange(B * F, device=dev), ny, output_size=rows)
+    ty = (i0 // T).index_select(0, face) + torch.arange(rows, device=dev) - (
+        torch.cumsum(ny, 0) - ny).index_select(0, face)
+    # The six lines in tile units: the largest value over a tile's pixel centres is
+    # a' tx + b' ty + c', and the tile passes when it is >= -r for all six.
     ln = torch.cat([t.line.detach(), t.bevel], dim=2).reshape(B * F, 6, 3)
     hx, hy = (T - 1) / W, (T - 1) / H  # half extent of a tile's pixel centres
     a, b = ln[..., 0], ln[..., 1]
     c = ln[..., 2] + a * (hx + 1.0 / W - 1) + b * (hy + 1.0 / H - 1) + a.abs() * hx + b.abs() * hy
-    lt = torch.stack([a * (2.0 * T / W), b * (2.0 * T / H), c], dim=0).index_select(1, face)
-    reach = torch.addcmul(torch.addcmul(lt[2], lt[0], tx[:, None].to(dt)), lt[1], ty[:, None].to(dt))
-    hit = (reach >= -g.r).all(dim=-1)
-    key = torch.where(hit, (face // F) * (g.ty * g.tx) + ty * g.tx + tx, g.tiles).int()
+    a_t = (a * (2.0 * T / W)).index_select(0, face)  # (rows, 6)
+    bound = (-g.r - c.index_select(0, face) - (b * (2.0 * T / H)).index_select(0, face)
+             * ty[:, None].to(dt)) / a_t  # a' tx >= -r - b' ty - c'
+    slack = 1e-4  # tile units, against rounding
+    lo = torch.where(a_t > 0, torch.ceil(bound - slack), -math.inf).amax(1)
+    hi = torch.where(a_t < 0, torch.floor(bound + slack), math.inf).amin(1)
+    flat = (a_t == 0) & (bound > slack)  # a' == 0 (bound is +-inf or nan): a row-wide test
+    lo = torch.maximum(lo.nan_to_num(0), (j0 // T).index_select(0, face).to(dt))
+    hi = torch.minimum(hi.nan_to_num(0), (j1 // T).index_select(0, face).to(dt))
+    n = torch.where(flat.any(1), 0, (hi - lo + 1).clamp_min(0)).long()
+    total = int(n.sum())  # host sync 2: the number of (tile, face) pairs
+    pair_row = torch.repeat_interleave(torch.arange(rows, device=dev), n, output_size=total)
+    # A pair's tile is its row's first tile plus its rank within the row.
+    first = (face // F) * (g.ty * g.tx) + ty * g.tx + lo.long() - (torch.cumsum(n, 0) - n)
+    key = (first.index_select(0, pair_row) + torch.arange(total, device=dev)).int()
     key, order = torch.sort(key, stable=True)  # int32 sorts about twice as fast as int64
-    face = face.index_select(0, order)
-    count = torch.bincount(key, minlength=g.tiles + 1)[:g.tiles]
+    face = face.index_select(0, pair_row.index_select(0, order))
+    count = torch.bincount(key, minlength=g.tiles)
     start = torch.cumsum(count, 0) - count
     tile_order = torch.argsort(count, descending=True, stable=True)
-    counts = count.index_select(0, tile_order).tolist()  # host sync 2: to plan the chunks
+    count, start = count.index_select(0, tile_order), start.index_select(0, tile_order)
+    counts = count.tolist()  # host sync 3: candidates per tile, to plan the chunks
+    local_tile = tile_order % (g.ty * g.tx)
+    x0 = ((local_tile % g.tx * T).to(dt) + 0.5) * (2.0 / W) - 1
+    y0 = ((local_tile // g.tx * T).to(dt) + 0.5) * (2.0 / H) - 1
     plans, i, P = [], 0, T * T
     while i < len(counts) and counts[i] > 0:
         M = counts[i]
         if M >= 1 << _INDEX_BITS:
             raise ValueError(f"{M} faces reach one tile; use a smaller tile_size")
-        tiles = tile_order[i:i + max(1, g.chunk // (P * M))]
-        i += tiles.shape[0]
+        j = i + max(1, g.chunk // (P * M))
         col = torch.arange(M, device=dev)
-        slot = (start.index_select(0, tiles)[:, None] + col).clamp_max(total - 1)
-        cand = torch.where(col < count.index_select(0, tiles)[:, None], face[slot], B * F)
-        local_tile = tiles % (g.ty * g.tx)
-        x0 = ((local_tile % g.tx * T).to(dt) + 0.5) * (2.0 / W) - 1
-        y0 = ((local_tile // g.tx * T).to(dt) + 0.5) * (2.0 / H) - 1
-        plans.append(_Plan(tiles, cand, x0[:, None], y0[:, None]))
+        slot = (start[i:j, None] + col).clamp_max_(total - 1)
+        cand = torch.where(col < count[i:j, None], face[slot], B * F)
+        plans.append(_Plan(tile_order[i:j], cand, x0[i:j, None], y0[i:j, None]))
+        i = j
     return _Bins(plans, tile_order[i:])
 
 
