@@ -292,12 +292,13 @@ def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
     a, b = ln[..., 0], ln[..., 1]
     c = ln[..., 2] + a * (hx + 1.0 / W - 1) + b * (hy + 1.0 / H - 1) + a.abs() * hx + b.abs() * hy
     a_t = (a * (2.0 * T / W)).index_select(0, face)  # (rows, 6)
-    bound = (-g.r - c.index_select(0, face) - (b * (2.0 * T / H)).index_select(0, face)
-             * ty[:, None].to(dt)) / a_t  # a' tx >= -r - b' ty - c'
+    need = (-g.r - c.index_select(0, face) - (b * (2.0 * T / H)).index_select(0, face)
+            * ty[:, None].to(dt))  # a' tx >= need
+    bound = need / a_t
     slack = 1e-4  # tile units, against rounding
     lo = torch.where(a_t > 0, torch.ceil(bound - slack), -math.inf).amax(1)
     hi = torch.where(a_t < 0, torch.floor(bound + slack), math.inf).amin(1)
-    flat = (a_t == 0) & (bound > slack)  # a' == 0 (bound is +-inf or nan): a row-wide test
+    flat = (a_t == 0) & (need > 1e-6)  # a line parallel to the row that misses it
     lo = torch.maximum(lo.nan_to_num(0), (j0 // T).index_select(0, face).to(dt))
     hi = torch.minimum(hi.nan_to_num(0), (j1 // T).index_select(0, face).to(dt))
     n = torch.where(flat.any(1), 0, (hi - lo + 1).clamp_min(0)).long()
