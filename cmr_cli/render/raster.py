@@ -423,15 +423,20 @@ def _setup(t: FaceTables, g: _Grid) -> _Setup:
     return _Setup(_bin_faces(t, g), coef, sizes, local)
 
 
-def _affine(su: _Setup, plan: _Plan, channels: slice) -> Tensor:
-    """The affine functions ``coef[channels]`` at every pixel of the plan's tiles for each
-    of their candidates: ``(n_channels, C, M, T * T)`` (one matmul in tile-local
-    coordinates)."""
+def _affine_lhs(su: _Setup, plan: _Plan, channels: slice) -> Tensor:
+    """The coefficients ``coef[channels]`` of the plan's candidates in tile-local
+    coordinates: ``(n_channels, C, M, 3)``, for :func:`_affine`."""
     C, M = plan.cand.shape
     cf = su.coef[channels].index_select(1, plan.cand.flatten()).view(-1, C, M, 3)
     a, b = cf[..., 0], cf[..., 1]
     base = torch.addcmul(torch.addcmul(cf[..., 2], a, plan.x0), b, plan.y0)
-    return (torch.stack([a, b, base], dim=-1).view(-1, 3) @ su.local).view(-1, C, M, su.local.shape[1])
+    return torch.stack([a, b, base], dim=-1)
+
+
+def _affine(su: _Setup, lhs: Tensor) -> Tensor:
+    """The affine functions with coefficients ``lhs (n, C, M, 3)`` (from
+    :func:`_affine_lhs`) at every pixel of their tiles: ``(n, C, M, T * T)``, one matmul."""
+    return (lhs.view(-1, 3) @ su.local).view(*lhs.shape[:3], su.local.shape[1])
 
 
 def _affine_grad(w: Tensor, plan: _Plan, su: _Setup) -> Tensor:
@@ -479,7 +484,7 @@ class _Rasterize(torch.autograd.Function):
         saved = []
         for plan in su.bins.plans:
             C, M = plan.cand.shape
-            vals = _affine(su, plan, slice(0, 10))  # (10, C, M, P)
+            vals = _affine(su, _affine_lhs(su, plan, slice(0, 10)))  # (10, C, M, P)
             line_min = vals[3:6].amin(0)
             key = _order_key(line_min, torch.minimum(vals[0:3].amin(0), line_min), vals[9],
                              torch.arange(M, device=dev)[:, None], g.r)
@@ -585,24 +590,28 @@ class _Rasterize(torch.autograd.Function):
 class _SoftSilhouette(torch.autograd.Function):
     """The soft silhouette over every face within the blur radius, fused with selection:
     the faces with ``d <= r ** 2`` each leave a pixel empty with probability
-    ``q = sigmoid(d / sigma)``, and ``alpha = 1 - prod q``."""
+    ``q = sigmoid(d / sigma)``, and ``alpha = 1 - prod q``. The backward pass recomputes
+    the distances from the candidates' coefficients, kept from the forward pass."""
 
     @staticmethod
     def forward(ctx, line, along, half, tables: FaceTables, g: _Grid, sigma: float):
         su = _setup(tables, g)
         r2 = g.r * g.r
         empty = line.new_ones(g.tiles, g.T * g.T)  # prod of q
+        kept = []
         for plan in su.bins.plans:
             C, M = plan.cand.shape
-            vals = _affine(su, plan, slice(3, 9))  # (6, C, M, P)
-            l, c = vals[:3], vals[3:]
+            lhs = _affine_lhs(su, plan, slice(3, 9))  # line distances, positions along
             h = su.sizes[:3].index_select(1, plan.cand.flatten()).view(3, C, M, 1)
+            kept.append((lhs, h))
+            vals = _affine(su, lhs)  # (6, C, M, P)
+            l, c = vals[:3], vals[3:]
             ex = c.abs_().sub_(h).clamp_min_(0)
             d = torch.copysign(torch.addcmul(ex.mul_(ex), l, l).amin(0), -l.amin(0))
             q = torch.sigmoid((d * (1 / sigma)).clamp_(-_SIG_CLAMP, _SIG_CLAMP))
             empty.index_copy_(0, plan.tiles, q.masked_fill_(d > r2, 1.0).prod(1))
         alpha = 1 - empty
-        ctx.g, ctx.sigma, ctx.su = g, sigma, su
+        ctx.g, ctx.sigma, ctx.su, ctx.kept = g, sigma, su, kept
         ctx.save_for_backward(alpha)
         return _to_image(alpha[:, None], g, k=1)[..., 0]
 
@@ -610,26 +619,28 @@ class _SoftSilhouette(torch.autograd.Function):
     def backward(ctx, g_alpha):
         (alpha,) = ctx.saved_tensors
         g, sigma, su = ctx.g, ctx.sigma, ctx.su
-        sink, r2 = g.B * g.F, g.r * g.r
+        sink, r2, P = g.B * g.F, g.r * g.r, g.T * g.T
         # d alpha / d d_m = -(1 - alpha) (1 - q_m) / sigma.
         w_pix = _to_tiles(g_alpha[..., None], g, k=1)[:, 0] * (alpha - 1) * (1 / sigma)
         n_edge = (sink + 1) * 3
         acc = alpha.new_zeros(7 * n_edge)  # per (face, edge): line, along triples, half
         col7 = torch.arange(7, device=alpha.device)[:, None, None, None] * n_edge
         edges = torch.arange(3, device=alpha.device)[:, None, None]
-        for plan in su.bins.plans:
+        for plan, (lhs, h) in zip(su.bins.plans, ctx.kept):
             C, M = plan.cand.shape
-            vals = _affine(su, plan, slice(3, 9))
+            vals = _affine(su, lhs)
             l, c = vals[:3], vals[3:]
-            h = su.sizes[:3].index_select(1, plan.cand.flatten()).view(3, C, M, 1)
             d, s, ex, onehot = _segments(l, c, h)
             q = torch.sigmoid((d * (1 / sigma)).clamp_(-_SIG_CLAMP, _SIG_CLAMP))
             w = w_pix.index_select(0, plan.tiles)[:, None] * (1 - q.masked_fill_(d > r2, 1.0))
             e = onehot.mul_(2 * w * s)  # d loss / d seg_k, (3, C, M, P)
-            wx = ex.mul_(e)  # d loss / d |c_k| = -d loss / d h_k
-            grads = _affine_grad(torch.cat([l * e, wx * c.sign()]), plan, su)  # (3, 6, C, M)
-            grads = grads.view(3, 2, 3, C, M).transpose(0, 1).reshape(6, 3, C, M)
-            vals = torch.cat([grads, -wx.sum(-1)[None]])  # (7 columns, 3 edges, C, M)
+            wts = torch.empty((6, C, M, P), dtype=l.dtype, device=l.device)
+            torch.mul(l, e, out=wts[:3])  # d loss / d l_k
+            torch.mul(ex, e, out=wts[3:])  # d loss / d |c_k| = -d loss / d h_k
+            wh = wts[3:].sum(-1)
+            wts[3:].mul_(c.sign_())
+            grads = _affine_grad(wts, plan, su).view(3, 2, 3, C, M).transpose(0, 1)
+            vals = torch.cat([grads.reshape(6, 3, C, M), wh.neg_()[None]])  # (7, 3 edges, C, M)
             idx = plan.cand[None] * 3 + edges  # (3, C, M)
             acc.index_add_(0, (idx[None] + col7).flatten(), vals.flatten())
         acc = acc.view(7, sink + 1, 3)[:, :sink].permute(1, 2, 0)  # (B F, 3 edges, 7)
