@@ -449,10 +449,10 @@ def _affine_grad(w: Tensor, plan: _Plan, su: _Setup) -> Tensor:
 
 
 class _Chunk(NamedTuple):
-    """What the backward pass needs of one chunk of fragments ``(C, kk, T * T)``.
+    """What the backward pass needs of one chunk of fragments ``(C, T * T, kk)``.
 
     ``edge``: flat index ``face * 3 + k`` of the edge that sets ``dists`` (the padding face
-    for empty slots); ``dist_grad (3, C, kk, T * T)``: derivatives of ``dists`` with
+    for empty slots); ``dist_grad (3, C, T * T, kk)``: derivatives of ``dists`` with
     respect to that edge's line distance, position along it and half length (zero for
     empty slots); ``zsrc`` int8: which of the face's plane (0), lowest corner (1) or
     highest corner (2) sets ``zbuf``.
@@ -461,6 +461,25 @@ class _Chunk(NamedTuple):
     edge: Tensor
     dist_grad: Tensor
     zsrc: Tensor
+
+
+def _tile_view(t: Tensor, g: _Grid) -> Tensor:
+    """``(B, ty * T, tx * T, ...)`` as ``(B, ty, tx, T, T, ...)`` (a view)."""
+    return t.view(g.B, g.ty, g.T, g.tx, g.T, *t.shape[3:]).transpose(2, 3)
+
+
+def _tile_index(tiles: Tensor, g: _Grid) -> tuple[Tensor, Tensor, Tensor]:
+    """Batch, tile row and tile column of flat tile indices ``(C,)``."""
+    per_image = g.ty * g.tx
+    return tiles // per_image, tiles % per_image // g.tx, tiles % g.tx
+
+
+def _image_grad(t: Tensor | None, g: _Grid) -> Tensor | None:
+    """An incoming gradient ``(B, H, W, ...)`` zero padded to whole tiles."""
+    if t is None or (g.ty * g.T == g.H and g.tx * g.T == g.W):
+        return t
+    pad = (0, 0) * (t.dim() - 3) + (0, g.tx * g.T - g.W, 0, g.ty * g.T - g.H)
+    return torch.nn.functional.pad(t, pad)
 
 
 class _Rasterize(torch.autograd.Function):
@@ -473,14 +492,15 @@ class _Rasterize(torch.autograd.Function):
         dev, dt = line.device, line.dtype
         su = _setup(tables, g)
         sink = B * F
-        # Tile-major buffers ([3,] tiles, K, T * T), turned into images at the end.
-        pix_to_face = torch.empty((g.tiles, K, P), dtype=torch.long, device=dev)
-        zbuf = torch.empty((g.tiles, K, P), dtype=dt, device=dev)
-        dists = torch.empty((g.tiles, K, P), dtype=dt, device=dev)
-        bary = torch.empty((3, g.tiles, K, P), dtype=dt, device=dev)
-        for buf in (pix_to_face, zbuf, dists):
-            buf.index_fill_(0, su.bins.empty, -1)
-        bary.index_fill_(1, su.bins.empty, -1)
+        shape = (B, g.ty * g.T, g.tx * g.T, K)
+        pix_to_face = torch.empty(shape, dtype=torch.long, device=dev)
+        zbuf = torch.empty(shape, dtype=dt, device=dev)
+        dists = torch.empty(shape, dtype=dt, device=dev)
+        bary = torch.empty(shape + (3,), dtype=dt, device=dev)
+        bufs = [_tile_view(buf, g) for buf in (pix_to_face, zbuf, dists, bary)]
+        empty = _tile_index(su.bins.empty, g)
+        for buf in bufs:
+            buf.index_put_(empty, buf.new_tensor(-1))
         saved = []
         for plan in su.bins.plans:
             C, M = plan.cand.shape
@@ -496,30 +516,28 @@ class _Rasterize(torch.autograd.Function):
             sz = su.sizes.index_select(1, f.flatten()).view(8, C, kk, P)
             l, c, zp = got[0:3], got[3:6], got[6]
             dk, s, ex, onehot = _segments(l, c, sz[0:3])
-            edge = (onehot[1] + 2 * onehot[2]).long()
             ds = 2 * s * hit
-            grad = torch.stack([ds * (onehot * l).sum(0),
-                                ds * (onehot * ex * c.sign()).sum(0),
+            grad = torch.stack([ds * (onehot * l).sum(0), ds * (onehot * ex * c.sign()).sum(0),
                                 -ds * (onehot * ex).sum(0)])
             zk = torch.minimum(torch.maximum(zp, sz[6]), sz[7])
+            outs = [torch.where(hit, f - (plan.tiles // (g.ty * g.tx) * F)[:, None, None], -1),
+                    torch.where(hit, zk, -1.0), torch.where(hit, dk, -1.0),
+                    torch.where(hit, l / sz[3:6], -1.0)]
+            where = _tile_index(plan.tiles, g)
+            for buf, out in zip(bufs, outs):  # ([3,] C, kk, P) -> (C, T, T, K[, 3])
+                out = out.transpose(1, 2) if out.dim() == 3 else out.permute(1, 3, 2, 0)
+                if kk < K:
+                    pad = (0, K - kk) if out.dim() == 3 else (0, 0, 0, K - kk)
+                    out = torch.nn.functional.pad(out, pad, value=-1)
+                buf.index_put_(where, out.reshape(C, g.T, g.T, *out.shape[2:]))
             zsrc = (zp < sz[6]).to(torch.int8) + 2 * (zp > sz[7]).to(torch.int8)
-            bk = l / sz[3:6]
-            if kk < K:
-                pad = (0, 0, 0, K - kk)
-                f = torch.nn.functional.pad(f, pad, value=sink)
-                dk, zk, bk = (torch.nn.functional.pad(q, pad) for q in (dk, zk, bk))
-                hit = torch.nn.functional.pad(hit, pad, value=False)
-            b = (plan.tiles // (g.ty * g.tx) * F)[:, None, None]
-            pix_to_face.index_copy_(0, plan.tiles, torch.where(hit, f - b, -1))
-            zbuf.index_copy_(0, plan.tiles, torch.where(hit, zk, -1.0))
-            dists.index_copy_(0, plan.tiles, torch.where(hit, dk, -1.0))
-            bary.index_copy_(1, plan.tiles, torch.where(hit, bk, -1.0))
-            saved.append(_Chunk(f[:, :kk] * 3 + edge, grad, zsrc))
+            edge = f * 3 + (onehot[1] + 2 * onehot[2]).long()
+            saved.append(_Chunk(edge.transpose(1, 2).contiguous(),
+                                grad.transpose(2, 3).contiguous(), zsrc.transpose(1, 2).contiguous()))
         ctx.g, ctx.su, ctx.chunks = g, su, saved
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(height, corner_depth, bary)
-        out = (_to_image(pix_to_face, g), _to_image(bary, g), _to_image(zbuf, g),
-               _to_image(dists, g))
+        out = tuple(t[:, :g.H, :g.W] for t in (pix_to_face, bary, zbuf, dists))
         ctx.mark_non_differentiable(out[0])
         return out
 
@@ -529,7 +547,9 @@ class _Rasterize(torch.autograd.Function):
         g, su = ctx.g, ctx.su
         B, F, P = g.B, g.F, g.T * g.T
         sink = B * F
-        g_bary, g_z, g_d = (None if q is None else _to_tiles(q, g) for q in (g_bary, g_z, g_d))
+        g_bary, g_z, g_d = (None if q is None else _tile_view(_image_grad(q, g), g)
+                            for q in (g_bary, g_z, g_d))
+        bary_t = _tile_view(bary, g)
         p_height = _padded(height, 1.0)
         zc = _padded(corner_depth, 0.0)
         z_arg = torch.stack([zc.argmin(1), zc.argmax(1)], dim=1)  # (B F + 1, 2)
@@ -544,34 +564,34 @@ class _Rasterize(torch.autograd.Function):
         col7 = torch.arange(7, device=height.device)[:, None] * n_edge
         col15 = torch.arange(15, device=height.device)[:, None] * (sink + 1)
         for plan, ch in zip(su.bins.plans, ctx.chunks):
-            kk = ch.edge.shape[1]
-            x = plan.x0[:, :, None] + su.local[0]  # (C, 1, P)
-            y = plan.y0[:, :, None] + su.local[1]
+            C, kk = plan.tiles.shape[0], ch.edge.shape[2]
+            where = _tile_index(plan.tiles, g)
+            x = (plan.x0 + su.local[0])[..., None]  # (C, P, 1)
+            y = (plan.y0 + su.local[1])[..., None]
+
+            def read(t):  # (C, P, kk[, 3]) of a tile-view gradient
+                return t[where].reshape(C, P, *t.shape[5:])[:, :, :kk]
+
             if g_d is not None:
-                w = g_d.index_select(0, plan.tiles)[:, :kk] * ch.dist_grad  # (3, C, kk, P)
-                wl, wc, wh = w.unbind(0)
+                wl, wc, wh = (read(g_d) * ch.dist_grad).unbind(0)  # (C, P, kk) each
                 vals = torch.stack([wl * x, wl * y, wl, wc * x, wc * y, wc, wh]).view(7, -1)
                 acc_edge.index_add_(0, (ch.edge.view(1, -1) + col7).flatten(), vals.flatten())
             if g_bary is None and g_z is None:
                 continue
             f = ch.edge // 3
-            cols = []
+            zero = torch.zeros(f.shape, dtype=height.dtype, device=f.device)
+            cols = [zero] * 15
             if g_bary is not None:
-                q = g_bary.index_select(1, plan.tiles)[:, :, :kk] / p_height.index_select(
-                    0, f.flatten()).t().view(3, *f.shape)  # (3, C, kk, P)
-                qb = -q * bary.index_select(1, plan.tiles)[:, :, :kk]
+                q = read(g_bary) / p_height.index_select(0, f.flatten()).view(*f.shape, 3)
+                qb = -q * read(bary_t)
                 for k in range(3):
-                    cols += [q[k] * x, q[k] * y, q[k], qb[k]]
-            else:
-                cols += [torch.zeros_like(f, dtype=height.dtype)] * 12
+                    cols[4 * k:4 * k + 4] = [q[..., k] * x, q[..., k] * y, q[..., k], qb[..., k]]
             if g_z is not None:
-                w = g_z.index_select(0, plan.tiles)[:, :kk]
+                w = read(g_z)
                 plane = w * (ch.zsrc == 0)
-                cols += [plane * x, plane * y, plane]
+                cols[12:] = [plane * x, plane * y, plane]
                 corner = z_arg[f, (ch.zsrc.long() - 1).clamp_min(0)]
                 acc_corner.index_add_(0, (f * 3 + corner).flatten(), (w * (ch.zsrc > 0)).flatten())
-            else:
-                cols += [torch.zeros_like(f, dtype=height.dtype)] * 3
             vals = torch.stack(cols).view(15, -1)
             acc_face.index_add_(0, (f.view(1, -1) + col15).flatten(), vals.flatten())
         acc_edge = acc_edge.view(7, sink + 1, 3)[:, :sink]  # (7, B F, 3 edges)
