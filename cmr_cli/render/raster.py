@@ -451,8 +451,8 @@ def _affine_grad(w: Tensor, plan: _Plan, su: _Setup) -> Tensor:
 class _Chunk(NamedTuple):
     """What the backward pass needs of one chunk of fragments ``(C, T * T, kk)``.
 
-    ``edge``: flat index ``face * 3 + k`` of the edge that sets ``dists`` (the padding face
-    for empty slots); ``dist_grad (3, C, T * T, kk)``: derivatives of ``dists`` with
+    ``edge``: int32 flat index ``face * 3 + k`` of the edge that sets ``dists`` (the padding
+    face for empty slots); ``dist_grad (3, C, T * T, kk)``: derivatives of ``dists`` with
     respect to that edge's line distance, position along it and half length (zero for
     empty slots); ``zsrc`` int8: which of the face's plane (0), lowest corner (1) or
     highest corner (2) sets ``zbuf``.
@@ -532,7 +532,7 @@ class _Rasterize(torch.autograd.Function):
                 buf.index_put_(where, out.reshape(C, g.T, g.T, *out.shape[2:]))
             zsrc = (zp < sz[6]).to(torch.int8) + 2 * (zp > sz[7]).to(torch.int8)
             edge = f * 3 + (onehot[1] + 2 * onehot[2]).long()
-            saved.append(_Chunk(edge.transpose(1, 2).contiguous(),
+            saved.append(_Chunk(edge.int().transpose(1, 2).contiguous(),
                                 grad.transpose(2, 3).contiguous(), zsrc.transpose(1, 2).contiguous()))
         ctx.g, ctx.su, ctx.chunks = g, su, saved
         ctx.set_materialize_grads(False)
@@ -572,13 +572,14 @@ class _Rasterize(torch.autograd.Function):
             def read(t):  # (C, P, kk[, 3]) of a tile-view gradient
                 return t[where].reshape(C, P, *t.shape[5:])[:, :, :kk]
 
+            edge = ch.edge.long()
             if g_d is not None:
                 wl, wc, wh = (read(g_d) * ch.dist_grad).unbind(0)  # (C, P, kk) each
                 vals = torch.stack([wl * x, wl * y, wl, wc * x, wc * y, wc, wh]).view(7, -1)
-                acc_edge.index_add_(0, (ch.edge.view(1, -1) + col7).flatten(), vals.flatten())
+                acc_edge.index_add_(0, (edge.view(1, -1) + col7).flatten(), vals.flatten())
             if g_bary is None and g_z is None:
                 continue
-            f = ch.edge // 3
+            f = edge // 3
             zero = torch.zeros(f.shape, dtype=height.dtype, device=f.device)
             cols = [zero] * 15
             if g_bary is not None:

@@ -30,6 +30,27 @@ __all__ = ["soft_silhouette", "hard_silhouette", "render_silhouette", "RenderRes
 _SIG_CLAMP = 40.0  # |d / sigma| beyond this changes sigmoid by under exp(-40)
 
 
+class _SoftSilhouetteFromFragments(torch.autograd.Function):
+    """``1 - prod_k q_k`` with ``q_k = sigmoid(d_k / sigma)`` (1 for empty slots); keeps
+    only the distances and the result for the backward pass, which recomputes ``q``."""
+
+    @staticmethod
+    def forward(ctx, dists: Tensor, pix_to_face: Tensor, sigma: float):
+        q = torch.sigmoid((dists * (1.0 / sigma)).clamp_(-_SIG_CLAMP, _SIG_CLAMP))
+        alpha = 1 - q.masked_fill_(pix_to_face < 0, 1.0).prod(dim=-1)
+        ctx.sigma = sigma
+        ctx.save_for_backward(dists, pix_to_face, alpha)
+        return alpha
+
+    @staticmethod
+    def backward(ctx, g_alpha):
+        dists, pix_to_face, alpha = ctx.saved_tensors
+        q = torch.sigmoid((dists * (1.0 / ctx.sigma)).clamp_(-_SIG_CLAMP, _SIG_CLAMP))
+        # d alpha / d d_k = -(1 - alpha) (1 - q_k) / sigma for the filled slots.
+        w = (g_alpha * (alpha - 1) * (1.0 / ctx.sigma))[..., None]
+        return (1 - q.masked_fill_(pix_to_face < 0, 1.0)).mul_(w), None, None
+
+
 def soft_silhouette(fragments: Fragments, sigma: float = 1e-4) -> Tensor:
     """Soft silhouette ``1 - prod_k (1 - sigmoid(-d_k / sigma))`` over the ``K`` fragments.
 
@@ -41,9 +62,7 @@ def soft_silhouette(fragments: Fragments, sigma: float = 1e-4) -> Tensor:
     Returns:
         ``(B, H, W)`` in [0, 1], differentiable through ``fragments.dists``.
     """
-    x = (fragments.dists * (1.0 / sigma)).clamp(-_SIG_CLAMP, _SIG_CLAMP)
-    keep = torch.where(fragments.pix_to_face >= 0, torch.sigmoid(x), 1.0)  # 1 - p
-    return 1 - keep.prod(dim=-1)
+    return _SoftSilhouetteFromFragments.apply(fragments.dists, fragments.pix_to_face, float(sigma))
 
 
 def hard_silhouette(fragments: Fragments) -> Tensor:
