@@ -10,8 +10,10 @@ image) of:
 - ``sil frags``: ``soft_silhouette(rasterize(...))``, the soft silhouette of the K
   fragments;
 - ``sil dense``: the same from :func:`rasterize_dense` (every face for every pixel);
-- ``tex`` / ``tex dense``: :func:`render_textured` (128 x 256 UV image, soft alpha) from
-  the fast and the dense fragments;
+- ``tex``: :func:`render_textured` (128 x 256 UV image) as recommended: one fragment
+  per pixel for the colour, the fused soft silhouette as alpha;
+- ``tex frags`` / ``tex dense``: the same with K fragments and their soft silhouette as
+  alpha, from the fast and from the dense rasteriser;
 
 and ResNet-18 forward + backward on B x 3 x 128 x 128 in the same run (a plain-torch
 definition below, torchvision not needed). Times are medians over ``--runs`` runs after
@@ -44,7 +46,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-KINDS = ("sil fused", "sil frags", "sil dense", "tex", "tex dense")
+KINDS = ("sil fused", "sil frags", "sil dense", "tex", "tex frags", "tex dense")
 
 
 def resnet18(num_classes: int = 1000):
@@ -109,9 +111,13 @@ def _step(kind: str, size: int, inputs, backward: bool):
     elif kind in ("sil frags", "sil dense"):
         raster = rasterize if kind == "sil frags" else rasterize_dense
         out = soft_silhouette(raster(verts, faces, s), s.sigma)
+    elif kind == "tex":
+        s = RasterSettings(size, faces_per_pixel=1)
+        out = render_textured(verts, faces, uvs, texture, s).image
     else:
         frags = rasterize_dense(verts, faces, s) if kind == "tex dense" else None
-        out = render_textured(verts, faces, uvs, texture, s, fragments=frags).image
+        out = render_textured(verts, faces, uvs, texture, s, alpha="fragments",
+                              fragments=frags).image
     if backward:
         out.sum().backward()
 
@@ -206,7 +212,7 @@ def main() -> None:
                 base[kind] = r
                 vs = ""
                 if kind.endswith("dense"):
-                    mine = base["sil frags" if kind == "sil dense" else "tex"]
+                    mine = base["sil frags" if kind == "sil dense" else "tex frags"]
                     vs = f"{r['fwdbwd'] / mine['fwdbwd']:8.1f}x"
                 print(f"{kind:10s} {faces:6d} {size:4d} {r['fwd'] * 1e3:9.1f} "
                       f"{r['fwdbwd'] * 1e3:9.1f} {r['peak_mb']:8.0f} {vs:>9s}", flush=True)
@@ -222,7 +228,8 @@ def main() -> None:
         if fused and dense:
             print(f"sil dense / sil fused fwd+bwd, 128 px, {faces} faces: "
                   f"{dense['fwdbwd'] / fused['fwdbwd']:.1f}x (target: 10x or more)")
-    print("vs dense: the dense reference's fwd+bwd time over the fast one's (sil frags, tex)")
+    print("vs dense: the dense reference's fwd+bwd time over the fast one's (sil frags, "
+          "tex frags)")
 
 
 if __name__ == "__main__":

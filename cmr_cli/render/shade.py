@@ -8,9 +8,11 @@ Colour (:func:`render_textured`) comes from the *front* face: the first fragment
 pixel, which is the nearest face covering the pixel centre when there is one (fragments
 list covering faces first). Its barycentrics, clipped to the face, interpolate the
 face's corner UVs, and :func:`cmr_cli.mesh.sample_uv_texture` reads the UV image there.
-The colour is composited over the background with the silhouette as alpha; with the soft
-silhouette the vertices also get gradients from the image at the outline, and with any
-alpha through the interpolated UVs.
+The colour is composited over the background with a silhouette as alpha: by default the
+soft one of :func:`render_silhouette` (every face within the blur radius, as for mask
+losses), so the vertices get gradients from the image at the outline as well as through
+the interpolated UVs. Colour needs only the first fragment, so ``faces_per_pixel=1``
+renders textured images fastest.
 """
 
 from __future__ import annotations
@@ -94,7 +96,7 @@ class RenderResult(NamedTuple):
 
     Attributes:
         image: ``(B, C, H, W)`` colour composited over the background.
-        alpha: ``(B, H, W)`` the silhouette used as alpha (soft or hard).
+        alpha: ``(B, H, W)`` the silhouette used as alpha.
         depth: ``(B, H, W)`` depth of the front face where a face covers the pixel, 0
             elsewhere.
         normals: ``(B, 3, H, W)`` unit normals in the projected frame (x right, y down,
@@ -142,11 +144,11 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
         light_dir: direction towards the light in the projected frame (x right, y down,
             z away from the camera); the default lights from above the camera.
         ambient: ambient share of the shading.
-        alpha: ``"soft"`` (:func:`soft_silhouette` of the fragments, differentiable in
-            the vertices) or ``"hard"`` (:func:`hard_silhouette`).
+        alpha: ``"soft"`` (:func:`render_silhouette`), ``"fragments"``
+            (:func:`soft_silhouette` of the ``K`` fragments), both differentiable in the
+            vertices, or ``"hard"`` (:func:`hard_silhouette`).
         fragments: fragments of these vertices rasterised with ``settings`` (e.g. by
-            :func:`rasterize_dense`, or shared with a silhouette); ``None`` calls
-            :func:`rasterize`.
+            :func:`rasterize_dense`); ``None`` calls :func:`rasterize`.
 
     Returns:
         A :class:`RenderResult`; ``image`` is differentiable with respect to ``texture``
@@ -154,8 +156,8 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
     """
     if shading not in ("none", "flat", "lambert"):
         raise ValueError(f"shading must be 'none', 'flat' or 'lambert', got {shading!r}")
-    if alpha not in ("soft", "hard"):
-        raise ValueError(f"alpha must be 'soft' or 'hard', got {alpha!r}")
+    if alpha not in ("soft", "fragments", "hard"):
+        raise ValueError(f"alpha must be 'soft', 'fragments' or 'hard', got {alpha!r}")
     faces = faces.long().to(verts.device)
     B, C = texture.shape[:2]
     if texture.shape[0] != verts.shape[0]:
@@ -188,7 +190,12 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
         lit = ambient + (1 - ambient) * (normal * light).sum(-1).clamp_min(0)
         colour = colour * lit[:, None]
 
-    a = soft_silhouette(frags, settings.sigma) if alpha == "soft" else hard_silhouette(frags)
+    if alpha == "soft":
+        a = render_silhouette(verts, faces, settings)
+    elif alpha == "fragments":
+        a = soft_silhouette(frags, settings.sigma)
+    else:
+        a = hard_silhouette(frags)
     bg = torch.as_tensor(background, dtype=colour.dtype, device=colour.device)
     if bg.dim() == 1:
         bg = bg.view(1, -1, 1, 1)
