@@ -19,12 +19,17 @@ Conventions
   costs far less to test than the rounded region. Extra candidates from the corners have
   ``dists > r ** 2``, so their soft-silhouette weight is below ``eps``. With ``r = 0``
   the region is the face itself.
+* *Slots*: the ``K`` first candidates in this order: the faces covering the pixel centre
+  (every line distance positive), nearest first, by the depth of their plane; then the
+  others, closest first by region distance (the most violated line or bevel distance: the
+  true distance except near corners). Ties, after rounding the key to float32, go to the
+  lower face index. So slot 0 holds the front covering face whenever there is one (what
+  hard silhouettes and texturing read) and the soft silhouette of the slots keeps the
+  faces that weigh most. Empty slots have ``pix_to_face == -1`` and ``-1`` in ``bary``,
+  ``zbuf`` and ``dists``.
 * ``zbuf`` is the depth of the face's plane at the pixel centre clamped to the face's
-  depth range (outside the face the plane is extrapolated, and the clamp keeps
-  nearly edge-on faces from claiming absurd depths). The ``K`` candidates with the
-  smallest ``zbuf`` are kept, front to back; ties within float32 rounding go to the lower
-  face index. Empty slots have ``pix_to_face == -1`` and ``-1`` in ``bary``, ``zbuf`` and
-  ``dists``.
+  depth range (outside the face the plane is extrapolated, and the clamp keeps nearly
+  edge-on faces from claiming absurd depths).
 * Faces are two-sided unless ``cull_backfaces``. A face is front-facing when its
   projected corners turn clockwise on the screen (x right, y down), that is
   ``cross(v1 - v0, v2 - v0) < 0``: what outward winding gives. Degenerate faces (zero
@@ -35,18 +40,24 @@ Algorithm
 1. *Face tables* (:func:`face_tables`, plain autograd): everything the rasteriser needs
    is an affine function of the pixel position ``(x, y)`` with per-face coefficients:
    signed distances to the edge lines and bevels, positions along the edges, depth.
-2. *Binning*: the image is cut into square tiles. A face is listed in the tiles that its
-   grown bounding box touches and that pass a separating-axis test against its blur
-   region; the (tile, face) pairs are sorted by tile.
-3. *Selection*, in chunks of tiles sized to stay in cache and padded to the longest list
-   of the chunk (tiles are taken longest list first): one batched matmul evaluates the
-   affine functions at every pixel of a tile for every face listed in it, the region
-   test and the clamp follow elementwise, ``torch.topk`` keeps the ``K`` nearest, and
-   the kept faces' distances, barycentrics and depths are computed exactly. The cost
-   grows with the pixels times the faces listed in their tiles, not with ``H * W * F``.
-4. *Backward* (analytic, in the same chunks): the gradient of a kept value with respect
-   to its face's affine coefficients is ``dvalue * [x, y, 1]``, summed per face with
-   ``index_add_``; autograd carries it from the tables to the vertices.
+2. *Binning*: the image is cut into square tiles (``tile_size``). For each face and each
+   tile row of its grown bounding box, the tiles passing a separating-axis test against
+   the blur region form an interval, computed in closed form; the (tile, face) pairs are
+   sorted by tile, and the tiles are taken longest list first in chunks sized to stay in
+   cache (``chunk_size``), each chunk padded to its longest list.
+3. *Evaluation*: one matmul per chunk evaluates the affine functions at every pixel of
+   its tiles for every face listed there (in tile-local coordinates); the rest is
+   elementwise. :func:`rasterize` then keeps the ``K`` first candidates with
+   ``torch.topk`` on an int64 key (see above) and computes their exact distances,
+   barycentrics and depths; :func:`rasterize_silhouette` instead multiplies the soft
+   silhouette's factors over every face within the blur radius, keeping one value per
+   pixel. Either way the cost grows with the pixels times the faces listed in their
+   tiles, not with ``H * W * F``.
+4. *Backward* (analytic, in the same chunks): the gradient of a value with respect to
+   its face's affine coefficients is ``dvalue * [x, y, 1]``, summed per face with one
+   flat ``index_add_`` per chunk; autograd carries it from the tables to the vertices.
+   The fused silhouette recomputes the distances from the candidates' coefficients
+   (kept from the forward pass) rather than storing them.
 
 Face selection is not differentiable; ``bary``, ``zbuf`` and ``dists`` of the kept
 faces are, with respect to the vertices. Each call synchronises with the device three
@@ -78,7 +89,7 @@ class RasterSettings:
 
     Attributes:
         image_size: ``(H, W)``, or one int for a square image.
-        faces_per_pixel: ``K``, the faces kept per pixel, nearest first.
+        faces_per_pixel: ``K``, the candidate faces kept per pixel.
         sigma: sharpness of the soft silhouette in squared NDC distance (PyTorch3D's
             unit; SoftRas uses 1e-5).
         eps: faces whose soft-silhouette weight ``sigmoid(-d / sigma)`` is below ``eps``
@@ -87,7 +98,7 @@ class RasterSettings:
             ``None`` gives ``sqrt(ln(1 / eps - 1) * sigma)``, ``0`` a hard rasteriser.
         tile_size: side in pixels of the square tiles faces are binned into.
         chunk_size: about how many (pixel, face) pairs one step evaluates; ``None``
-            picks ``2 ** 15`` on CPU (cache sized) and ``2 ** 22`` on other devices.
+            picks ``2 ** 16`` on CPU (cache sized) and ``2 ** 22`` on other devices.
         cull_backfaces: skip faces turned away from the camera (needs consistent
             outward winding; the default is two-sided).
     """
@@ -129,7 +140,8 @@ class RasterSettings:
 
 
 class Fragments(NamedTuple):
-    """The ``K`` nearest candidate faces of every pixel, front to back.
+    """The ``K`` first candidate faces of every pixel (covering faces front to back, then
+    the others closest first; see the module doc).
 
     Attributes:
         pix_to_face: ``(B, H, W, K)`` long index into the shared ``(F, 3)`` face list
@@ -464,7 +476,8 @@ class _Chunk(NamedTuple):
 
 
 def _tile_view(t: Tensor, g: _Grid) -> Tensor:
-    """``(B, ty * T, tx * T, ...)`` as ``(B, ty, tx, T, T, ...)`` (a view)."""
+    """An image-layout ``(B, ty * T, tx * T, ...)`` as ``(B, ty, tx, T, T, ...)`` (a view,
+    to read and write whole tiles)."""
     return t.view(g.B, g.ty, g.T, g.tx, g.T, *t.shape[3:]).transpose(2, 3)
 
 
@@ -618,7 +631,8 @@ class _SoftSilhouette(torch.autograd.Function):
     def forward(ctx, line, along, half, tables: FaceTables, g: _Grid, sigma: float):
         su = _setup(tables, g)
         r2 = g.r * g.r
-        empty = line.new_ones(g.tiles, g.T * g.T)  # prod of q
+        alpha = line.new_zeros(g.B, g.ty * g.T, g.tx * g.T)
+        alpha_t = _tile_view(alpha, g)
         kept = []
         for plan in su.bins.plans:
             C, M = plan.cand.shape
@@ -630,11 +644,11 @@ class _SoftSilhouette(torch.autograd.Function):
             ex = c.abs_().sub_(h).clamp_min_(0)
             d = torch.copysign(torch.addcmul(ex.mul_(ex), l, l).amin(0), -l.amin(0))
             q = torch.sigmoid((d * (1 / sigma)).clamp_(-_SIG_CLAMP, _SIG_CLAMP))
-            empty.index_copy_(0, plan.tiles, q.masked_fill_(d > r2, 1.0).prod(1))
-        alpha = 1 - empty
+            empty = q.masked_fill_(d > r2, 1.0).prod(1)  # (C, P)
+            alpha_t.index_put_(_tile_index(plan.tiles, g), (1 - empty).view(C, g.T, g.T))
         ctx.g, ctx.sigma, ctx.su, ctx.kept = g, sigma, su, kept
         ctx.save_for_backward(alpha)
-        return _to_image(alpha[:, None], g, k=1)[..., 0]
+        return alpha[:, :g.H, :g.W]
 
     @staticmethod
     def backward(ctx, g_alpha):
@@ -642,7 +656,7 @@ class _SoftSilhouette(torch.autograd.Function):
         g, sigma, su = ctx.g, ctx.sigma, ctx.su
         sink, r2, P = g.B * g.F, g.r * g.r, g.T * g.T
         # d alpha / d d_m = -(1 - alpha) (1 - q_m) / sigma.
-        w_pix = _to_tiles(g_alpha[..., None], g, k=1)[:, 0] * (alpha - 1) * (1 / sigma)
+        w_pix = _tile_view(_image_grad(g_alpha, g) * (alpha - 1) * (1 / sigma), g)
         n_edge = (sink + 1) * 3
         acc = alpha.new_zeros(7 * n_edge)  # per (face, edge): line, along triples, half
         col7 = torch.arange(7, device=alpha.device)[:, None, None, None] * n_edge
@@ -653,7 +667,8 @@ class _SoftSilhouette(torch.autograd.Function):
             l, c = vals[:3], vals[3:]
             d, s, ex, onehot = _segments(l, c, h)
             q = torch.sigmoid((d * (1 / sigma)).clamp_(-_SIG_CLAMP, _SIG_CLAMP))
-            w = w_pix.index_select(0, plan.tiles)[:, None] * (1 - q.masked_fill_(d > r2, 1.0))
+            w_tile = w_pix[_tile_index(plan.tiles, g)].view(C, 1, P)
+            w = w_tile * (1 - q.masked_fill_(d > r2, 1.0))
             e = onehot.mul_(2 * w * s)  # d loss / d seg_k, (3, C, M, P)
             wts = torch.empty((6, C, M, P), dtype=l.dtype, device=l.device)
             torch.mul(l, e, out=wts[:3])  # d loss / d l_k
@@ -668,33 +683,6 @@ class _SoftSilhouette(torch.autograd.Function):
         shape = (g.B, g.F, 3)
         return (acc[..., :3].reshape(shape + (3,)), acc[..., 3:6].reshape(shape + (3,)),
                 acc[..., 6].reshape(shape), None, None, None)
-
-
-def _to_image(t: Tensor, g: _Grid, k: int | None = None) -> Tensor:
-    """Tile-major ``([3,] tiles, k, T * T)`` to ``(B, H, W, k[, 3])`` (``k`` defaults to
-    ``K``)."""
-    T, k = g.T, g.K if k is None else k
-    if t.dim() == 3:
-        img = t.reshape(g.B, g.ty, g.tx, k, T, T).permute(0, 1, 4, 2, 5, 3)
-        img = img.reshape(g.B, g.ty * T, g.tx * T, k)
-    else:
-        img = t.reshape(3, g.B, g.ty, g.tx, k, T, T).permute(1, 2, 5, 3, 6, 4, 0)
-        img = img.reshape(g.B, g.ty * T, g.tx * T, k, 3)
-    return img[:, :g.H, :g.W]
-
-
-def _to_tiles(t: Tensor, g: _Grid, k: int | None = None) -> Tensor:
-    """``(B, H, W, k[, 3])`` to tile-major ``([3,] tiles, k, T * T)`` (inverse of
-    :func:`_to_image`, zero padded)."""
-    T, k = g.T, g.K if k is None else k
-    Hp, Wp = g.ty * T, g.tx * T
-    if Hp != g.H or Wp != g.W:
-        t = torch.nn.functional.pad(t, (0, 0) * (t.dim() - 3) + (0, Wp - g.W, 0, Hp - g.H))
-    if t.dim() == 4:
-        return t.reshape(g.B, g.ty, T, g.tx, T, k).permute(0, 1, 3, 5, 2, 4).reshape(
-            g.tiles, k, T * T)
-    return t.reshape(g.B, g.ty, T, g.tx, T, k, 3).permute(6, 0, 1, 3, 5, 2, 4).reshape(
-        3, g.tiles, k, T * T)
 
 
 def _grid(verts: Tensor, faces: Tensor, s: RasterSettings) -> _Grid:
