@@ -621,6 +621,13 @@ class _Rasterize(torch.autograd.Function):
         return g_line, g_along, g_half, g_height, g_depth, g_corner, None, None
 
 
+def _keep_probability(d: Tensor, sigma: float, r2: float) -> Tensor:
+    """``sigmoid(d / sigma)`` where ``d <= r2``, else exactly 1 (the argument is pushed
+    past the clamp, where sigmoid rounds to 1)."""
+    x = (d * (1 / sigma)).add_(d > r2, alpha=2 * _SIG_CLAMP)
+    return torch.sigmoid(x.clamp_(-_SIG_CLAMP, _SIG_CLAMP))
+
+
 class _SoftSilhouette(torch.autograd.Function):
     """The soft silhouette over every face within the blur radius, fused with selection:
     the faces with ``d <= r ** 2`` each leave a pixel empty with probability
@@ -643,8 +650,7 @@ class _SoftSilhouette(torch.autograd.Function):
             l, c = vals[:3], vals[3:]
             ex = c.abs_().sub_(h).clamp_min_(0)
             d = torch.copysign(torch.addcmul(ex.mul_(ex), l, l).amin(0), -l.amin(0))
-            q = torch.sigmoid((d * (1 / sigma)).clamp_(-_SIG_CLAMP, _SIG_CLAMP))
-            empty = q.masked_fill_(d > r2, 1.0).prod(1)  # (C, P)
+            empty = _keep_probability(d, sigma, r2).prod(1)  # (C, P)
             alpha_t.index_put_(_tile_index(plan.tiles, g), (1 - empty).view(C, g.T, g.T))
         ctx.g, ctx.sigma, ctx.su, ctx.kept = g, sigma, su, kept
         ctx.save_for_backward(alpha)
@@ -666,9 +672,8 @@ class _SoftSilhouette(torch.autograd.Function):
             vals = _affine(su, lhs)
             l, c = vals[:3], vals[3:]
             d, s, ex, onehot = _segments(l, c, h)
-            q = torch.sigmoid((d * (1 / sigma)).clamp_(-_SIG_CLAMP, _SIG_CLAMP))
             w_tile = w_pix[_tile_index(plan.tiles, g)].view(C, 1, P)
-            w = w_tile * (1 - q.masked_fill_(d > r2, 1.0))
+            w = w_tile * (1 - _keep_probability(d, sigma, r2))
             e = onehot.mul_(2 * w * s)  # d loss / d seg_k, (3, C, M, P)
             wts = torch.empty((6, C, M, P), dtype=l.dtype, device=l.device)
             torch.mul(l, e, out=wts[:3])  # d loss / d l_k

@@ -38,8 +38,7 @@ class _SoftSilhouetteFromFragments(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, dists: Tensor, pix_to_face: Tensor, sigma: float):
-        q = torch.sigmoid((dists * (1.0 / sigma)).clamp_(-_SIG_CLAMP, _SIG_CLAMP))
-        alpha = 1 - q.masked_fill_(pix_to_face < 0, 1.0).prod(dim=-1)
+        alpha = 1 - _keep(dists, pix_to_face, sigma).prod(dim=-1)
         ctx.sigma = sigma
         ctx.save_for_backward(dists, pix_to_face, alpha)
         return alpha
@@ -47,10 +46,16 @@ class _SoftSilhouetteFromFragments(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_alpha):
         dists, pix_to_face, alpha = ctx.saved_tensors
-        q = torch.sigmoid((dists * (1.0 / ctx.sigma)).clamp_(-_SIG_CLAMP, _SIG_CLAMP))
         # d alpha / d d_k = -(1 - alpha) (1 - q_k) / sigma for the filled slots.
         w = (g_alpha * (alpha - 1) * (1.0 / ctx.sigma))[..., None]
-        return (1 - q.masked_fill_(pix_to_face < 0, 1.0)).mul_(w), None, None
+        return (1 - _keep(dists, pix_to_face, ctx.sigma)).mul_(w), None, None
+
+
+def _keep(dists: Tensor, pix_to_face: Tensor, sigma: float) -> Tensor:
+    """``q = sigmoid(d / sigma)`` for filled slots, exactly 1 for empty ones (their
+    distance, -1, is pushed past the clamp, where sigmoid rounds to 1)."""
+    x = (dists * (1.0 / sigma)).add_(pix_to_face < 0, alpha=1.0 / sigma + 2 * _SIG_CLAMP)
+    return torch.sigmoid(x.clamp_(-_SIG_CLAMP, _SIG_CLAMP))
 
 
 def soft_silhouette(fragments: Fragments, sigma: float = 1e-4) -> Tensor:
