@@ -195,7 +195,8 @@ def main() -> None:
           f"medians of {a.runs} runs ({a.dense_runs} for dense); times in ms")
     resnet = _subprocess(common + ["--resnet", str(a.runs)])["fwdbwd"]
     rows = []
-    head = f"{'case':10s} {'faces':>6s} {'px':>4s} {'fwd':>9s} {'fwd+bwd':>9s} {'peak MB':>8s} {'vs dense':>9s}"
+    head = (f"{'case':10s} {'faces':>6s} {'px':>4s} {'fwd':>9s} {'fwd+bwd':>9s} "
+            f"{'peak MB':>8s} {'vs dense':>9s}")
     print(head)
     print("-" * len(head))
     for level in a.levels:

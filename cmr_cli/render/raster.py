@@ -311,8 +311,8 @@ def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
     lo = torch.where(a_t > 0, torch.ceil(bound - slack), -math.inf).amax(1)
     hi = torch.where(a_t < 0, torch.floor(bound + slack), math.inf).amin(1)
     flat = (a_t == 0) & (need > 1e-6)  # a line parallel to the row that misses it
-    lo = torch.maximum(lo.nan_to_num(0), (j0 // T).index_select(0, face).to(dt))
-    hi = torch.minimum(hi.nan_to_num(0), (j1 // T).index_select(0, face).to(dt))
+    lo = torch.maximum(lo, (j0 // T).index_select(0, face).to(dt))
+    hi = torch.minimum(hi, (j1 // T).index_select(0, face).to(dt))
     n = torch.where(flat.any(1), 0, (hi - lo + 1).clamp_min(0)).long()
     total = int(n.sum())  # host sync 2: the number of (tile, face) pairs
     pair_row = torch.repeat_interleave(torch.arange(rows, device=dev), n, output_size=total)
@@ -429,9 +429,9 @@ def _setup(t: FaceTables, g: _Grid) -> _Setup:
     zc = _padded(t.corner_depth, 0.0)
     sizes = torch.cat([_padded(t.half, 0.0), _padded(t.height, 1.0),
                        zc.amin(1, keepdim=True), zc.amax(1, keepdim=True)], dim=1).t().contiguous()
-    p = torch.arange(g.T * g.T, device=coef.device)
-    local = torch.stack([(p % g.T).to(coef.dtype) * (2.0 / g.W),
-                         (p // g.T).to(coef.dtype) * (2.0 / g.H), torch.ones_like(coef[0, :1, 0]).expand(p.shape[0])])
+    p = torch.arange(g.T * g.T, device=coef.device).to(coef.dtype)
+    local = torch.stack([p.remainder(g.T) * (2.0 / g.W), (p // g.T) * (2.0 / g.H),
+                         torch.ones_like(p)])
     return _Setup(_bin_faces(t, g), coef, sizes, local)
 
 
@@ -546,7 +546,8 @@ class _Rasterize(torch.autograd.Function):
             zsrc = (zp < sz[6]).to(torch.int8) + 2 * (zp > sz[7]).to(torch.int8)
             edge = f * 3 + (onehot[1] + 2 * onehot[2]).long()
             saved.append(_Chunk(edge.int().transpose(1, 2).contiguous(),
-                                grad.transpose(2, 3).contiguous(), zsrc.transpose(1, 2).contiguous()))
+                                grad.transpose(2, 3).contiguous(),
+                                zsrc.transpose(1, 2).contiguous()))
         ctx.g, ctx.su, ctx.chunks = g, su, saved
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(height, corner_depth, bary)
@@ -707,7 +708,8 @@ def _check(verts: Tensor, faces: Tensor) -> Tensor:
     return faces.long().to(verts.device)
 
 
-def rasterize(verts: Tensor, faces: Tensor, settings: RasterSettings = RasterSettings()) -> Fragments:
+def rasterize(verts: Tensor, faces: Tensor,
+              settings: RasterSettings = RasterSettings()) -> Fragments:
     """The ``K`` first candidate faces of every pixel (tile-binned; see the module doc).
 
     Args:

@@ -130,7 +130,8 @@ def _gather_faces(values: Tensor, face: Tensor) -> Tensor:
 def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Tensor,
                     settings: RasterSettings = RasterSettings(),
                     background: tuple[float, ...] | Tensor = (1.0, 1.0, 1.0),
-                    shading: str = "none", light_dir: tuple[float, float, float] = (0.0, -1.0, -1.0),
+                    shading: str = "none",
+                    light_dir: tuple[float, float, float] = (0.0, -1.0, -1.0),
                     ambient: float = 0.5, alpha: str = "soft",
                     fragments: Fragments | None = None) -> RenderResult:
     """Render meshes textured by a UV image.
