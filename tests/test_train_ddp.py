@@ -9,8 +9,29 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.skipif(os.environ.get("CMR_TEST_DDP") != "1",
-                                reason="set CMR_TEST_DDP=1 to run the 2-process DDP test")
+needs_ddp = pytest.mark.skipif(os.environ.get("CMR_TEST_DDP") != "1",
+                               reason="set CMR_TEST_DDP=1 to run the 2-process DDP test")
+
+
+def test_dist_batchnorm_is_batchnorm_in_one_process():
+    import torch
+
+    from cmr_cli.train.distributed import DistBatchNorm, sync_batchnorm
+
+    torch.manual_seed(0)
+    ref = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4), torch.nn.Flatten(),
+                              torch.nn.Linear(4 * 36, 5, bias=False), torch.nn.BatchNorm1d(5))
+    import copy
+
+    m = sync_batchnorm(copy.deepcopy(ref))
+    assert isinstance(m[1], DistBatchNorm) and isinstance(m[4], DistBatchNorm)
+    assert m.state_dict().keys() == ref.state_dict().keys()
+    x = torch.randn(6, 3, 8, 8)
+    for mode in ("train", "eval"):
+        getattr(ref, mode)()
+        getattr(m, mode)()
+        assert torch.allclose(ref(x), m(x), atol=1e-6)
+    assert torch.allclose(ref[1].running_var, m[1].running_var)
 
 SCRIPT = r'''
 import sys
@@ -25,6 +46,7 @@ run_training(f, _opts(epochs=1, max_steps=1, vis_every=100, save_every=100), {ou
 '''
 
 
+@needs_ddp
 def test_two_gloo_processes_match_one(tmp_path):
     here = Path(__file__).resolve().parent
     sys.path.insert(0, str(here))
@@ -65,3 +87,39 @@ def test_two_gloo_processes_match_one(tmp_path):
     print("fraction of weights differing after one step:", off / n)
     assert off / n < 0.05, off / n   # a different batch or unsynchronised BN moves nearly all weights
     assert torch.allclose(a["mean_free"], b["mean_free"], atol=1e-5)
+
+
+def test_dist_batchnorm_statistics_match_batchnorm(monkeypatch):
+    """The all-reduced path itself, in a one-process gloo group (all-reduce = identity)."""
+    import socket
+
+    import torch
+    import torch.distributed as dist
+
+    import cmr_cli.train.distributed as D
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=0, world_size=1)
+    try:
+        monkeypatch.setattr(D, "_on", lambda: True)
+        torch.manual_seed(1)
+        ref = torch.nn.BatchNorm2d(3)
+        with torch.no_grad():
+            ref.weight.uniform_(0.5, 1.5)
+            ref.bias.uniform_(-1, 1)
+        m = D.sync_batchnorm(torch.nn.Sequential(torch.nn.BatchNorm2d(3)))[0]
+        m.load_state_dict(ref.state_dict())
+        x = torch.randn(5, 3, 4, 4, requires_grad=True)
+        x2 = x.detach().clone().requires_grad_(True)
+        y_ref, y = ref.train()(x), m.train()(x2)
+        assert torch.allclose(y_ref, y, atol=1e-5)
+        (y_ref ** 2).sum().backward()
+        (y ** 2).sum().backward()
+        assert torch.allclose(x.grad, x2.grad, atol=1e-4)
+        assert torch.allclose(ref.running_mean, m.running_mean, atol=1e-6)
+        assert torch.allclose(ref.running_var, m.running_var, atol=1e-5)
+        assert int(m.num_batches_tracked) == 1
+    finally:
+        dist.destroy_process_group()

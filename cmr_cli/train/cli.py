@@ -73,6 +73,12 @@ def train_command(
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop after this many steps in all."),
     num_workers: Optional[int] = typer.Option(None, "--num-workers", help="DataLoader worker processes (0)."),
     amp: bool = typer.Option(False, "--amp", help="Mixed precision for the network (CUDA only)."),
+    val_every: Optional[int] = typer.Option(None, "--val-every", help="Validate every N epochs (5)."),
+    val_max_images: Optional[int] = typer.Option(None, "--val-max-images", help="Validation images (200)."),
+    vis_every: Optional[int] = typer.Option(None, "--vis-every", help="Write a vis/ grid every N epochs (5)."),
+    save_every: Optional[int] = typer.Option(None, "--save-every", help="Keep epoch_NNNN.pt every N epochs (10)."),
+    checkpoint_minutes: Optional[float] = typer.Option(None, "--checkpoint-minutes",
+                                                       help="Also refresh latest.pt every N minutes (10)."),
 ):
     """Train the CMR model on an annotated image collection."""
     from ..losses import TERMS
@@ -98,7 +104,8 @@ def train_command(
                  backbone_weights=str(backbone_weights) if backbone_weights else None,
                  uv_height=uv[0] if uv else None, uv_width=uv[1] if uv else None,
                  texture=False if no_texture else None, amp=True if amp else None,
-                 weights=weights or None)
+                 weights=weights or None, val_every=val_every, val_max_images=val_max_images,
+                 vis_every=vis_every, save_every=save_every, checkpoint_minutes=checkpoint_minutes)
     files = resolve_files(collection, "train", annotations, images, sfm, meanshape, category, True, True)
     if subdivisions is not None:
         from .loop import load_meanshape_topology
@@ -178,8 +185,8 @@ def evaluate_command(
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write the IoU-threshold curve to this PNG."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
     batch_size: int = typer.Option(16, "--batch-size", help="Images per batch."),
-    mask_size: Optional[int] = typer.Option(None, "--mask-size", help="Silhouette size for the IoU (default: "
-                                                                      "the model's crop size)."),
+    mask_size: int = typer.Option(256, "--mask-size", help="Silhouette size for the IoU (the release's 256; "
+                                                           "the true masks are cut at this size)."),
     max_images: Optional[int] = typer.Option(None, "--max-images", help="Score only the first N images."),
     max_3d: int = typer.Option(100, "--max-3d", help="Images for the 3D measures (spread evenly; 0: none)."),
 ):

@@ -82,6 +82,23 @@ def barrier() -> None:
         dist.barrier()
 
 
+class _AllReduceSum(torch.autograd.Function):
+    """``y = sum over ranks of x`` (every rank gets y); the gradient is summed the same way
+    (each rank's loss depends on the shared y)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        y = x.clone()
+        dist.all_reduce(y, op=dist.ReduceOp.SUM)
+        return y
+
+    @staticmethod
+    def backward(ctx, g: Tensor) -> Tensor:
+        g = g.clone()
+        dist.all_reduce(g, op=dist.ReduceOp.SUM)
+        return g
+
+
 class DistBatchNorm(nn.modules.batchnorm._BatchNorm):
     """Batch norm over the batch of all ranks (see the module doc); the same parameters
     and buffers as ``nn.BatchNorm1d`` / ``nn.BatchNorm2d``. Falls back to the ordinary
@@ -94,12 +111,10 @@ class DistBatchNorm(nn.modules.batchnorm._BatchNorm):
     def forward(self, x: Tensor) -> Tensor:
         if not (self.training and _on()):
             return super().forward(x)
-        from torch.distributed.nn.functional import all_reduce
-
         dims = [0] + list(range(2, x.dim()))
         n_local = torch.tensor([x.numel() / x.shape[1]], device=x.device, dtype=x.dtype)
         stats = torch.cat([x.sum(dims), (x * x).sum(dims), n_local])
-        stats = all_reduce(stats)  # differentiable sum over ranks
+        stats = _AllReduceSum.apply(stats)  # differentiable sum over ranks
         C = x.shape[1]
         n = stats[2 * C]
         mean = stats[:C] / n

@@ -31,7 +31,7 @@ from ..errors import CmrError
 from ..evaluate import (PCK_THRESHOLDS, apply_similarity, fit_similarity, mask_iou, mesh_chamfer, pck,
                         rotation_errors, summarise_masks, voxel_grid, voxelize)
 from ..model import CMRNet
-from .objective import Renderer, resize_masks, to_render_ndc
+from .objective import Renderer, to_render_ndc
 
 __all__ = ["Predictions", "predict", "GroundTruth", "load_ground_truth", "score", "SHAPES", "CAMERAS", "load_model",
            "evaluate_checkpoint"]
@@ -69,12 +69,22 @@ class Predictions:
     faces: np.ndarray
 
 
+EVAL_MASK_SIZE = 256
+"""The release scores masks at 256 x 256 whatever the network's input size."""
+
+
 @torch.no_grad()
 def predict(net: CMRNet, dataset, renderer: Renderer, device: torch.device, batch_size: int = 16,
-            mask_size: int | None = None, max_images: int | None = None,
+            mask_size: int | None = EVAL_MASK_SIZE, max_images: int | None = None,
             on_batch: Callable[[int], None] | None = None) -> Predictions:
     """Predict for ``dataset`` (a :class:`~cmr_cli.data.dataset.CropDataset`, not training
-    mode) and render silhouettes at ``mask_size`` (default: the crop size)."""
+    mode) and score silhouettes at ``mask_size`` x ``mask_size`` (default 256, the
+    release's; None: the crop size).
+
+    The true masks at ``mask_size`` are cut from the original images with the same crop
+    boxes (a second, mask-only dataset), not upsampled from the network's small crops, and
+    the renders use that size's half-pixel shift (see :func:`to_render_ndc`).
+    """
     from ..data.dataset import collate_crops
 
     net.eval()
@@ -88,12 +98,23 @@ def predict(net: CMRNet, dataset, renderer: Renderer, device: torch.device, batc
     mean = net.mean_shape()
     A = net.vert2kp()
     mean_kp = A @ mean
+    S = int(dataset.crop_size)
+    M = int(mask_size or S)
+    mask_ds = dataset
+    if M != S:
+        from ..data.dataset import CropDataset
+
+        # Same records, indices and boxes; one pass, so no cache of the large crops.
+        mask_ds = CropDataset(dataset.records, dataset.images_dir, dataset.spec, indices=dataset.indices,
+                              sfm=dataset.sfm, crop_size=M, train=False, padding=dataset.padding, cache=False)
     for start in range(0, n, batch_size):
-        b = collate_crops([dataset[i] for i in range(start, min(n, start + batch_size))]).to(device)
-        S = b.image.shape[-1]
-        M = mask_size or S
+        idx = range(start, min(n, start + batch_size))
+        b = collate_crops([dataset[i] for i in idx]).to(device)
         out = net(b.image, texture=False)
-        gt_mask = resize_masks(b.mask, M)
+        if mask_ds is dataset:
+            gt_mask, shift = b.mask, S
+        else:
+            gt_mask, shift = torch.stack([mask_ds[i].mask for i in idx]).to(device), M
         B = b.image.shape[0]
         for s in SHAPES:
             verts = out.verts if s == "full" else mean[None].expand(B, -1, -1)
@@ -104,7 +125,7 @@ def predict(net: CMRNet, dataset, renderer: Renderer, device: torch.device, batc
                 if c == "sfm":
                     # Keep renders finite for images without a camera (their score is NaN).
                     cam = torch.where(valid[:, None], cam, out.cam)
-                sil = renderer.silhouette(to_render_ndc(verts, cam, S), faces, M)
+                sil = renderer.silhouette(to_render_ndc(verts, cam, shift), faces, M)
                 iou = mask_iou(gt_mask, sil)
                 iou[~valid.cpu().numpy()] = np.nan
                 ious[(s, c)].append(iou)
@@ -262,7 +283,7 @@ def load_model(checkpoint: str | os.PathLike, device: torch.device):
 
 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, files, device: str = "auto", batch_size: int = 16,
-                        mask_size: int | None = None, max_images: int | None = None, max_3d: int | None = 100,
+                        mask_size: int | None = EVAL_MASK_SIZE, max_images: int | None = None, max_3d: int | None = 100,
                         renderer: Renderer | None = None, on_progress: Callable[[str, int, int], None] | None = None
                         ) -> dict:
     """Score a checkpoint on a split (see :func:`score`); the result also names the files,
@@ -271,7 +292,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, files, device: str = "aut
     Args:
         files: a :class:`~cmr_cli.train.files.RunFiles` (annotations, images, optional SfM,
             optional ``gt_dir``).
-        mask_size: silhouette size for the IoU (default: the model's crop size).
+        mask_size: silhouette size for the IoU (default 256, the release's; None: the
+            model's crop size).
         on_progress: ``(stage, done, total)`` callback.
     """
     from ..data.dataset import CropDataset
@@ -318,6 +340,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, files, device: str = "aut
     res["ground_truth"] = None if gt is None else gt.source
     res["skipped"] = data.skipped
     res["mask_size"] = int(mask_size or S)
+    res["crop_size"] = S
     res["texture_loss"] = ck.options.get("texture_loss")
     res["train_steps"] = int(ck.train_state.get("step", 0))
     res["train_epochs"] = int(ck.train_state.get("epoch", 0))
