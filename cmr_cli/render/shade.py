@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..mesh import sample_uv_texture
+from ..mesh import sample_uv_texture, vertex_normals
 from .raster import Fragments, RasterSettings, rasterize, rasterize_silhouette
 
 __all__ = ["soft_silhouette", "hard_silhouette", "render_silhouette", "RenderResult",
@@ -182,19 +182,17 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
     n_face = F.normalize(torch.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0],
                                      dim=-1), dim=-1)
     if shading == "lambert":
-        from ..mesh import vertex_normals
-
         n_corner = vertex_normals(verts, faces)[:, faces]  # (B, F, 3, 3)
         normal = (bary[..., None] * _gather_faces(n_corner, face)).sum(-2)
     else:
         normal = _gather_faces(n_face, face)
     normal = F.normalize(normal, dim=-1)
     normal = normal * torch.where(normal[..., 2:] > 0, -1.0, 1.0)  # two-sided: face the camera
-    normal = torch.where(covered[..., None], normal, 0.0)
-    if shading != "none":
+    if shading != "none":  # also where only the blur reaches: the outline's soft edge
         light = F.normalize(verts.new_tensor(light_dir), dim=0)
         lit = ambient + (1 - ambient) * (normal * light).sum(-1).clamp_min(0)
         colour = colour * lit[:, None]
+    normal = torch.where(covered[..., None], normal, 0.0)
 
     if alpha == "soft":
         a = render_silhouette(verts, faces, settings)
