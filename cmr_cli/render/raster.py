@@ -98,7 +98,7 @@ class RasterSettings:
             ``None`` gives ``sqrt(ln(1 / eps - 1) * sigma)``, ``0`` a hard rasteriser.
         tile_size: side in pixels of the square tiles faces are binned into.
         chunk_size: about how many (pixel, face) pairs one step evaluates; ``None``
-            picks ``2 ** 16`` on CPU (cache sized) and ``2 ** 22`` on other devices.
+            picks ``2 ** 17`` on CPU (cache sized) and ``2 ** 22`` on other devices.
         cull_backfaces: skip faces turned away from the camera (needs consistent
             outward winding; the default is two-sided).
     """
@@ -379,10 +379,11 @@ def _argmin3(v: Tensor) -> tuple[Tensor, Tensor]:
     """Minimum over dim 0 (size 3) of ``v`` and a float one-hot mask ``(3, ...)`` of the
     first entry attaining it."""
     v0, v1, v2 = v.unbind(0)
-    first = (v0 <= v1) & (v0 <= v2)
-    second = ~first & (v1 <= v2)
-    onehot = torch.stack([first, second, ~(first | second)]).to(v.dtype)
-    return v.amin(0), onehot
+    low = torch.minimum(v0, v1)
+    first = (v0 <= v1).to(v.dtype)  # between the first two
+    third = (v2 < low).to(v.dtype)
+    rest = 1 - third
+    return torch.minimum(low, v2), torch.stack([first * rest, rest - first * rest, third])
 
 
 def _segments(l: Tensor, c: Tensor, h: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -455,9 +456,10 @@ def _affine_grad(w: Tensor, plan: _Plan, su: _Setup) -> Tensor:
     """Transpose of :func:`_affine`: ``w (n, C, M, T * T)`` to the gradient ``(3, n, C, M)``
     of the coefficient triples ``(a, b, c)`` of ``sum(w * (a x + b y + c))``."""
     n, C, M, P = w.shape
-    s = (w.reshape(-1, P) @ su.local.t()).view(n, C, M, 3)  # sums of w dx, w dy, w
-    return torch.stack([torch.addcmul(s[..., 0], plan.x0, s[..., 2]),
-                        torch.addcmul(s[..., 1], plan.y0, s[..., 2]), s[..., 2]])
+    s = (su.local @ w.reshape(-1, P).t()).view(3, n, C, M)  # sums of w dx, w dy, w
+    s[0].addcmul_(plan.x0, s[2])
+    s[1].addcmul_(plan.y0, s[2])
+    return s
 
 
 class _Chunk(NamedTuple):
@@ -694,7 +696,7 @@ class _SoftSilhouette(torch.autograd.Function):
 def _grid(verts: Tensor, faces: Tensor, s: RasterSettings) -> _Grid:
     H, W = s.size
     T = s.tile_size
-    chunk = s.chunk_size or (1 << 16 if verts.device.type == "cpu" else 1 << 22)
+    chunk = s.chunk_size or (1 << 17 if verts.device.type == "cpu" else 1 << 22)
     return _Grid(verts.shape[0], faces.shape[0], H, W, T, -(-H // T), -(-W // T),
                  s.faces_per_pixel, s.radius, chunk)
 
