@@ -43,7 +43,8 @@ from .files import RunFiles
 from .objective import Objective, RasterRenderer, Renderer
 from .options import TrainOptions
 
-__all__ = ["TrainData", "load_training_data", "load_meanshape_topology", "build_model", "StepOutcome",
+__all__ = ["TrainData", "load_training_data", "load_meanshape_topology", "build_model", "make_optimizer",
+           "StepOutcome",
            "train_step", "epoch_batches", "TrainResult", "run_training", "RUN_FILES", "check_run_dir"]
 
 RUN_FILES = ("latest.pt", "metrics.jsonl", "options.json")
@@ -208,6 +209,14 @@ def train_step(net: CMRNet, objective: Objective, optimizer: torch.optim.Optimiz
         optimizer.step()
     tick("optimiser", t)
     return StepOutcome(True, total, terms, ())
+
+
+def make_optimizer(net: CMRNet, opts: TrainOptions) -> torch.optim.Optimizer:
+    """Adam over the network; the keypoint-assignment logits at ``lr * vert2kp_lr_mult``."""
+    v2k = [net.vert2kp_logits]
+    rest = [p for n, p in net.named_parameters() if n != "vert2kp_logits"]
+    return torch.optim.Adam([{"params": rest}, {"params": v2k, "lr": opts.lr * opts.vert2kp_lr_mult}],
+                            lr=opts.lr, betas=(opts.beta1, 0.999), weight_decay=opts.weight_decay)
 
 
 def epoch_batches(n: int, batch_size: int, seed: int, epoch: int) -> list[list[int]]:
@@ -396,8 +405,7 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                                           broadcast_buffers=False)
         say(f"data parallel: {info.world} processes ({'nccl' if dev.type == 'cuda' else 'gloo'}), "
             f"{opts.batch_size // info.world} images each per step")
-    optimizer = torch.optim.Adam(net.parameters(), lr=opts.lr, betas=(opts.beta1, 0.999),
-                                 weight_decay=opts.weight_decay)
+    optimizer = make_optimizer(net, opts)
     scaler = torch.amp.GradScaler("cuda") if (opts.amp and dev.type == "cuda") else None
     rend = renderer or RasterRenderer(opts.faces_per_pixel, opts.sigma)
     objective = Objective(topo, opts.loss_weights, opts.texture_loss, opts.render_camera, opts.mask_size,

@@ -7,7 +7,11 @@ rendered at 256 px, the release's loss weights.
 ``cpu`` is sized for a 2-core machine to train on a few thousand images in under an
 hour: 64 px crops (the ResNet-18 trunk then ends at 2 x 2), batch 16, Adam lr 5e-4,
 a 32 x 64 UV texture from 3 small upsampling blocks, masks and textures rendered at
-64 px with 4 faces per pixel; same loss weights and mesh (subdivision 3).
+64 px with 4 faces per pixel; same loss weights and mesh (subdivision 3). Its keypoint
+assignment logits learn 30 times faster than the rest (``vert2kp_lr_mult``): Adam moves a
+logit by about the learning rate per step, and a row must gain ~log(V) = 6.5 on one vertex
+to become peaked, which takes the release ~10^4 steps; the cpu preset runs only a few
+thousand steps in all.
 
 Every field can be overridden on the command line; the resolved options are stored in
 the checkpoint and in ``RUN_DIR/options.json``.
@@ -34,6 +38,7 @@ class TrainOptions:
     batch_size: int = 16
     epochs: int = 60
     lr: float = 5e-4
+    vert2kp_lr_mult: float = 30.0
     beta1: float = 0.9
     weight_decay: float = 0.0
     uv_height: int = 32
@@ -79,6 +84,7 @@ class TrainOptions:
         need(self.batch_size >= 2, f"--batch-size must be at least 2 (batch norm), got {self.batch_size}")
         need(self.epochs >= 1, f"--epochs must be at least 1, got {self.epochs}")
         need(math.isfinite(self.lr) and self.lr > 0, f"--lr must be positive, got {self.lr}")
+        need(math.isfinite(self.vert2kp_lr_mult) and self.vert2kp_lr_mult > 0, "vert2kp_lr_mult must be positive")
         need(self.render_camera in ("sfm", "pred"), f"--render-camera must be sfm or pred, got {self.render_camera!r}")
         need(self.texture_loss in TEXTURE_LOSSES,
              f"--texture-loss must be {' or '.join(TEXTURE_LOSSES)}, got {self.texture_loss!r}")
@@ -112,7 +118,7 @@ class TrainOptions:
 
 PRESETS: dict[str, dict] = {
     "cpu": {},
-    "paper": dict(image_size=256, batch_size=16, epochs=500, lr=1e-4, uv_height=128, uv_width=256, tex_upconv=5,
+    "paper": dict(image_size=256, batch_size=16, epochs=500, lr=1e-4, vert2kp_lr_mult=1.0, uv_height=128, uv_width=256, tex_upconv=5,
                   tex_channels=256, tex_fc_layers=2, tex_convs=2, mask_size=256, tex_render_size=256,
                   faces_per_pixel=8, save_every=20, vis_every=10, val_every=10),
 }
