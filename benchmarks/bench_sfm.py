@@ -19,7 +19,11 @@ Tables:
 2. *handedness*: right or wrong on each of several toy seeds.
 3. *synth*: the same on `cmr synth` folders, train split by :func:`run_sfm`, test split by
    :func:`fit_cameras` against the train shape (`--shape`), each beside the *oracle*: the
-   cameras fitted to the true template shape, the best any rigid-mean-shape method can do.
+   cameras fitted to the true template shape, the best any rigid-mean-shape method can do
+   (the birds' shapes vary; a bird's posture is part of its true camera, see
+   :mod:`cmr_cli.synth.bird`), and a verdict on issue 3's targets: median rotation error at
+   most 5 degrees clean and under 8 with the corruption, mean shape within 3%, the right
+   handedness.
 4. *init-meanshape*: seconds for the icosphere build (cold), the hull projection and the
    save.
 """
@@ -119,8 +123,18 @@ def corrupt(kp, bb, rng, drop=0.2, outliers=0.05):
     return bad
 
 
+def _verdict(name, clean, corrupt):
+    ok = (clean.rot_median <= 5.0 and corrupt.rot_median < 8.0 and clean.shape_error <= 0.03
+          and clean.handedness_ok and corrupt.handedness_ok)
+    word = "meets" if ok else "[red]MISSES[/]"
+    return (f"{name}: {word} issue 3's targets (median rotation {clean.rot_median:.2f} <= 5 deg clean, "
+            f"{corrupt.rot_median:.2f} < 8 deg corrupted; shape {100 * clean.shape_error:.2f}% <= 3%; "
+            f"handedness {'right' if clean.handedness_ok and corrupt.handedness_ok else 'WRONG'})")
+
+
 def bench_synth(folders):
     t = _table("cmr synth collections (train: run_sfm; test: fit_cameras on the train shape)", "split")
+    verdicts = []
     o = Table(title="oracle: cameras fitted to the TRUE template shape (the floor for a rigid mean shape)",
               title_justify="left")
     for c in ("split", "rot err deg med / p90", "sfm minus oracle (median)"):
@@ -140,6 +154,7 @@ def bench_synth(folders):
         t.add_row(*_row(f"{f.name}/train drop 20% + outliers 5%", len(kp), rb, wall, cpu, sb))
         o.add_row(f"{f.name}/train drop 20% + outliers 5%", "(clean oracle above)",
                   f"{sb.rot_median - so.rot_median:+.2f}")
+        verdicts.append(_verdict(f"{f.name}/train", sc, sb))
         if (f / "test.mat").is_file():
             kpt, bbt, gtt = _load_split(f, "test")
             rt, wall, cpu = _timed(fit_cameras, kpt, bbt, res.S)
@@ -151,6 +166,8 @@ def bench_synth(folders):
                       f"{st.rot_median - so.rot_median:+.2f}")
     console.print(t)
     console.print(o)
+    for v in verdicts:
+        console.print(v)
 
 
 def bench_meanshape():

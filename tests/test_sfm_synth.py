@@ -1,9 +1,13 @@
-"""SfM on a small `cmr synth` collection, scored against its ground truth (gt/<split>.npz).
+"""SfM on small `cmr synth` collections, scored against their ground truth (gt/<split>.npz).
 
-The synthetic birds vary a lot in posture (body tilt, spread wings, tail and head), which
-no single rigid shape can follow: even the *true* template shape with a perfect camera fit
-("oracle") is ~9 degrees from the rendering rotations. So rotations are asserted relative
-to that oracle on the same images; shape and handedness are asserted absolutely.
+The targets are issue 3's, asserted absolutely: median camera rotation error at most 5
+degrees, under 8 degrees with 20% of the visible keypoints dropped and 5% of the images
+given a grossly wrong keypoint, the mean shape within 3% of the true one, the right
+handedness on every seed. The true camera of an image is the camera of the category's
+mean (template) shape: `cmr synth` turns each bird's canonical frame about X to match the
+template, so a bird's posture is part of its camera (see :mod:`cmr_cli.synth.bird`).
+Beside each figure the *oracle* (cameras fitted to the true template shape, the best any
+rigid-mean-shape method can do on these birds) is printed in the assertion messages.
 """
 
 from __future__ import annotations
@@ -18,6 +22,16 @@ from cmr_cli.sfm import fit_cameras, run_sfm, score_sfm
 pytest.importorskip("cmr_cli.synth")
 
 CUB = load_category("cub")
+ROT_MEDIAN_DEG = 5.0          # issue 3: clean keypoints
+ROT_MEDIAN_CORRUPT_DEG = 8.0  # issue 3: 20% dropped + 5% gross outliers (strictly under)
+SHAPE_ERROR = 0.03            # issue 3: mean shape within 3% of the true one
+
+
+def _load(out, split):
+    anns = read_annotations(out / f"{split}.mat", 15, with_masks=False)
+    kp = np.stack([a.keypoints0() for a in anns])
+    bb = np.stack([a.bbox0() for a in anns])
+    return kp, bb, dict(np.load(out / "gt" / f"{split}.npz"))
 
 
 @pytest.fixture(scope="module")
@@ -26,13 +40,7 @@ def synth(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("synth_sfm") / "birds"
     generate(out, n_train=105, n_test=30, image_size=64, seed=5, workers=2)
-    data = {}
-    for split in ("train", "test"):
-        anns = read_annotations(out / f"{split}.mat", 15, with_masks=False)
-        kp = np.stack([a.keypoints0() for a in anns])
-        bb = np.stack([a.bbox0() for a in anns])
-        data[split] = (kp, bb, dict(np.load(out / "gt" / f"{split}.npz")))
-    return out, data
+    return out, {split: _load(out, split) for split in ("train", "test")}
 
 
 def _oracle(kp, bb, gt):
@@ -46,11 +54,11 @@ def test_train_split(synth):
     res = run_sfm(kp, bb, CUB)
     sc = score_sfm(res.rot, res.S, gt["rot"], gt["mean_keypoints3d"], res.valid, res.scale, gt["scale"])
     orc = _oracle(kp, bb, gt)
-    assert sc.shape_error <= 0.03, sc
+    assert sc.rot_median <= ROT_MEDIAN_DEG, (sc, orc)
+    assert sc.shape_error <= SHAPE_ERROR, sc
     assert sc.handedness_ok and res.handedness > 0.3
     assert sc.align_angle < 3.0, sc  # our canonical frame is synth's
-    assert sc.rot_median <= orc.rot_median + 1.5, (sc, orc)
-    assert sc.rot_median <= 12.0
+    assert sc.rot_median <= orc.rot_median + 1.0, (sc, orc)  # close to the best a rigid shape can do
     assert sc.scale_rel_median < 0.08, sc
 
 
@@ -61,7 +69,21 @@ def test_handedness_on_disjoint_subsets(synth):
         res = run_sfm(kp[part], bb[part], CUB)
         sc = score_sfm(res.rot, res.S, gt["rot"][part], gt["mean_keypoints3d"], res.valid)
         assert sc.handedness_ok, sc
-        assert sc.shape_error <= 0.03, sc
+        assert sc.shape_error <= SHAPE_ERROR, sc
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_other_seeds(tmp_path, seed):
+    """Handedness, shape and rotations on collections of other seeds (60 images each)."""
+    from cmr_cli.synth import generate
+
+    generate(tmp_path / "birds", n_train=60, n_test=1, image_size=64, seed=seed, workers=2)
+    kp, bb, gt = _load(tmp_path / "birds", "train")
+    res = run_sfm(kp, bb, CUB)
+    sc = score_sfm(res.rot, res.S, gt["rot"], gt["mean_keypoints3d"], res.valid)
+    assert sc.handedness_ok and res.handedness > 0.3, sc
+    assert sc.shape_error <= SHAPE_ERROR, sc
+    assert sc.rot_median <= ROT_MEDIAN_DEG, (sc, _oracle(kp, bb, gt))
 
 
 def test_dropped_keypoints_and_outliers(synth):
@@ -78,9 +100,8 @@ def test_dropped_keypoints_and_outliers(synth):
         bad[i, k, :2] = bad[i, k, :2] + rng.choice([-1, 1], 2) * 0.4 * size[i]  # grossly wrong
     res = run_sfm(bad, bb, CUB)
     sc = score_sfm(res.rot, res.S, gt["rot"], gt["mean_keypoints3d"], res.valid)
-    orc = _oracle(kp, bb, gt)  # clean data, true shape
-    assert sc.handedness_ok and sc.shape_error <= 0.04, sc
-    assert sc.rot_median <= orc.rot_median + 3.0, (sc, orc)
+    assert sc.handedness_ok and sc.shape_error <= SHAPE_ERROR, sc
+    assert sc.rot_median < ROT_MEDIAN_CORRUPT_DEG, (sc, _oracle(kp, bb, gt))
 
 
 def test_cli_train_then_test_with_shape(synth):
@@ -92,6 +113,5 @@ def test_cli_train_then_test_with_shape(synth):
     kp, bb, gt = data["test"]
     t = read_sfm(out / "sfm_test.mat", num_images=len(kp))
     sc = score_sfm(t.rot, t.S.T, gt["rot"], gt["mean_keypoints3d"], t.valid)
-    orc = _oracle(kp, bb, gt)
     assert sc.handedness_ok
-    assert sc.rot_median <= orc.rot_median + 2.0, (sc, orc)
+    assert sc.rot_median <= ROT_MEDIAN_DEG, (sc, _oracle(kp, bb, gt))

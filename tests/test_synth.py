@@ -281,12 +281,36 @@ def test_canonical_frame():
     assert np.allclose(kp.mean(0), 0, atol=1e-9)
 
 
+def test_posture_is_part_of_the_camera(coll):
+    """Each bird is turned about X so that its keypoints best match the template's; the
+    rendering camera is the view in the design frame composed with that turn."""
+    from scipy.spatial.transform import Rotation
+
+    mean = B.template_bird().keypoints
+    angles = []
+    for _, _, gt, _ in _splits(coll):
+        for i in range(len(gt["rot"])):
+            P = gt["posture"][i]
+            assert np.allclose(P @ P.T, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(P), 1.0)
+            assert np.array_equal(P[0], [1.0, 0, 0]) and np.array_equal(P[:, 0], [1.0, 0, 0])  # about X
+            view = R.view_rotation(gt["azimuth"][i], gt["elevation"][i], gt["roll"][i])
+            assert np.allclose(gt["rot"][i], view @ P.T, atol=1e-12)
+            # no rotation (about any axis) brings the centred keypoints closer to the template's
+            kp = gt["keypoints3d"][i]
+            best, _ = Rotation.align_vectors(mean - mean.mean(0), kp - kp.mean(0))
+            assert best.magnitude() < 1e-6, np.degrees(best.magnitude())
+            angles.append(np.degrees(np.arctan2(P[2, 1], P[1, 1])))
+    assert np.ptp(angles) > 1.0          # postures differ, and the camera absorbs them
+    assert np.array_equal(B.template_bird().posture, np.eye(3))
+
+
 def test_gt_npz_fields(coll):
     tmpl = B.template_bird().keypoints
     for split, recs, gt, meshes in _splits(coll):
         n = len(recs)
         assert gt["rot"].shape == (n, 3, 3) and gt["scale"].shape == (n,) and gt["trans"].shape == (n, 2)
         assert gt["keypoints3d"].shape == (n, K, 3) and gt["visible"].shape == (n, K)
+        assert gt["posture"].shape == (n, 3, 3)
         assert np.allclose(gt["mean_keypoints3d"], tmpl)
         assert list(gt["rel_path"]) == [r.rel_path for r in recs]
         assert list(gt["keypoint_names"]) == list(load_category("cub").keypoints)

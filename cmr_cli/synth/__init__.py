@@ -15,7 +15,8 @@
   parts[:2] - 1``; ``keypoints3d (N,15,3)`` canonical keypoints per instance;
   ``mean_keypoints3d (15,3)`` of the template bird; ``visible (N,15)``; ``keypoints2d
   (N,15,2)`` exact projections; ``azimuth``/``elevation``/``roll`` (degrees),
-  ``truncated``, ``shape_params``/``shape_param_names``, ``rel_path``, ``keypoint_names``.
+  ``truncated``, ``posture (N,3,3)`` (each bird's turn about X into its canonical frame),
+  ``shape_params``/``shape_param_names``, ``rel_path``, ``keypoint_names``.
 - ``gt/meshes_<split>.npz``: the per-instance canonical meshes, packed: ``verts (N,V,3)``
   float32, one shared ``faces (F,3)`` int32, ``face_part (F,)`` and ``part_names``,
   ``mean_verts (V,3)`` (the template); ``gt/mean_mesh.ply`` the template as PLY;
@@ -25,7 +26,8 @@
 
 Canonical frame (the release's): +X from the bird's right to its left, +Y from crown
 towards tail, +Z = X x Y dorsal; meshes are symmetric about x = 0; the template bird's
-Crown -> Tail is exactly +Y and its largest keypoint distance is 2.
+Crown -> Tail is exactly +Y and its largest keypoint distance is 2; each bird is turned
+about X so that its keypoints best match the template's (its posture is the camera's).
 
 Every image is drawn from its own generator seeded by ``SeedSequence(seed, spawn_key=
 (split, index))``, so the output depends only on the seed (not on ``--workers`` nor on

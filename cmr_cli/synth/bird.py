@@ -17,13 +17,20 @@ the template bird) maps it to the *canonical frame* of the release: +X right -> 
 and its largest pairwise keypoint distance 2 (the SfM normalisation). In that frame the
 template's Crown and Tail have the same y-z height, so Crown -> Tail is exactly +Y.
 
+Each bird's canonical frame is then turned about X by :func:`posture_rotation` (kept in
+``Bird.posture``) so that its keypoints line up with the template's as well as a rotation
+can: a bird whose body is tilted up more than the template's is, in its canonical frame,
+the same bird seen from a camera tilted the other way, not a shape rotated away from the
+mean. The renderer composes its view with ``posture``, so images are unchanged by it; only
+the ground truth's frame (meshes, keypoints, ``rot``) follows it.
+
 The template ("mean") bird is :meth:`BirdShape.template`: every shape parameter at the
 centre of its range, wings folded.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from functools import lru_cache
 
 import numpy as np
@@ -36,6 +43,11 @@ KEYPOINTS = ("Back", "Beak", "Belly", "Breast", "Crown", "FHead", "LEye", "LLeg"
 # Part ids (per face) and their names.
 PARTS = ("body", "neck", "head", "beak", "tail", "lwing", "rwing", "lleg", "rleg", "ltoes", "rtoes")
 BODY, NECK, HEAD, BEAK, TAIL, LWING, RWING, LLEG, RLEG, LTOES, RTOES = range(len(PARTS))
+
+# ``fat`` scales the body's width by ``fat`` and its depth by ``1 + FAT_DEPTH * (fat - 1)``.
+FAT_DEPTH = 0.4
+# Where the wing keypoint lies along the wing, as a fraction of its length from the shoulder.
+WING_KP_FOLDED, WING_KP_SPREAD = 0.28, 0.16
 
 _LEVELS = {"body": 3, "neck": 2, "head": 2, "beak": 2, "tail": 2, "wing": 2, "leg": 1, "toe": 1}
 
@@ -148,7 +160,7 @@ class BirdShape:
     """Shape parameters of one bird (design frame units: body half-length ~0.42)."""
 
     body_len: float = 0.42     # body half-length
-    fat: float = 1.0           # body width / height multiplier
+    fat: float = 1.0           # body width multiplier (the depth changes by FAT_DEPTH of it)
     tilt: float = 24.0         # body axis above horizontal (degrees), the posture
     head_size: float = 1.0
     neck: float = 0.5          # 0 short neck .. 1 long neck
@@ -170,20 +182,31 @@ class BirdShape:
 
     @staticmethod
     def sample(rng: np.random.Generator) -> "BirdShape":
-        """A random bird; the ranges are centred on :meth:`template`."""
+        """A random bird; the ranges are centred on :meth:`template`.
+
+        Every kind of variation is there (fat and thin, big and small heads, short and
+        long beaks and tails, fanned and narrow tails, wings folded to spread, posture),
+        but the parameters that change the *proportions* of a bird seen from the side
+        (body length and depth, tilt, neck, tail droop) vary less than the rest: a bird
+        that is a few percent deeper than the mean looks, in one image, like the mean bird
+        turned by tens of degrees (foreshortening), so wider ranges would make the true
+        camera of a category-level mean shape ill-defined. Width (``fat``), the beak, the
+        tail's length, width and fan, head size, legs and the wings' length vary widely.
+        About one bird in eight has its wings open, as in a collection of bird photographs.
+        """
         u = rng.uniform
         r = rng.random()
-        if r < 0.76:
+        if r < 0.88:
             spread = u(0.0, 0.12)
-        elif r < 0.84:
+        elif r < 0.93:
             spread = u(0.2, 0.6)
         else:
             spread = u(0.7, 1.0)
         return BirdShape(
-            body_len=0.42 * u(0.88, 1.12), fat=u(0.8, 1.2), tilt=u(10.0, 38.0),
-            head_size=u(0.8, 1.2), neck=u(0.0, 1.0), beak_len=u(0.08, 0.26),
-            beak_thick=u(0.7, 1.3), beak_droop=u(-4.0, 20.0), tail_len=u(0.26, 0.58),
-            tail_width=u(0.8, 1.2), tail_fan=u(0.0, 1.0), tail_droop=u(-12.0, 28.0),
+            body_len=0.42 * u(0.94, 1.06), fat=u(0.8, 1.2), tilt=u(19.0, 29.0),
+            head_size=u(0.88, 1.12), neck=u(0.25, 0.75), beak_len=u(0.08, 0.26),
+            beak_thick=u(0.7, 1.3), beak_droop=u(-4.0, 20.0), tail_len=u(0.30, 0.54),
+            tail_width=u(0.8, 1.2), tail_fan=u(0.0, 1.0), tail_droop=u(0.0, 16.0),
             wing_spread=spread, wing_len=u(0.88, 1.12), leg_len=u(0.7, 1.3), leg_x=u(0.06, 0.09))
 
     def as_dict(self) -> dict:
@@ -209,6 +232,9 @@ class Bird:
         shape: the parameters.
         eye_radius: radius of the painted eye (canonical units).
         caster: a :class:`~cmr_cli.synth.raycast.RayCaster` for ``verts`` / ``faces``.
+        posture: ``(3, 3)`` rotation about X from the fixed frame of
+            :func:`design_to_canonical` to this bird's canonical frame (see
+            :func:`build_bird`); a camera ``R`` of the fixed frame is ``R @ posture.T`` here.
     """
 
     verts: np.ndarray
@@ -219,6 +245,7 @@ class Bird:
     shape: BirdShape
     eye_radius: float
     caster: RayCaster | None = None
+    posture: np.ndarray = field(default_factory=lambda: np.eye(3))
 
 
 def _design_parts(sh: BirdShape) -> tuple[list[Part], dict]:
@@ -230,7 +257,7 @@ def _design_parts(sh: BirdShape) -> tuple[list[Part], dict]:
     up = np.array([0.0, np.sin(t), np.cos(t)])
     ay = sh.body_len
     ax = 0.19 * sh.fat
-    az = 0.21 * sh.fat
+    az = 0.21 * (1.0 + FAT_DEPTH * (sh.fat - 1.0))
     body_frame = np.stack([X, back, up], axis=1)
     body = Part("body", BODY, np.zeros(3), body_frame, np.array([ax, ay, az]), _LEVELS["body"],
                 taper="egg", taper_k=0.13)
@@ -282,9 +309,12 @@ def _design_parts(sh: BirdShape) -> tuple[list[Part], dict]:
     lwing = Part("lwing", LWING, wing_c, wing_frame, np.array([chord * 0.5, wing_L * 0.5, 0.028]),
                  _LEVELS["wing"], taper="wing", taper_k=s, square=0.85)
 
-    # legs: straight down (perched) or tucked back (flying)
-    leg_dir = _unit((1 - s) * np.array([0.0, 0.05, -1.0]) + s * np.array([0.0, 1.0, -0.6]))
-    leg_len = (0.11 + 0.07 * sh.leg_len) * (1 - 0.45 * s)
+    # legs: straight down, also with the wings open (a bird taking off or landing; legs
+    # tucked back under the tail would move the leg keypoints far from where every other
+    # bird has them, and CUB does not annotate legs hidden in the plumage); the toes
+    # dangle when the wings are open
+    leg_dir = _unit(np.array([0.0, 0.05, -1.0]))
+    leg_len = 0.11 + 0.07 * sh.leg_len
     hip = back * (ay * 0.08) - up * (az * 0.55) + X * sh.leg_x
     bottom_depth = az * 0.45             # how far the tarsus starts inside the body
     foot = hip + leg_dir * (bottom_depth + leg_len)
@@ -298,7 +328,7 @@ def _design_parts(sh: BirdShape) -> tuple[list[Part], dict]:
     for ang, length in ((-28.0, 1.0), (0.0, 1.15), (28.0, 1.0), (180.0, 0.8)):
         a = np.deg2rad(ang)
         dirn = np.array([np.sin(a), -np.cos(a), 0.0])
-        if s >= 0.5:   # tucked: toes point back along the leg
+        if s >= 0.5:   # in the air: toes hang down along the leg
             dirn = _unit(0.3 * dirn + leg_dir)
         L = toe_len * length
         toes.append(Part("ltoes", LTOES, foot + dirn * L * 0.5, _frame(dirn, flat),
@@ -308,7 +338,7 @@ def _design_parts(sh: BirdShape) -> tuple[list[Part], dict]:
         "head": head_c, "rh": rh, "body_c": np.zeros(3), "up": up, "fwd": fwd, "back": back,
         "beak_tip": beak_base + beak_dir * sh.beak_len, "beak_dir": beak_dir,
         "tail_tip": tail_c + tail_dir * (sh.tail_len * 0.5 + 0.05), "tail_dir": tail_dir,
-        "wing_c": wing_c, "wing_u": u_w, "wing_n": wing_frame[:, 2], "wing_L": wing_L,
+        "wing_c": wing_c, "wing_u": u_w, "wing_n": wing_frame[:, 2], "wing_L": wing_L, "wing_s": s,
         "hip": hip, "foot": foot, "leg_dir": leg_dir, "head_fwd": head_fwd,
     }
     parts = [body, neck, head, beak, tail, lwing, lleg] + toes
@@ -363,7 +393,10 @@ def _keypoint_rays(anchors: dict) -> tuple[np.ndarray, np.ndarray]:
     targets["Back"] = (a["back"] * 0.12, _unit(up * 1.0 + a["back"] * 0.25))
     targets["Breast"] = (a["fwd"] * 0.15, _unit(a["fwd"] * 0.9 - zed * 0.35))
     targets["Belly"] = (a["back"] * 0.05, _unit(-up * 1.0 + a["fwd"] * 0.45))
-    wing_pt = a["wing_c"] - a["wing_u"] * (a["wing_L"] * 0.22)
+    # CUB's wing keypoint is on the wing's inner part (the coverts): on a folded wing a
+    # little behind the shoulder, on a spread wing close to the body, not out at the tip
+    along = WING_KP_FOLDED + (WING_KP_SPREAD - WING_KP_FOLDED) * a["wing_s"]
+    wing_pt = a["wing_c"] + a["wing_u"] * (a["wing_L"] * (along - 0.5))
     wn = a["wing_n"]
     if wn[0] < 0 and abs(wn[2]) < 0.5:
         wn = -wn
@@ -445,8 +478,37 @@ def design_to_canonical(p: np.ndarray, direction: bool = False) -> np.ndarray:
     return k * (np.asarray(p) @ A.T) - c
 
 
-def build_bird(sh: BirdShape) -> Bird:
-    """The mesh, attributes and keypoints of ``sh`` in the canonical frame."""
+def posture_rotation(kp: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """The rotation about X (through the origin) that best aligns the keypoints ``kp``
+    with ``ref`` (least squares after centring both; both ``(K, 3)``, symmetric about
+    x = 0, so the best proper rotation between them is one about X). Exactly the identity
+    when the best angle is below 1e-9 degrees."""
+    a = kp[:, 1:] - kp[:, 1:].mean(axis=0)
+    b = ref[:, 1:] - ref[:, 1:].mean(axis=0)
+    ang = np.arctan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(), (a * b).sum())
+    if abs(ang) < np.deg2rad(1e-9):
+        return np.eye(3)
+    return _rot_x(ang)
+
+
+@lru_cache(maxsize=1)
+def template_keypoints() -> np.ndarray:
+    """The template's canonical keypoints (read-only), the reference of :func:`posture_rotation`."""
+    kp = build_bird(BirdShape.template(), align=False).keypoints
+    kp.setflags(write=False)
+    return kp
+
+
+def build_bird(sh: BirdShape, align: bool = True) -> Bird:
+    """The mesh, attributes and keypoints of ``sh`` in the canonical frame.
+
+    The canonical frame is *per instance*: with ``align`` (the default) the bird is turned
+    about X by :func:`posture_rotation` so that its keypoints line up with the template's
+    as well as a rotation can (``Bird.posture``). A rigid change of posture (the body
+    tilted up or down) is then a change of the camera, not of the shape, as it is for a
+    category-level canonical frame fitted to real birds: the true camera of an image is the
+    one that best maps the category's mean shape onto that bird.
+    """
     v, f, fp, local, anchors = _build_design(sh)
     _, _, k = canonical_transform()
     # float32-representable, so the stored meshes are exactly the rendered ones; x -> -x
@@ -457,8 +519,16 @@ def build_bird(sh: BirdShape) -> Bird:
     # keypoints are snapped onto the unrounded surface, so the template's Crown -> Tail is
     # +Y to machine precision; they lie within float32 rounding (~1e-7) of the stored mesh
     kc = _keypoints(caster.with_verts(exact), anchors, design_to_canonical)
+    posture = np.eye(3)
+    if align:
+        posture = posture_rotation(kc, template_keypoints())
+        if not np.array_equal(posture, np.eye(3)):
+            exact = exact @ posture.T          # x is untouched, so the symmetry stays exact
+            kc = kc @ posture.T
+            vc = exact.astype(np.float32).astype(np.float64)
+            caster = RayCaster(vc, f)
     eye_r = 0.2 * anchors["rh"] * k
-    return Bird(vc, f, fp, local, kc, sh, eye_r, caster)
+    return Bird(vc, f, fp, local, kc, sh, eye_r, caster, posture)
 
 
 def template_bird() -> Bird:

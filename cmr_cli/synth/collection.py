@@ -58,7 +58,7 @@ def _render_one(job: tuple) -> dict:
         "width": w, "height": h, "rot": r.rot, "scale": r.scale, "trans": r.trans,
         "keypoints3d": r.bird.keypoints, "keypoints2d": r.keypoints2d, "visible": r.visible,
         "verts": r.bird.verts.astype(np.float32), "view": (r.azimuth, r.elevation, r.roll),
-        "truncated": r.truncated,
+        "truncated": r.truncated, "posture": r.bird.posture,
         "shape": np.array([getattr(r.bird.shape, k) for k in B.BirdShape.field_names()]),
     }
 
@@ -203,6 +203,7 @@ def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int 
                   azimuth=np.array([r["view"][0] for r in rs]), elevation=np.array([r["view"][1] for r in rs]),
                   roll=np.array([r["view"][2] for r in rs]),
                   truncated=np.array([r["truncated"] for r in rs]),
+                  posture=np.stack([r["posture"] for r in rs]),
                   shape_params=np.stack([r["shape"] for r in rs]),
                   shape_param_names=np.array(B.BirdShape.field_names()),
                   keypoint_names=np.array(spec.keypoints))
@@ -279,7 +280,10 @@ GT_README = """Ground truth of this synthetic collection.
 Canonical frame (the release's): +X from the bird's right to its left (RLeg->LLeg and
 RWing->LWing point along +X), +Y from crown towards tail, +Z = X x Y dorsal. Every mesh is
 symmetric about x = 0. The template (mean) bird has Crown->Tail exactly along +Y, its
-keypoint centroid at the origin and largest pairwise keypoint distance 2.
+keypoint centroid at the origin and largest pairwise keypoint distance 2. Each bird's
+frame is turned about X so that its keypoints best match the template's (least squares
+after centring): a bird that holds its body more upright is the mean bird seen by a
+camera tilted the other way, so `rot` is the camera of the category's mean shape.
 
 Camera (SfM file convention, pixels of the original image): a canonical 3D point X lands at
     x_pix0 = scale * (rot @ X)[:2] + trans
@@ -298,6 +302,8 @@ orthographic (weak perspective). `rot` is exactly the rotation used to render.
                             azimuth 0 faces the bird, 90 its right side, 180 its back,
                             270 its left side; elevation > 0 looks down on its back
   truncated (N,) bool       the bird was placed partly outside the image
+  posture (N,3,3)           the rotation about X that turned each bird into its canonical
+                            frame: rot = view_rotation(azimuth, elevation, roll) @ posture.T
   shape_params (N,P), shape_param_names (P,)   the shape parameters of each bird
   keypoint_names (15,)      CUB keypoint order
 

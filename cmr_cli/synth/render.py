@@ -46,7 +46,9 @@ def view_rotation(azimuth_deg: float, elevation_deg: float, roll_deg: float) -> 
     ``R = Rz(roll) Rx(elevation + 90) Rz(azimuth) A^T`` where ``A`` is the design ->
     canonical rotation. Azimuth 0 looks at the bird's face, 90 at its right side, 180 at
     its back and 270 at its left side; positive elevation looks down on its back; roll
-    turns the image.
+    turns the image. This is the camera of the fixed frame of
+    :func:`~cmr_cli.synth.bird.design_to_canonical`; a bird's own canonical frame needs
+    ``view_rotation(...) @ bird.posture.T`` (what :func:`render` uses).
     """
     A_, _, _ = B.canonical_transform()
     R = rot_z(np.deg2rad(roll_deg)) @ rot_x(np.deg2rad(elevation_deg + 90.0)) @ rot_z(np.deg2rad(azimuth_deg))
@@ -158,7 +160,7 @@ def render(rng: np.random.Generator, size: int, spec_k: int = 15) -> Rendered:
     frac = rng.uniform(0.3, 0.9)
     for attempt in range(30):
         az, el, roll = sample_view(rng)
-        rot = view_rotation(az, el, roll)
+        rot = view_rotation(az, el, roll) @ bird.posture.T   # the camera absorbs the posture
         P = bird.verts @ rot.T
         lo, hi = P.min(0), P.max(0)
         ex, ey = hi[0] - lo[0], hi[1] - lo[1]
@@ -217,7 +219,7 @@ def render(rng: np.random.Generator, size: int, spec_k: int = 15) -> Rendered:
         foot_px[1] = scale * (feet @ rot.T)[:, 1].max() + trans[1]
         b = np.deg2rad(rng.uniform(-50, 50))
         A_, _, _ = B.canonical_transform()
-        d3 = A_ @ np.array([np.cos(b), np.sin(b), 0.0])
+        d3 = bird.posture @ A_ @ np.array([np.cos(b), np.sin(b), 0.0])   # horizontal in the design frame
         A.draw_perch(rng, bg, foot_px, (rot @ d3)[:2], rng.uniform(0.04, 0.08) * max(bw, bh))
 
     # --- anti-aliasing: 4 extra samples at silhouette and part boundaries
