@@ -395,6 +395,7 @@ def test_cli(tmp_path, capsys):
     (["--image-size", "100000"], "--image-size"),
     (["--workers", "0"], "--workers"),
     (["--format", "gif"], "--format"),
+    (["--seed", "-1"], "--seed"),
 ])
 def test_cli_bad_input(tmp_path, capsys, args, msg):
     code = main(["synth", str(tmp_path / "x"), "--n-train", "1", "--n-test", "1", "--image-size", "64"] + args)

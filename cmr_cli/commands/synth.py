@@ -22,7 +22,7 @@ def synth(
     from ..synth import check_args, generate
     from ..ui import console, progress
 
-    check_args(out, n_train, n_test, image_size, workers, force, fmt)   # before the progress bar
+    check_args(out, n_train, n_test, image_size, workers, force, fmt, seed)   # before the progress bar
     total = n_train + n_test
     with progress() as bar:
         task = bar.add_task("synth", total=total, info="")

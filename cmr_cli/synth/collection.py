@@ -78,8 +78,10 @@ def _write_image(path: Path, rgb: np.ndarray, fmt: str) -> None:
 
 
 def check_args(out: Path, n_train: int, n_test: int, image_size: int, workers: int = 2, force: bool = False,
-               fmt: str = "jpg") -> None:
+               fmt: str = "jpg", seed: int = 0) -> None:
     """Raise :class:`CmrError` (one line) on out-of-range options or a non-empty ``out``."""
+    if not 0 <= seed < 2 ** 63:
+        raise CmrError(f"--seed must be a whole number from 0 to 2^63 - 1, got {seed}")
     for name, n in (("--n-train", n_train), ("--n-test", n_test)):
         if not 1 <= n <= MAX_IMAGES:
             raise CmrError(f"{name} must be between 1 and {MAX_IMAGES}, got {n}")
@@ -136,7 +138,7 @@ def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int 
     from ..data.category import load_category
 
     out = Path(out)
-    check_args(out, n_train, n_test, image_size, workers, force, fmt)
+    check_args(out, n_train, n_test, image_size, workers, force, fmt, seed)
     t0 = time.perf_counter()
     try:
         out.mkdir(parents=True, exist_ok=True)
