@@ -212,7 +212,7 @@ def test_textured_colour_and_layout():
     r = render_textured(small, f, uvs, tex, RasterSettings(16, blur_radius=0.0), alpha="hard",
                         background=(0.25, 0.5, 0.75))
     torch.testing.assert_close(r.image[0, :, 0, 0], torch.tensor([0.25, 0.5, 0.75]))
-    torch.testing.assert_close(r.image[0, :, 0, 0], torch.tensor([0.25, 0.5, 0.75]))
+    assert (r.alpha[0, 4:12, 4:12] == 1).all() and (r.alpha[0, :4] == 0).all()
 
 
 def test_pixel_convention_and_empty_views():
@@ -231,6 +231,13 @@ def test_pixel_convention_and_empty_views():
         fr = rasterize(w, f, RasterSettings((4, 8)))
         assert (fr.pix_to_face == -1).all() and (fr.dists == -1).all()
         assert (render_silhouette(w, f, RasterSettings((4, 8))) == 0).all()
+    # No faces at all: the background.
+    none = torch.zeros(0, 3, dtype=torch.long)
+    r = render_textured(v, none, torch.zeros(0, 3, 2), torch.rand(1, 3, 4, 4),
+                        RasterSettings((4, 8)), background=(0.1, 0.2, 0.3), shading="lambert")
+    assert (r.alpha == 0).all() and (r.fragments.pix_to_face == -1).all()
+    background = torch.tensor([0.1, 0.2, 0.3]).view(1, 3, 1, 1).expand(1, 3, 4, 8)
+    torch.testing.assert_close(r.image, background)
 
 
 def test_float32_matches_float64():

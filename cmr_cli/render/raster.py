@@ -346,7 +346,7 @@ def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
 def _padded(t: Tensor, fill: float) -> Tensor:
     """``(B * F + 1, ...)``: ``t (B, F, ...)`` flattened, detached, plus one padding row."""
     flat = t.detach().reshape((-1,) + t.shape[2:])
-    return torch.cat([flat, torch.full_like(flat[:1], fill)])
+    return torch.cat([flat, flat.new_full((1,) + flat.shape[1:], fill)])
 
 
 _SIG_CLAMP = 40.0  # |d / sigma| beyond this changes sigmoid by under exp(-40)

@@ -118,10 +118,11 @@ class RenderResult(NamedTuple):
 
 
 def _gather_faces(values: Tensor, face: Tensor) -> Tensor:
-    """Per-face data ``values (B, F, ...)`` at ``face (B, H, W)`` (``-1`` reads face 0):
-    ``(B, H, W, ...)``."""
+    """Per-face data ``values (B, F, ...)`` at ``face (B, H, W)``: ``(B, H, W, ...)``, zeros
+    where ``face`` is ``-1``."""
     B, H, W = face.shape
-    idx = face.clamp_min(0).reshape(B, H * W)
+    values = torch.cat([values, values.new_zeros((B, 1) + values.shape[2:])], dim=1)
+    idx = torch.where(face >= 0, face, values.shape[1] - 1).reshape(B, H * W)
     out = values.gather(1, idx.view(B, H * W, *([1] * (values.dim() - 2))).expand(
         B, H * W, *values.shape[2:]))
     return out.view(B, H, W, *values.shape[2:])
@@ -174,7 +175,7 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
     covered = (face >= 0) & (frags.dists[..., 0] <= 0)
     bary = frags.bary[..., 0, :].clamp_min(0)
     bary = bary / bary.sum(-1, keepdim=True).clamp_min(1e-12)  # clipped to the face
-    uvs = face_uvs.to(verts)[face.clamp_min(0)]  # (B, H, W, 3, 2)
+    uvs = _gather_faces(face_uvs.to(verts).expand(B, -1, -1, -1), face)  # (B, H, W, 3, 2)
     uv = (bary[..., None] * uvs).sum(-2)
     colour = sample_uv_texture(texture, uv.reshape(B, H * W, 2)).view(B, C, H, W)
 
