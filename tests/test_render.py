@@ -109,6 +109,23 @@ def test_culling_keeps_front_faces():
     assert (both.zbuf[..., 0][inside] < both.zbuf[..., 1][inside]).all()
 
 
+def test_two_sided_ignores_winding():
+    # The release's face list reverses the winding of the mirrored half.
+    m = symmetric_icosphere(3)
+    pv = project(m.verts, cameras(VIEWS)).float()
+    s = RasterSettings(64)
+    outward, twin = torch.as_tensor(m.faces), torch.as_tensor(m.faces_twin_order)
+    assert not torch.equal(outward, twin)
+    torch.testing.assert_close(render_silhouette(pv, outward, s), render_silhouette(pv, twin, s))
+    a, b = rasterize(pv, outward, s), rasterize(pv, twin, s)
+    covered = hard_silhouette(a) > 0
+    assert torch.equal(covered, hard_silhouette(b) > 0)
+    # The same front face (near ties among the other slots may swap in float32).
+    assert torch.equal(a.pix_to_face[..., 0][covered], b.pix_to_face[..., 0][covered])
+    torch.testing.assert_close(soft_silhouette(a, s.sigma), soft_silhouette(b, s.sigma),
+                               rtol=0, atol=1e-4)
+
+
 def _fragments_close(a: Fragments, b: Fragments):
     assert torch.equal(a.pix_to_face, b.pix_to_face)
     for x, y in zip(a[1:], b[1:]):
