@@ -634,8 +634,8 @@ def _keep_probability(d: Tensor, sigma: float, r2: float) -> Tensor:
 class _SoftSilhouette(torch.autograd.Function):
     """The soft silhouette over every face within the blur radius, fused with selection:
     the faces with ``d <= r ** 2`` each leave a pixel empty with probability
-    ``q = sigmoid(d / sigma)``, and ``alpha = 1 - prod q``. The backward pass recomputes
-    the distances from the candidates' coefficients, kept from the forward pass."""
+    ``q = sigmoid(d / sigma)``, and ``alpha = 1 - prod q``. The forward pass keeps the
+    candidates' coefficients and ``1 - q``; the backward pass recomputes the distances."""
 
     @staticmethod
     def forward(ctx, line, along, half, tables: FaceTables, g: _Grid, sigma: float):
@@ -648,13 +648,13 @@ class _SoftSilhouette(torch.autograd.Function):
             C, M = plan.cand.shape
             lhs = _affine_lhs(su, plan, slice(3, 9))  # line distances, positions along
             h = su.sizes[:3].index_select(1, plan.cand.flatten()).view(3, C, M, 1)
-            kept.append((lhs, h))
             vals = _affine(su, lhs)  # (6, C, M, P)
             l, c = vals[:3], vals[3:]
             ex = c.abs_().sub_(h).clamp_min_(0)
             d = torch.copysign(torch.addcmul(ex.mul_(ex), l, l).amin(0), -l.amin(0))
-            empty = _keep_probability(d, sigma, r2).prod(1)  # (C, P)
-            alpha_t.index_put_(_tile_index(plan.tiles, g), (1 - empty).view(C, g.T, g.T))
+            q = _keep_probability(d, sigma, r2)  # (C, M, P)
+            alpha_t.index_put_(_tile_index(plan.tiles, g), (1 - q.prod(1)).view(C, g.T, g.T))
+            kept.append((lhs, h, q.neg_().add_(1)))  # 1 - q, for the backward pass
         ctx.g, ctx.sigma, ctx.su, ctx.kept = g, sigma, su, kept
         ctx.save_for_backward(alpha)
         return alpha[:, :g.H, :g.W]
@@ -663,20 +663,19 @@ class _SoftSilhouette(torch.autograd.Function):
     def backward(ctx, g_alpha):
         (alpha,) = ctx.saved_tensors
         g, sigma, su = ctx.g, ctx.sigma, ctx.su
-        sink, r2, P = g.B * g.F, g.r * g.r, g.T * g.T
+        sink, P = g.B * g.F, g.T * g.T
         # d alpha / d d_m = -(1 - alpha) (1 - q_m) / sigma.
         w_pix = _tile_view(_image_grad(g_alpha, g) * (alpha - 1) * (1 / sigma), g)
         n_edge = (sink + 1) * 3
         acc = alpha.new_zeros(7 * n_edge)  # per (face, edge): line, along triples, half
         col7 = torch.arange(7, device=alpha.device)[:, None, None, None] * n_edge
         edges = torch.arange(3, device=alpha.device)[:, None, None]
-        for plan, (lhs, h) in zip(su.bins.plans, ctx.kept):
+        for plan, (lhs, h, one_minus_q) in zip(su.bins.plans, ctx.kept):
             C, M = plan.cand.shape
             vals = _affine(su, lhs)
             l, c = vals[:3], vals[3:]
-            d, s, ex, onehot = _segments(l, c, h)
-            w_tile = w_pix[_tile_index(plan.tiles, g)].view(C, 1, P)
-            w = w_tile * (1 - _keep_probability(d, sigma, r2))
+            _, s, ex, onehot = _segments(l, c, h)
+            w = w_pix[_tile_index(plan.tiles, g)].view(C, 1, P) * one_minus_q
             e = onehot.mul_(2 * w * s)  # d loss / d seg_k, (3, C, M, P)
             wts = torch.empty((6, C, M, P), dtype=l.dtype, device=l.device)
             torch.mul(l, e, out=wts[:3])  # d loss / d l_k
