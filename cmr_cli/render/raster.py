@@ -401,7 +401,7 @@ def _segments(l: Tensor, c: Tensor, h: Tensor) -> tuple[Tensor, Tensor, Tensor, 
     Returns:
         ``d``, ``s``, ``ex (3, ...)`` and the one-hot ``(3, ...)`` of the nearest edge.
     """
-    ex = (c.abs() - h).clamp_min_(0)
+    ex = c.abs().sub_(h).clamp_min_(0)
     dmin, onehot = _argmin3(torch.addcmul(ex * ex, l, l))
     s = torch.copysign(torch.ones_like(dmin), -l.amin(0))
     return dmin * s, s, ex, onehot
@@ -664,8 +664,8 @@ class _SoftSilhouette(torch.autograd.Function):
         (alpha,) = ctx.saved_tensors
         g, sigma, su = ctx.g, ctx.sigma, ctx.su
         sink, P = g.B * g.F, g.T * g.T
-        # d alpha / d d_m = -(1 - alpha) (1 - q_m) / sigma.
-        w_pix = _tile_view(_image_grad(g_alpha, g) * (alpha - 1) * (1 / sigma), g)
+        # d alpha / d d_m = -(1 - alpha) (1 - q_m) / sigma, and d seg / d l = 2 l etc.
+        w_pix = _tile_view(_image_grad(g_alpha, g) * (alpha - 1) * (2 / sigma), g)
         n_edge = (sink + 1) * 3
         acc = alpha.new_zeros(7 * n_edge)  # per (face, edge): line, along triples, half
         col7 = torch.arange(7, device=alpha.device)[:, None, None, None] * n_edge
@@ -676,9 +676,9 @@ class _SoftSilhouette(torch.autograd.Function):
             l, c = vals[:3], vals[3:]
             _, s, ex, onehot = _segments(l, c, h)
             w = w_pix[_tile_index(plan.tiles, g)].view(C, 1, P) * one_minus_q
-            e = onehot.mul_(2 * w * s)  # d loss / d seg_k, (3, C, M, P)
+            e = onehot.mul_(w.mul_(s))  # 2 d loss / d seg_k, (3, C, M, P)
             wts = torch.empty((6, C, M, P), dtype=l.dtype, device=l.device)
-            torch.mul(l, e, out=wts[:3])  # d loss / d l_k
+            torch.mul(l, e, out=wts[:3])  # d loss / d l_k = 2 l_k d loss / d seg_k
             torch.mul(ex, e, out=wts[3:])  # d loss / d |c_k| = -d loss / d h_k
             wh = wts[3:].sum(-1)
             wts[3:].mul_(c.sign_())
