@@ -71,6 +71,9 @@ def train_command(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a run in --out."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of initialisation, data order, augmentation (0)."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop after this many steps in all."),
+    max_minutes: Optional[float] = typer.Option(None, "--max-minutes",
+                                                help="Stop after this many minutes of training in all (a "
+                                                     "checkpoint is written; --resume continues)."),
     num_workers: Optional[int] = typer.Option(None, "--num-workers", help="DataLoader worker processes (0)."),
     amp: bool = typer.Option(False, "--amp", help="Mixed precision for the network (CUDA only)."),
     val_every: Optional[int] = typer.Option(None, "--val-every", help="Validate every N epochs (5)."),
@@ -100,7 +103,7 @@ def train_command(
     uv = _uv(uv_size)
     given = dict(epochs=epochs, batch_size=batch_size, image_size=image_size, lr=lr, tex_upconv=tex_upconv,
                  mask_size=mask_size, tex_render_size=tex_size, render_camera=render_camera,
-                 texture_loss=texture_loss, seed=seed, max_steps=max_steps, num_workers=num_workers,
+                 texture_loss=texture_loss, seed=seed, max_steps=max_steps, max_minutes=max_minutes, num_workers=num_workers,
                  backbone_weights=str(backbone_weights) if backbone_weights else None,
                  uv_height=uv[0] if uv else None, uv_width=uv[1] if uv else None,
                  texture=False if no_texture else None, amp=True if amp else None,

@@ -38,6 +38,7 @@ from .. import __version__
 from ..checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from ..errors import CmrError
 from ..model import CMRNet, MeshTopology, ModelConfig, ModelOutput, load_backbone_weights
+from ..ui import styled
 from ..utils import atomic_write_text, resolve_device
 from .files import RunFiles
 from .objective import Objective, RasterRenderer, Renderer
@@ -48,7 +49,7 @@ __all__ = ["TrainData", "load_training_data", "load_meanshape_topology", "build_
            "train_step", "epoch_batches", "TrainResult", "run_training", "RUN_FILES", "check_run_dir"]
 
 RUN_FILES = ("latest.pt", "metrics.jsonl", "options.json")
-RESUME_OVERRIDABLE = ("epochs", "max_steps", "max_nan_steps", "checkpoint_minutes", "checkpoint_every_steps",
+RESUME_OVERRIDABLE = ("epochs", "max_steps", "max_minutes", "max_nan_steps", "checkpoint_minutes", "checkpoint_every_steps",
                       "log_every", "vis_every",
                       "save_every", "val_every", "val_max_images", "num_workers")
 """Options that ``--resume`` may change; every other option is the run's own."""
@@ -483,6 +484,7 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
     t_run = time.perf_counter()
     last_save = time.monotonic()
     consecutive_nan = 0
+    budget_hit = False
     steps_this_call = 0
     images_seen = 0
     epoch_terms: dict = {}
@@ -520,7 +522,8 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                 if not res.applied:
                     nan_total += 1
                     consecutive_nan += 1
-                    out_say(f"[yellow]step {step}: non-finite {', '.join(res.bad_terms)}; step not applied[/]")
+                    out_say(styled((f"step {step}: non-finite {', '.join(res.bad_terms)}; step not applied",
+                                    "yellow")))
                     metrics.write({"type": "nan", "step": step, "epoch": epoch + 1, "bad": list(res.bad_terms)})
                     if consecutive_nan >= opts.max_nan_steps:
                         raise CmrError(f"training diverged: {consecutive_nan} steps in a row had a NaN or infinite "
@@ -542,8 +545,13 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                                    "loss": res.total, **res.terms, "images_per_s": ips,
                                    "time": elapsed0 + time.perf_counter() - t_run,
                                    "images": batch.index.tolist() if not info.active else None})
-                if step >= total_steps and bi + 1 < nb:
-                    # --max-steps reached inside the epoch: keep the position and stop.
+                over_time = (opts.max_minutes is not None
+                             and elapsed0 + time.perf_counter() - t_run >= opts.max_minutes * 60)
+                if over_time and not budget_hit:
+                    budget_hit = True
+                    out_say(f"--max-minutes {opts.max_minutes:g} reached at step {step}: stopping")
+                if (step >= total_steps or budget_hit) and bi + 1 < nb:
+                    # --max-steps / --max-minutes reached inside the epoch: keep the position and stop.
                     save(run_dir / "latest.pt", epoch, bi + 1, elapsed0 + time.perf_counter() - t_run)
                     stopped = True
                     break
@@ -555,6 +563,12 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                     raise KeyboardInterrupt
             if stopped:
                 epoch_terms = {k: v / max(count, 1) for k, v in sums.items()}
+                if main_rank and budget_hit:
+                    from ..data.dataset import collate_crops as _c
+                    from .vis import render_grid, save_grid
+
+                    vb = _c([vis_ds[i] for i in range(len(vis_ds))]).to(dev)
+                    save_grid(run_dir / "vis" / f"step_{step:07d}.png", render_grid(net, vb.image, vb.mask, rend))
                 break
             epoch_terms = {k: v / max(count, 1) for k, v in sums.items()}
             secs = time.perf_counter() - t_ep
@@ -588,6 +602,8 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
             out_say(f"epoch {done}/{opts.epochs}: loss {epoch_terms.get('total', float('nan')):.4f} "
                     + " ".join(f"{k} {v:.4g}" for k, v in epoch_terms.items() if k != "total")
                     + f" ({rec['images_per_s']:.1f} img/s)")
+            if budget_hit:
+                break
     finally:
         if bar:
             bar.stop()

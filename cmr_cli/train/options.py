@@ -74,6 +74,7 @@ class TrainOptions:
     amp: bool = False
     backbone_weights: str | None = None
     max_steps: int | None = None
+    max_minutes: float | None = None
 
     def validate(self) -> "TrainOptions":
         def need(cond, msg):
@@ -91,6 +92,8 @@ class TrainOptions:
         need(self.mask_size >= 8 and self.tex_render_size >= 8, "render sizes must be at least 8 pixels")
         need(self.faces_per_pixel >= 1, "--faces-per-pixel must be at least 1")
         need(self.max_nan_steps >= 1, "max_nan_steps must be at least 1")
+        need(self.max_minutes is None or (math.isfinite(self.max_minutes) and self.max_minutes > 0),
+             f"--max-minutes must be positive, got {self.max_minutes}")
         LossWeights.from_dict(self.weights)
         return self
 
