@@ -1,0 +1,133 @@
+"""``cmr predict``: images in, textured meshes (and cameras, keypoints, previews) out.
+
+See :mod:`cmr_cli.predict`. One image: ``-o`` is the output file (``.glb``, ``.obj``,
+``.ply`` or ``.npz``). Several images or a folder: ``-o`` is a folder (created) holding
+``<stem>.<format>`` per image, and ``--preview`` / ``--json`` / ``--turntable`` name folders
+too (``<stem>.png`` / ``.json`` / ``.gif``). Images that cannot be read are skipped, listed
+at the end, and make the exit status 1; the others are written.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from ..errors import CmrError
+
+TEXTURE_MODE_HELP = ("predicted: the model's texture flow; sampled: the paper's appendix baseline (visible "
+                     "pixels painted onto the mesh, mirrored, holes magenta).")
+
+
+def _targets(out: Path, flag: Optional[Path], stem: str, ext: str, many: bool) -> Optional[Path]:
+    if flag is None:
+        return None
+    return flag / f"{stem}{ext}" if many else flag
+
+
+def predict(
+    images: List[Path] = typer.Argument(..., metavar="IMAGE...", help="Image files or folders of images."),
+    output: Path = typer.Option(..., "-o", "--output",
+                                help="Output file (.glb, .obj with .mtl and .png, .ply, or .npz: the prediction); "
+                                     "with several images, a folder."),
+    model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint (default: $CMR_MODEL, else "
+                                                               "models/synth-birds-cpu.pt)."),
+    bbox: Optional[str] = typer.Option(None, "--bbox", help="x1,y1,x2,y2: the object's box, 0-indexed inclusive "
+                                                            "pixels (one image only)."),
+    mask: Optional[Path] = typer.Option(None, "--mask", help="The object's mask, the size of the image (one image "
+                                                             "only): its box is used."),
+    preview: Optional[Path] = typer.Option(None, "--preview", help="PNG: input, shape and texture from the "
+                                                                   "predicted camera, three novel views."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="JSON: camera, 2D and 3D keypoints, file paths."),
+    turntable: Optional[Path] = typer.Option(None, "--turntable", help="GIF: a 360-degree turntable."),
+    texture_mode: str = typer.Option("predicted", "--texture-mode", help=TEXTURE_MODE_HELP),
+    output_format: str = typer.Option("glb", "--format", help="With several images: glb | obj | ply | npz."),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
+    batch_size: int = typer.Option(16, "--batch-size", help="Images per network batch."),
+    atlas_size: int = typer.Option(1024, "--atlas-size", help="Side of the baked texture atlas, pixels."),
+    markers: bool = typer.Option(False, "--markers", help="GLB: show the keypoints as small red markers."),
+    preview_size: int = typer.Option(256, "--preview-size", help="Panel size of --preview and --turntable."),
+):
+    """Predict a textured 3D mesh and a camera for each image.
+
+    Without --bbox or --mask the whole image is the object's box (padded white to a square), as in the release's demo. The mesh gets an xatlas UV atlas with the predicted texture baked into it; glTF is +Y up with the object's head towards +Z.
+    """
+    from .. import ui
+    from ..predict.preprocess import parse_bbox
+    from ..predict.run import IMAGE_EXTENSIONS, OUTPUT_FORMATS, image_files, is_folder_target, unique_stems
+
+    if texture_mode not in ("predicted", "sampled"):
+        raise CmrError(f"--texture-mode must be predicted or sampled, got {texture_mode!r}")
+    if batch_size < 1:
+        raise CmrError(f"--batch-size must be at least 1, got {batch_size}")
+    if not 16 <= atlas_size <= 8192:
+        raise CmrError(f"--atlas-size must be between 16 and 8192, got {atlas_size}")
+    if not 32 <= preview_size <= 2048:
+        raise CmrError(f"--preview-size must be between 32 and 2048, got {preview_size}")
+    files = image_files(images)
+    many = len(files) > 1 or any(Path(p).is_dir() for p in images)
+    box = parse_bbox(bbox) if bbox is not None else None
+    if many and (box is not None or mask is not None):
+        raise CmrError("--bbox and --mask describe one image; give a single image with them")
+    if box is not None and mask is not None:
+        raise CmrError("give --bbox or --mask, not both")
+    fmt = "." + output_format.lower().lstrip(".")
+    if fmt not in OUTPUT_FORMATS:
+        raise CmrError(f"--format must be one of {', '.join(f[1:] for f in OUTPUT_FORMATS)}, got {output_format!r}")
+    if not many:
+        if is_folder_target(output):
+            if output.suffix and not output.is_dir():
+                raise CmrError(f"unknown output format {output.suffix!r}: use " + ", ".join(OUTPUT_FORMATS), output)
+            many_out = [output / f"{unique_stems(files)[0]}{fmt}"]
+        else:
+            many_out = [output]
+    else:
+        if output.exists() and not output.is_dir():
+            raise CmrError("with several images -o must be a folder, and this is a file", output)
+        many_out = [output / f"{s}{fmt}" for s in unique_stems(files)]
+    for flag, name, ext in ((preview, "--preview", ".png"), (turntable, "--turntable", ".gif"),
+                            (json_out, "--json", ".json")):
+        if flag is not None and not many and flag.is_dir():
+            raise CmrError(f"{name} names a folder; give a {ext} file", flag)
+        if flag is not None and many and flag.exists() and not flag.is_dir():
+            raise CmrError(f"with several images {name} must be a folder, and this is a file", flag)
+
+    from ..predict.predictor import Predictor
+    from ..predict.run import check_not_inputs, output_files_for
+
+    stems = unique_stems(files)
+    jobs = []
+    for f, s, o in zip(files, stems, many_out):
+        extra = [_targets(output, preview, s, ".png", many), _targets(output, turntable, s, ".gif", many),
+                 _targets(output, json_out, s, ".json", many)]
+        jobs.append((f, o, *extra))
+    inputs = list(files) + ([mask] if mask else []) + ([model] if model else [])
+    for f, o, pv, tt, js in jobs:
+        check_not_inputs(output_files_for(o) + [p for p in (pv, tt, js) if p is not None], inputs)
+
+    pr = Predictor.load(model, device)
+    from ..predict.batch import run_predictions
+
+    res = run_predictions(pr, jobs, box=box, mask=mask, texture_mode=texture_mode, batch_size=batch_size,
+                          atlas_size=atlas_size, markers=markers, preview_size=preview_size, show_progress=many,
+                          stop_on_error=not many)
+    if not many:
+        for p in res.written:
+            ui.console.print(f"wrote {p}")
+    else:
+        ui.console.print(ui.styled((f"{res.done} of {len(files)} images", "bold"),
+                                   f" predicted with {pr.path.name} into {output}"
+                                   + (f" ({res.seconds:.1f} s, {res.done / max(res.seconds, 1e-9):.1f} images/s)"
+                                      if res.done else "")))
+    if res.failed:
+        ui.err_console.print(ui.styled((f"{len(res.failed)} image(s) failed", "bold red"),
+                                       " and were skipped:"))
+        for path, msg in res.failed:
+            ui.err_console.print(f"  {msg}", soft_wrap=True)
+        return 1
+    return 0
+
+
+def register(app: typer.Typer) -> None:
+    app.command("predict")(predict)

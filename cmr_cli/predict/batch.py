@@ -1,0 +1,138 @@
+"""Predicting a list of images in batches with flat memory: decode and crop a batch, run
+the network once, write each image's outputs, drop everything, next batch.
+
+An image that cannot be read (missing, corrupt, truncated, too large, bad box or mask)
+or whose outputs cannot be written is recorded in :attr:`BatchResult.failed` and the run
+goes on (``stop_on_error=False``), or the error is raised (``stop_on_error=True``, one
+image). With several images, one xatlas atlas computed on the model's mean shape is
+reused for every mesh (same topology; the texture is baked per image), which keeps
+xatlas out of the per-image cost.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import CmrError
+from .preprocess import prepare_image
+from .result import write_prediction_json
+from .run import write_prediction
+
+__all__ = ["BatchResult", "run_predictions"]
+
+
+@dataclass
+class BatchResult:
+    """What :func:`run_predictions` did.
+
+    Attributes:
+        done: images predicted and written.
+        written: every file written, in order.
+        failed: ``(image, one-line message)`` per skipped image.
+        seconds: wall time of the whole run.
+        timings: seconds per stage: ``decode`` (decode + crop), ``network``, ``export``
+            (atlas + bake + mesh file), ``views`` (preview / turntable), ``json``.
+    """
+
+    done: int = 0
+    written: list = field(default_factory=list)
+    failed: list = field(default_factory=list)
+    seconds: float = 0.0
+    timings: dict = field(default_factory=lambda: {"decode": 0.0, "network": 0.0, "export": 0.0, "views": 0.0,
+                                                   "json": 0.0})
+
+
+def run_predictions(predictor, jobs: Sequence[tuple], *, box: np.ndarray | None = None, mask=None,
+                    texture_mode: str = "predicted", batch_size: int = 16, atlas_size: int = 1024,
+                    markers: bool = False, preview_size: int = 256, show_progress: bool = False,
+                    stop_on_error: bool | None = None) -> BatchResult:
+    """Predict and write every job.
+
+    Args:
+        predictor: a :class:`~cmr_cli.predict.predictor.Predictor`.
+        jobs: ``(image, output, preview | None, turntable | None, json | None)`` paths.
+        box, mask: ``--bbox`` / ``--mask`` (only with one job).
+        stop_on_error: raise on the first bad image (default: when there is one job).
+    """
+    from .. import ui
+    from .views import preview_image, save_gif, save_png, turntable_frames
+
+    t_start = time.perf_counter()
+    res = BatchResult()
+    stop = len(jobs) == 1 if stop_on_error is None else stop_on_error
+    tm = res.timings
+    shared_atlas = None
+    if len(jobs) > 1:
+        from ..export import compute_atlas
+
+        shared_atlas = compute_atlas(predictor.mean_verts_np, predictor.faces_np, atlas_size)
+    bar = ui.progress() if show_progress else None
+    task = bar.add_task("predict", total=len(jobs), info="") if bar else None
+    if bar:
+        bar.start()
+    try:
+        for start in range(0, len(jobs), batch_size):
+            chunk = jobs[start:start + batch_size]
+            t0 = time.perf_counter()
+            crops, ok = [], []
+            for job in chunk:
+                need_view = job[2] is not None
+                try:
+                    crops.append(prepare_image(job[0], predictor.crop_size, bbox=box, mask=mask,
+                                               view_size=preview_size if need_view else None))
+                    ok.append(job)
+                except CmrError as e:
+                    if stop:
+                        raise
+                    res.failed.append((job[0], str(e)))
+                    if bar:
+                        bar.advance(task)
+            t1 = time.perf_counter()
+            tm["decode"] += t1 - t0
+            preds = predictor.predict(crops, [str(j[0]) for j in ok], texture_mode) if crops else []
+            tm["network"] += time.perf_counter() - t1
+            for crop, job, pred in zip(crops, ok, preds):
+                image, out, pv, tt, js = job
+                try:
+                    files = {}
+                    t2 = time.perf_counter()
+                    written = write_prediction(pred, Path(out), atlas_size, atlas=shared_atlas, markers=markers)
+                    files["mesh"] = str(written[0])
+                    if len(written) > 1:
+                        files["mesh_files"] = [str(p) for p in written]
+                    t3 = time.perf_counter()
+                    tm["export"] += t3 - t2
+                    if pv is not None:
+                        save_png(preview_image(pred, crop.view, predictor.device), pv)
+                        written.append(Path(pv))
+                        files["preview"] = str(pv)
+                    if tt is not None:
+                        save_gif(turntable_frames(pred, size=preview_size, device=predictor.device), tt)
+                        written.append(Path(tt))
+                        files["turntable"] = str(tt)
+                    t4 = time.perf_counter()
+                    tm["views"] += t4 - t3
+                    if js is not None:
+                        files["image"] = str(image)
+                        write_prediction_json(pred, js, files)
+                        written.append(Path(js))
+                    tm["json"] += time.perf_counter() - t4
+                    res.written.extend(written)
+                    res.done += 1
+                except CmrError as e:
+                    if stop:
+                        raise
+                    res.failed.append((image, str(e)))
+                if bar:
+                    bar.advance(task)
+            del crops, preds
+    finally:
+        if bar:
+            bar.stop()
+    res.seconds = time.perf_counter() - t_start
+    return res

@@ -1,0 +1,295 @@
+"""A checkpoint loaded for inference, batched prediction and the texture modes.
+
+Typical use::
+
+    from cmr_cli.predict.predictor import Predictor
+    from cmr_cli.predict.preprocess import prepare_image
+
+    pr = Predictor.load("models/synth-birds-cpu.pt", device="auto")
+    crop = prepare_image("bird.jpg", pr.crop_size)
+    [pred] = pr.predict([crop], ["bird.jpg"])          # list of Prediction
+
+Texture modes (``texture_mode``):
+
+- ``predicted``: the model's texture flow -- each texel copies the input pixel the flow
+  points at (the paper's method).
+- ``sampled``: the paper's appendix baseline. Every texel is a point on the predicted
+  mesh (its sphere direction's face and barycentrics, from rasterising the spherical UV
+  map once per topology); the point is projected with the predicted camera, and where it
+  is visible (no nearer surface in the depth map of the mesh rendered from that camera)
+  the texel takes the input pixel it lands on. A texel whose own point is hidden takes
+  its mirror texel's colour when that one is visible (the object is symmetric); texels
+  seen neither way stay magenta (:data:`HOLE_COLOUR`).
+
+Half-precision checkpoints (and those without optimizer state) load the same way: the
+weights are cast to float32.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..camera import project, project_with_depth
+from ..errors import CmrError
+from .preprocess import InputCrop
+from .result import Prediction, crop_to_image
+
+__all__ = ["MODEL_ENV", "DEFAULT_MODEL_NAME", "HOLE_COLOUR", "default_model_path", "resolve_model_path",
+           "Predictor", "TexelTable", "texel_table", "sampled_uv_image", "mirror_texel_index"]
+
+MODEL_ENV = "CMR_MODEL"
+DEFAULT_MODEL_NAME = "synth-birds-cpu.pt"
+HOLE_COLOUR = (1.0, 0.0, 1.0)
+"""Magenta: texels of a ``sampled`` texture that no visible pixel paints."""
+
+
+def default_model_path() -> Path:
+    """``<repo>/models/synth-birds-cpu.pt``, found relative to the package."""
+    import cmr_cli
+
+    return Path(cmr_cli.__file__).resolve().parents[1] / "models" / DEFAULT_MODEL_NAME
+
+
+def resolve_model_path(model: str | os.PathLike | None) -> Path:
+    """``model``, else ``$CMR_MODEL``, else :func:`default_model_path`; a clear error when
+    none exists."""
+    if model is not None:
+        return Path(model)
+    env = os.environ.get(MODEL_ENV)
+    if env:
+        return Path(env)
+    p = default_model_path()
+    if not p.is_file():
+        raise CmrError(f"no model given and the default model is missing: pass --model CKPT (or set {MODEL_ENV})", p)
+    return p
+
+
+# --------------------------------------------------------------------------- sampled texture
+
+class TexelTable(NamedTuple):
+    """Which mesh point every texel of an ``H x W`` spherical UV image shows.
+
+    Attributes:
+        face: ``(H * W,)`` long face index per texel (row-major).
+        bary: ``(H * W, 3)`` float32 barycentrics in that face.
+        mirror: ``(H * W,)`` long index of the mirror texel (``u -> 1 - u mod 2``).
+        size: ``(H, W)``.
+    """
+
+    face: Tensor
+    bary: Tensor
+    mirror: Tensor
+    size: tuple[int, int]
+
+    def to(self, device) -> "TexelTable":
+        return TexelTable(self.face.to(device), self.bary.to(device), self.mirror.to(device), self.size)
+
+
+def mirror_texel_index(H: int, W: int) -> np.ndarray:
+    """``(H * W,)`` flat index of each texel's mirror: column ``j -> (3W/2 - 1 - j) mod W``
+    (the reflection ``u -> 1 - u (mod 2)`` of :func:`cmr_cli.model.net.mirror_uv_half`)."""
+    j = np.arange(W)
+    jm = (3 * W // 2 - 1 - j) % W
+    return (np.arange(H)[:, None] * W + jm[None, :]).reshape(-1).astype(np.int64)
+
+
+def texel_table(faces: np.ndarray, face_uvs: np.ndarray, H: int, W: int) -> TexelTable:
+    """Rasterise the spherical UV map ``face_uvs (F, 3, 2)`` (in [-1, 1], ``u`` past 1 on
+    seam faces, which are also rasterised shifted by -2 so they wrap) into an ``H x W``
+    table of (face, barycentrics)."""
+    from ..export.atlas import rasterize_atlas
+
+    fu = np.asarray(face_uvs, np.float64)
+    F_ = len(fu)
+    img = (fu + 1.0) / 2.0  # image convention: texel j centred at (j + 0.5) / W
+    wrap = np.flatnonzero(img[:, :, 0].max(1) > 1.0)
+    shifted = img[wrap].copy()
+    shifted[:, :, 0] -= 1.0
+    allc = np.concatenate([img, shifted])
+    fid_of = np.concatenate([np.arange(F_), wrap])
+    tri = np.arange(3 * len(allc)).reshape(-1, 3)
+    pix, fid, bary, _inside = rasterize_atlas(allc.reshape(-1, 2), tri, (int(H), int(W)), gutter=1.5)
+    face = np.zeros(H * W, np.int64)
+    b = np.zeros((H * W, 3), np.float32)
+    b[:, 0] = 1.0
+    face[pix] = fid_of[fid]
+    b[pix] = bary
+    if len(np.unique(pix)) < H * W:  # any texel the rasteriser missed: nearest assigned one
+        import cv2
+
+        covered = np.zeros(H * W, bool)
+        covered[pix] = True
+        _, labels = cv2.distanceTransformWithLabels((~covered).reshape(H, W).view(np.uint8), cv2.DIST_L2, 5,
+                                                    labelType=cv2.DIST_LABEL_PIXEL)
+        src = np.flatnonzero(covered)
+        empty = np.flatnonzero(~covered)
+        nearest = src[labels.reshape(-1)[empty] - 1]
+        face[empty], b[empty] = face[nearest], b[nearest]
+    return TexelTable(torch.from_numpy(face), torch.from_numpy(b), torch.from_numpy(mirror_texel_index(H, W)),
+                      (int(H), int(W)))
+
+
+def sampled_uv_image(image: Tensor, verts: Tensor, cam: Tensor, faces: Tensor, table: TexelTable,
+                     depth_tol: float = 0.05) -> tuple[Tensor, Tensor]:
+    """The appendix baseline texture (see the module doc).
+
+    Args:
+        image: ``(B, 3, S, S)`` crops in [0, 1].
+        verts: ``(B, V, 3)`` predicted vertices; ``cam`` ``(B, 7)`` predicted cameras.
+        faces: ``(F, 3)`` long.
+        table: :func:`texel_table` of the mesh's UV map, on the same device.
+        depth_tol: a texel is visible when its depth is within ``depth_tol * s`` of the
+            depth map (``s`` the camera scale; the mesh is about ``2 s`` deep).
+
+    Returns:
+        ``(uv_image (B, 3, H, W), painted (B, H, W) bool)``; unpainted texels are magenta.
+    """
+    from ..render import RasterSettings, rasterize
+
+    B, _, S, _ = image.shape
+    H, W = table.size
+    tri = verts[:, faces[table.face]]  # (B, T, 3, 3)
+    pts = (table.bary[None, :, :, None] * tri).sum(2)  # (B, T, 3)
+    p = project_with_depth(pts, cam)
+    shift = 1.0 / S
+    ndc = torch.cat([p[..., :2] + shift, p[..., 2:]], -1)
+    vn = project_with_depth(verts, cam)
+    vn = torch.cat([vn[..., :2] + shift, vn[..., 2:]], -1)
+    frag = rasterize(vn, faces, RasterSettings(image_size=S, faces_per_pixel=1, blur_radius=0.0))
+    zbuf = torch.where(frag.pix_to_face[..., 0] >= 0, frag.zbuf[..., 0], torch.full_like(frag.zbuf[..., 0], 1e9))
+    col = ((ndc[..., 0] + 1.0) * S / 2.0).floor().long()
+    row = ((ndc[..., 1] + 1.0) * S / 2.0).floor().long()
+    inside = (col >= 0) & (col < S) & (row >= 0) & (row < S)
+    flat = (row.clamp(0, S - 1) * S + col.clamp(0, S - 1))
+    zmap = zbuf.reshape(B, -1).gather(1, flat)
+    tol = depth_tol * cam[:, :1].abs()
+    vis = inside & (ndc[..., 2] <= zmap + tol)
+    colour = F.grid_sample(image, ndc[:, None, :, :2], mode="bilinear", padding_mode="border",
+                           align_corners=False)[:, :, 0]  # (B, 3, T)
+    mvis = vis[:, table.mirror]
+    mcol = colour[:, :, table.mirror]
+    hole = colour.new_tensor(HOLE_COLOUR)[None, :, None]
+    out = torch.where(vis[:, None], colour, torch.where(mvis[:, None], mcol, hole))
+    return out.reshape(B, 3, H, W), (vis | mvis).reshape(B, H, W)
+
+
+# --------------------------------------------------------------------------- the predictor
+
+class Predictor:
+    """A CMR model ready for inference.
+
+    Attributes:
+        net: the :class:`~cmr_cli.model.CMRNet` in eval mode, float32, on ``device``.
+        checkpoint: the :class:`~cmr_cli.checkpoint.Checkpoint` (weights dropped).
+        path: the checkpoint file.
+        crop_size: the network's input side ``S``.
+        category: the category name; ``keypoint_names`` its K names.
+    """
+
+    def __init__(self, net, checkpoint, path: Path, device: torch.device):
+        self.net = net
+        self.checkpoint = checkpoint
+        self.path = Path(path)
+        self.device = device
+        self.crop_size = int(net.cfg.image_size)
+        cat = checkpoint.category or {}
+        self.category = str(cat.get("name", ""))
+        names = cat.get("keypoints") or [f"kp{i}" for i in range(net.cfg.num_keypoints)]
+        self.keypoint_names = [str(n) for n in names]
+        self.faces_np = net.faces.cpu().numpy()
+        self.face_uvs_np = net.face_uvs.cpu().numpy()
+        with torch.no_grad():
+            self.mean_verts_np = net.mean_shape().float().cpu().numpy()
+        self._table: TexelTable | None = None
+
+    @classmethod
+    def load(cls, checkpoint: str | os.PathLike | None = None, device: str = "auto") -> "Predictor":
+        """Load ``checkpoint`` (None: :func:`resolve_model_path`) on ``device``
+        (``auto`` | ``cpu`` | ``cuda``). Floating-point weights of any precision are cast to
+        float32; the optimizer state is not needed.
+
+        Raises:
+            CmrError: missing / corrupt / foreign checkpoint, or one this cmr cannot build.
+        """
+        from ..checkpoint import load_checkpoint
+        from ..model import CMRNet, MeshTopology, ModelConfig
+        from ..utils import resolve_device
+
+        path = resolve_model_path(checkpoint)
+        dev = resolve_device(device)
+        ck = load_checkpoint(path)
+        state = {k: (v.float() if v.is_floating_point() else v) for k, v in ck.model.items()}
+        try:
+            cfg = ModelConfig.from_dict(ck.model_config)
+            mesh = {k: (v.float() if isinstance(v, Tensor) and v.is_floating_point() else v)
+                    for k, v in ck.mesh.items()}
+            net = CMRNet(cfg, MeshTopology.from_dict(mesh))
+            net.load_state_dict(state)
+        except (KeyError, RuntimeError, TypeError, ValueError) as e:
+            raise CmrError(f"checkpoint does not describe a model this cmr can build ({type(e).__name__}: "
+                           f"{str(e).splitlines()[0][:160]})", path) from e
+        if not cfg.texture:
+            raise CmrError("checkpoint's model has no texture head (trained with --no-texture); "
+                           "cmr predict needs one", path)
+        ck.model, ck.optimizer = {}, None  # keep the metadata only
+        net = net.to(dev).float().eval()
+        for p_ in net.parameters():
+            p_.requires_grad_(False)
+        return cls(net, ck, path, dev)
+
+    def texel_table(self) -> TexelTable:
+        """The :func:`texel_table` of the model's UV map (built once, on the device)."""
+        if self._table is None:
+            cfg = self.net.cfg
+            self._table = texel_table(self.faces_np, self.face_uvs_np, cfg.uv_height, cfg.uv_width).to(self.device)
+        return self._table
+
+    def batch_tensor(self, crops: Sequence[InputCrop]) -> Tensor:
+        """``(B, 3, S, S)`` float32 in [0, 1] on the device from the crops' uint8 images."""
+        arr = np.stack([c.image for c in crops])  # (B, S, S, 3) uint8
+        t = torch.from_numpy(arr).to(self.device, non_blocking=True)
+        return t.permute(0, 3, 1, 2).float().div_(255.0)
+
+    @torch.no_grad()
+    def run(self, image: Tensor, texture_mode: str = "predicted"):
+        """The network on ``image (B, 3, S, S)``: ``(ModelOutput, uv_image (B, 3, Huv, Wuv))``
+        with the texture of ``texture_mode`` (``predicted`` | ``sampled``)."""
+        if texture_mode not in ("predicted", "sampled"):
+            raise CmrError(f"unknown texture mode {texture_mode!r}: use predicted or sampled")
+        out = self.net(image, texture=texture_mode == "predicted")
+        if texture_mode == "predicted":
+            uv = out.uv_image
+        else:
+            uv, _ = sampled_uv_image(image, out.verts, out.cam, self.net.faces, self.texel_table())
+        return out, uv.clamp(0.0, 1.0)
+
+    @torch.no_grad()
+    def predict(self, crops: Sequence[InputCrop], sources: Sequence[str], texture_mode: str = "predicted"
+                ) -> list[Prediction]:
+        """One :class:`Prediction` per crop (one batch through the network)."""
+        if len(crops) != len(sources):
+            raise ValueError("one source name per crop")
+        if not crops:
+            return []
+        image = self.batch_tensor(crops)
+        out, uv = self.run(image, texture_mode)
+        kp_n = project(out.kp3d, out.cam)
+        # One device -> host copy per tensor.
+        verts, cam, kp3, kpn, uvn = (t.float().cpu().numpy() for t in (out.verts, out.cam, out.kp3d, kp_n, uv))
+        res = []
+        for i, (c, src) in enumerate(zip(crops, sources)):
+            box = c.box.as_array()
+            res.append(Prediction(
+                source=str(src), verts=verts[i], faces=self.faces_np, face_uvs=self.face_uvs_np, cam=cam[i],
+                crop=box, uv_image=uvn[i], kp3d=kp3[i], kp2d=crop_to_image(kpn[i], box),
+                keypoint_names=self.keypoint_names, category=self.category, mean_verts=self.mean_verts_np,
+                texture_mode=texture_mode, image_size=np.array(c.image_size, np.int64), crop_size=self.crop_size,
+                crop_from=c.box.source, model=str(self.path)))
+        return res

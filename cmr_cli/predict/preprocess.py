@@ -1,0 +1,192 @@
+"""Decoding an input image and cutting the network's square crop, as the release does.
+
+The crop follows the training pipeline (``shared/REFERENCE.md``, "Crop pipeline";
+:mod:`cmr_cli.data.dataset`) without jitter or mirror:
+
+- ``--bbox x1,y1,x2,y2``: **0-indexed, inclusive** pixel coordinates in the displayed
+  (EXIF-rotated) image; each side grows by 5% of the box size (``padding``) and the box
+  is made square around its centre;
+- ``--mask MASK.png``: the tight box of the mask's foreground (a mask the size of the
+  image; alpha, else gray > 127, as :func:`cmr_cli.data.images.load_mask` reads it),
+  then as ``--bbox``; the mask only picks the box (the background is kept, as in
+  training);
+- neither: the whole image is the box, with no growth (the release's demo): the
+  square around it is the image padded with white on its short sides.
+
+Pixels outside the image are white. The box is ``(x0, y0, L)`` (top-left pixel and side,
+0-indexed, fractional); an original pixel ``x`` lands on crop pixel ``x' = (x - x0) S / L``.
+A large image is area-averaged down to about the crop's resolution before the bilinear
+warp (as the dataset cache does), so a 24-megapixel photo gives the same crop as its
+downscaled copy, without aliasing.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from ..data.images import MAX_PIXELS, load_image, load_mask
+from ..errors import CmrError, DataError
+
+__all__ = ["PADDING", "CropBox", "InputCrop", "parse_bbox", "bbox_from_mask", "choose_box", "crop_square",
+           "prepare_image"]
+
+PADDING = 0.05
+"""Growth of a given bbox per side, as a fraction of its size (the release's)."""
+
+
+class CropBox(NamedTuple):
+    """The square crop box: top-left pixel ``(x0, y0)`` and side ``size`` in 0-indexed
+    original pixels; ``source`` is ``bbox``, ``mask`` or ``image``."""
+
+    x0: float
+    y0: float
+    size: float
+    source: str
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.x0, self.y0, self.size], np.float64)
+
+
+class InputCrop(NamedTuple):
+    """A decoded input ready for the network.
+
+    Attributes:
+        image: ``(S, S, 3)`` uint8 RGB crop (white outside the original image).
+        box: the :class:`CropBox`.
+        image_size: ``(W, H)`` of the original (displayed) image.
+        view: ``(P, P, 3)`` uint8 crop at the preview size, or None.
+    """
+
+    image: np.ndarray
+    box: CropBox
+    image_size: tuple[int, int]
+    view: np.ndarray | None = None
+
+
+def parse_bbox(text: str) -> np.ndarray:
+    """``"x1,y1,x2,y2"`` -> ``(4,)`` float64 (0-indexed, inclusive). Raises CmrError."""
+    parts = [p.strip() for p in str(text).replace(";", ",").split(",")]
+    try:
+        vals = np.array([float(p) for p in parts], np.float64)
+    except ValueError:
+        vals = np.zeros(0)
+    if vals.shape != (4,) or not np.all(np.isfinite(vals)):
+        raise CmrError(f"--bbox must be four numbers x1,y1,x2,y2 (0-indexed pixels), got {text!r}")
+    if vals[2] <= vals[0] or vals[3] <= vals[1]:
+        raise CmrError(f"--bbox {text}: x2 must be greater than x1 and y2 greater than y1")
+    return vals
+
+
+def check_bbox(bbox0: np.ndarray, width: int, height: int, path=None) -> None:
+    """Refuse a box that leaves the ``width x height`` image (one pixel of slack for
+    boxes written with exclusive ends)."""
+    x1, y1, x2, y2 = (float(v) for v in bbox0)
+    if x1 < -0.5 or y1 < -0.5 or x2 > width or y2 > height:
+        raise CmrError(f"--bbox {x1:g},{y1:g},{x2:g},{y2:g} is outside the image, which is {width} x {height} "
+                       f"pixels (0-indexed: x in 0..{width - 1}, y in 0..{height - 1})", path)
+
+
+def bbox_from_mask(mask: np.ndarray, path=None) -> np.ndarray:
+    """Tight 0-indexed inclusive box ``(4,)`` of the nonzero pixels of ``mask (H, W)``."""
+    ys, xs = np.nonzero(mask)
+    if xs.size == 0:
+        raise CmrError("mask is empty: no foreground pixel", path)
+    return np.array([xs.min(), ys.min(), xs.max(), ys.max()], np.float64)
+
+
+def choose_box(width: int, height: int, bbox0: np.ndarray | None = None, mask: np.ndarray | None = None,
+               padding: float = PADDING, image_path=None, mask_path=None) -> CropBox:
+    """The square crop box for a ``width x height`` image (see the module doc)."""
+    if mask is not None:
+        if mask.shape != (height, width):
+            raise CmrError(f"mask is {mask.shape[1]} x {mask.shape[0]} pixels but the image "
+                           f"{'' if image_path is None else Path(image_path).name + ' '}is {width} x {height}",
+                           mask_path)
+        b, src = bbox_from_mask(mask, mask_path), "mask"
+    elif bbox0 is not None:
+        check_bbox(bbox0, width, height, image_path)
+        b, src = np.asarray(bbox0, np.float64), "bbox"
+    else:
+        b, src, padding = np.array([0.0, 0.0, width - 1.0, height - 1.0]), "image", 0.0
+    x1, y1, x2, y2 = b
+    bw, bh = x2 - x1 + 1.0, y2 - y1 + 1.0
+    x1, x2 = x1 - padding * bw, x2 + padding * bw
+    y1, y2 = y1 - padding * bh, y2 + padding * bh
+    side = max(x2 - x1 + 1.0, y2 - y1 + 1.0, 1.0)
+    cx, cy = (x1 + x2) / 2.0, (y1 + y2) / 2.0
+    return CropBox(cx - (side - 1.0) / 2.0, cy - (side - 1.0) / 2.0, side, src)
+
+
+def crop_square(image: np.ndarray, box: CropBox | tuple, size: int) -> np.ndarray:
+    """The ``(size, size, 3)`` uint8 crop of ``image (H, W, 3)`` for ``box = (x0, y0, L)``:
+    crop pixel ``x'`` shows original pixel ``x0 + x' L / size`` (bilinear, white outside);
+    a box much larger than ``size`` is area-averaged first."""
+    import cv2
+
+    x0, y0, L = float(box[0]), float(box[1]), float(box[2])
+    S = int(size)
+    H, W = image.shape[:2]
+    scale = S / L
+    c = min(1.0, scale)  # area-average to the crop's resolution first
+    margin = 2.0 + 2.0 / c
+    ox, oy = math.floor(x0 - margin), math.floor(y0 - margin)
+    w, h = math.ceil(x0 + L + margin) + 1 - ox, math.ceil(y0 + L + margin) + 1 - oy
+    # Clip the region to the image plus the margin: never allocate more than the image.
+    rx0, ry0 = max(ox, -int(margin) - 1), max(oy, -int(margin) - 1)
+    rx1, ry1 = min(ox + w, W + int(margin) + 1), min(oy + h, H + int(margin) + 1)
+    ox, oy, w, h = rx0, ry0, max(1, rx1 - rx0), max(1, ry1 - ry0)
+    region = np.full((h, w, 3), 255, np.uint8)
+    sx0, sy0, sx1, sy1 = max(ox, 0), max(oy, 0), min(ox + w, W), min(oy + h, H)
+    if sx1 > sx0 and sy1 > sy0:
+        region[sy0 - oy:sy1 - oy, sx0 - ox:sx1 - ox] = image[sy0:sy1, sx0:sx1]
+    fx = fy = 1.0
+    if c < 1.0:
+        nw, nh = max(1, round(w * c)), max(1, round(h * c))
+        fx, fy = nw / w, nh / h
+        region = cv2.resize(region, (nw, nh), interpolation=cv2.INTER_AREA)
+    # Region pixel u shows original pixel ox + (u + 0.5) / fx - 0.5.
+    ax, ay = scale / fx, scale / fy
+    bx = scale * (ox + 0.5 / fx - 0.5 - x0)
+    by = scale * (oy + 0.5 / fy - 0.5 - y0)
+    M = np.array([[ax, 0.0, bx], [0.0, ay, by]])
+    return cv2.warpAffine(region, M, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=(255, 255, 255))
+
+
+def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray | None = None,
+                  mask: str | os.PathLike | np.ndarray | None = None, view_size: int | None = None,
+                  max_pixels: int = MAX_PIXELS) -> InputCrop:
+    """Decode ``path`` (any mode, EXIF orientation applied, bomb limit) and crop it.
+
+    Args:
+        crop_size: the network's input side ``S``.
+        bbox: ``(4,)`` 0-indexed inclusive box, or None.
+        mask: a mask file or ``(H, W)`` array the size of the image, or None.
+        view_size: also cut the same box at this size (for previews).
+
+    Raises:
+        DataError / CmrError naming the file: unreadable, truncated or too large image, a
+        box outside the image, a mask of the wrong size or empty.
+    """
+    img = load_image(path, max_pixels=max_pixels)
+    H, W = img.shape[:2]
+    m = None
+    mask_path = None
+    if mask is not None:
+        if isinstance(mask, np.ndarray):
+            m = mask
+        else:
+            mask_path = Path(mask)
+            m = load_mask(mask_path, max_pixels=max_pixels)
+    try:
+        box = choose_box(W, H, bbox, m, image_path=path, mask_path=mask_path)
+    except DataError:
+        raise
+    crop = crop_square(img, box, crop_size)
+    view = crop_square(img, box, view_size) if view_size else None
+    return InputCrop(crop, box, (W, H), view)

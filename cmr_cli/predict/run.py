@@ -1,0 +1,107 @@
+"""The parts of ``cmr predict`` / ``cmr texture-transfer`` between the CLI and the
+library: input lists, output names, the refusal to overwrite an input, and writing a
+prediction in the format its path names.
+
+Nothing here imports torch at import time.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Iterable, Sequence
+
+from ..errors import CmrError
+from .result import Prediction, prediction_mesh, save_prediction
+
+__all__ = ["IMAGE_EXTENSIONS", "OUTPUT_FORMATS", "image_files", "is_folder_target", "output_files_for",
+           "check_not_inputs", "unique_stems", "write_prediction"]
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff", ".gif")
+"""What a folder given as input contributes (case-insensitive)."""
+
+OUTPUT_FORMATS = (".glb", ".obj", ".ply", ".npz")
+"""``-o`` extensions: a mesh (:data:`cmr_cli.export.EXPORT_FORMATS`) or the prediction itself
+(``.npz``, :func:`cmr_cli.predict.save_prediction`, convertible later with ``cmr export``)."""
+
+
+def image_files(inputs: Sequence[os.PathLike | str]) -> list[Path]:
+    """Expand the command line's inputs: files as given, folders to their image files
+    (sorted, not recursive). A missing path is kept (it fails, and is reported, later)."""
+    out: list[Path] = []
+    for a in inputs:
+        p = Path(a)
+        if p.is_dir():
+            kids = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTENSIONS)
+            if not kids:
+                raise CmrError("folder holds no images (" + ", ".join(IMAGE_EXTENSIONS) + ")", p)
+            out.extend(kids)
+        else:
+            out.append(p)
+    return out
+
+
+def is_folder_target(out: Path) -> bool:
+    """Whether ``-o`` names a folder: an existing folder, a trailing ``/``, or no known
+    output extension."""
+    return out.is_dir() or str(out).endswith(("/", os.sep)) or out.suffix.lower() not in OUTPUT_FORMATS
+
+
+def output_files_for(out: Path, textured: bool = True) -> list[Path]:
+    """Every file writing ``out`` creates (an OBJ also writes ``<stem>.mtl`` / ``.png``)."""
+    if out.suffix.lower() == ".npz":
+        return [out]
+    from ..export.writers import output_files
+
+    return output_files(out, textured)
+
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
+
+
+def check_not_inputs(outputs: Iterable[Path], inputs: Iterable[Path]) -> None:
+    """Refuse (CmrError) any output that is one of the inputs (same file or same path)."""
+    ins = [Path(p) for p in inputs if p is not None]
+    for o in outputs:
+        for i in ins:
+            if _same(Path(o), i):
+                raise CmrError("output would overwrite an input; choose another output name", o)
+
+
+def unique_stems(paths: Sequence[Path]) -> list[str]:
+    """One output stem per input: the file's stem, with ``-2``, ``-3``... for repeats
+    (``a/x.jpg`` and ``b/x.png`` give ``x`` and ``x-2``)."""
+    seen: dict[str, int] = {}
+    out = []
+    for p in paths:
+        s = p.stem or "image"
+        n = seen.get(s.lower(), 0) + 1
+        seen[s.lower()] = n
+        out.append(s if n == 1 else f"{s}-{n}")
+    return out
+
+
+def write_prediction(pred: Prediction, out: Path, atlas_size: int = 1024, atlas=None, markers: bool = False
+                     ) -> list[Path]:
+    """Write ``pred`` to ``out`` by its extension, atomically: ``.npz`` the prediction,
+    ``.glb`` / ``.obj`` / ``.ply`` the mesh with its baked atlas texture
+    (:func:`cmr_cli.predict.prediction_mesh`; ``atlas`` reuses a precomputed atlas of the
+    topology). ``markers`` adds visible keypoint markers to a GLB. Returns the files."""
+    out = Path(out)
+    suffix = out.suffix.lower()
+    if suffix not in OUTPUT_FORMATS:
+        raise CmrError(f"unknown output format {out.suffix or '(no extension)'!r}: use " + ", ".join(OUTPUT_FORMATS),
+                       out)
+    if suffix == ".npz":
+        return [save_prediction(pred, out)]
+    from ..export import export_mesh
+
+    mesh = prediction_mesh(pred, atlas_size, atlas=atlas)
+    kw = {"markers": True} if markers and suffix == ".glb" else {}
+    return export_mesh(mesh, out, **kw)

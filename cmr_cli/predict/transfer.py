@@ -1,0 +1,75 @@
+"""Texture transfer (the paper's Fig. 8): image B's predicted shape and camera with image
+A's predicted texture. The spherical UV map is shared by every prediction of a model (and
+of any model with the same mesh), so A's UV image maps onto B's mesh as it is."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import NamedTuple
+
+import numpy as np
+
+from ..errors import CmrError
+from .preprocess import prepare_image
+from .result import Prediction
+
+__all__ = ["TransferResult", "check_compatible", "transfer_texture", "combine"]
+
+
+class TransferResult(NamedTuple):
+    """``a``, ``b``: the two predictions; ``result``: B with A's texture
+    (``texture_mode="transferred"``, ``texture_source`` = A); ``view_a``, ``view_b``: the two
+    crops at the preview size (or None)."""
+
+    a: Prediction
+    b: Prediction
+    result: Prediction
+    view_a: np.ndarray | None
+    view_b: np.ndarray | None
+
+
+def check_compatible(pa, pb, category: str | None = None) -> None:
+    """Refuse (CmrError) models of another category than ``category``, or two models
+    whose category (keypoints) or mesh (faces, UV map) differ."""
+    for p in (pa, pb):
+        if category is not None and p.category.lower() != str(category).lower():
+            raise CmrError(f"checkpoint is a model of category {p.category or '(unnamed)'!r}, not {category!r}",
+                           p.path)
+    if pa is pb:
+        return
+    if pa.category != pb.category or pa.keypoint_names != pb.keypoint_names:
+        raise CmrError(f"A and B need models of the same category: {pa.path.name} is {pa.category!r} "
+                       f"({len(pa.keypoint_names)} keypoints), this one {pb.category!r} "
+                       f"({len(pb.keypoint_names)} keypoints)", pb.path)
+    if (pa.faces_np.shape != pb.faces_np.shape or not np.array_equal(pa.faces_np, pb.faces_np)
+            or not np.allclose(pa.face_uvs_np, pb.face_uvs_np)):
+        raise CmrError(f"A and B need models with the same mesh and UV map; {pa.path.name} and this one differ",
+                       pb.path)
+
+
+def combine(a: Prediction, b: Prediction) -> Prediction:
+    """B's prediction with A's UV image (resized bilinearly if the two models' UV sizes
+    differ)."""
+    uv = a.uv_image
+    if uv.shape != b.uv_image.shape:
+        import cv2
+
+        H, W = b.uv_image.shape[1:]
+        uv = cv2.resize(np.ascontiguousarray(uv.transpose(1, 2, 0)), (W, H), interpolation=cv2.INTER_LINEAR)
+        uv = np.clip(uv.transpose(2, 0, 1), 0.0, 1.0)
+    return dataclasses.replace(b, uv_image=np.array(uv, np.float32), texture_mode="transferred",
+                               texture_source=a.source)
+
+
+def transfer_texture(pa, pb, image_a: str | os.PathLike, image_b: str | os.PathLike,
+                     view_size: int | None = None) -> TransferResult:
+    """Predict A with ``pa`` and B with ``pb`` (two :class:`Predictor` s, or one twice;
+    whole images as boxes) and combine them."""
+    ca = prepare_image(image_a, pa.crop_size, view_size=view_size)
+    cb = prepare_image(image_b, pb.crop_size, view_size=view_size)
+    if pa is pb:
+        a, b = pa.predict([ca, cb], [str(image_a), str(image_b)])
+    else:
+        [a], [b] = pa.predict([ca], [str(image_a)]), pb.predict([cb], [str(image_b)])
+    return TransferResult(a, b, combine(a, b), ca.view, cb.view)

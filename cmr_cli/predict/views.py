@@ -1,0 +1,157 @@
+"""What a person looks at: the ``--preview`` PNG, the texture-transfer preview and the
+``--turntable`` GIF of a :class:`~cmr_cli.predict.result.Prediction`.
+
+Renders use :mod:`cmr_cli.render` on the CPU or the GPU (whatever ``device`` says). A view
+is a camera: the predicted one, or the predicted one turned by an angle about the image's
+vertical axis (applied after the predicted rotation) and re-centred
+(:func:`cmr_cli.train.vis.novel_view_cameras`, the training visualisation's).
+
+Pixel alignment: a view of ``P`` pixels cut from the same crop box puts crop coordinate
+``x_n`` at view pixel centre ``x_n + 1 / P`` (see :func:`cmr_cli.train.objective.to_render_ndc`),
+so renders from the predicted camera line up with the input panel.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+import numpy as np
+import torch
+from PIL import Image, ImageDraw
+
+from ..utils import atomic_path
+from .result import Prediction, image_to_crop
+
+__all__ = ["PREVIEW_VIEWS", "render_views", "preview_image", "transfer_preview", "turntable_frames",
+           "save_png", "save_gif"]
+
+PREVIEW_VIEWS = (60.0, 180.0, -60.0)
+"""Novel-view angles (degrees about the vertical axis) of the preview, as in the paper."""
+
+_SHAPE_GREY = 0.72
+
+
+def _renderer():
+    from ..train.objective import RasterRenderer
+
+    return RasterRenderer(faces_per_pixel=4, sigma=2e-5)
+
+
+@torch.no_grad()
+def render_views(pred: Prediction, views: Sequence[tuple[float | None, str, bool]], size: int = 256,
+                 device: str | torch.device = "cpu", chunk: int = 12) -> list[np.ndarray]:
+    """Render ``pred`` for each ``(angle, shading, textured)``: ``angle`` None is the
+    predicted camera (aligned with the crop), a number turns it about the vertical axis;
+    ``shading`` ``none`` | ``lambert``; ``textured`` False paints the mesh grey.
+
+    Returns:
+        ``(size, size, 3)`` uint8 images over white.
+    """
+    from ..train.objective import to_render_ndc
+    from ..train.vis import novel_view_cameras
+
+    dev = torch.device(device)
+    verts = torch.from_numpy(pred.verts).to(dev)[None]
+    cam = torch.from_numpy(pred.cam).to(dev)[None]
+    faces = torch.from_numpy(pred.faces).to(dev)
+    fuv = torch.from_numpy(pred.face_uvs).to(dev)
+    tex = torch.from_numpy(pred.uv_image).to(dev)[None]
+    grey = torch.full_like(tex, _SHAPE_GREY)
+    rend = _renderer()
+    out: list[np.ndarray] = []
+    for start in range(0, len(views), chunk):
+        part = views[start:start + chunk]
+        for shading in ("none", "lambert"):
+            idx = [i for i, v in enumerate(part) if v[1] == shading]
+            if not idx:
+                continue
+            cams = torch.cat([cam if part[i][0] is None else novel_view_cameras(cam, verts, float(part[i][0]))
+                              for i in idx])
+            n = len(idx)
+            v = to_render_ndc(verts.expand(n, -1, -1), cams, size)
+            t = torch.cat([tex if part[i][2] else grey for i in idx])
+            img, _ = rend.textured(v, faces, fuv, t, size, shading)
+            arr = (img.clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+            for k, i in enumerate(idx):
+                part_i = start + i
+                out.append((part_i, arr[k]))
+    out.sort(key=lambda x: x[0])
+    return [a for _, a in out]
+
+
+def _label_row(panels: Sequence[np.ndarray], labels: Sequence[str], title: str | None = None) -> Image.Image:
+    P = panels[0].shape[0]
+    bar = 18
+    top = bar + (18 if title else 0)
+    W = len(panels) * P + (len(panels) - 1) * 4
+    canvas = Image.new("RGB", (W, P + top), (255, 255, 255))
+    d = ImageDraw.Draw(canvas)
+    if title:
+        d.text((4, 3), title, fill=(0, 0, 0))
+    for i, (p, lab) in enumerate(zip(panels, labels)):
+        x = i * (P + 4)
+        canvas.paste(Image.fromarray(p), (x, top))
+        d.text((x + 4, top - bar + 3), lab, fill=(40, 40, 40))
+        d.rectangle([x, top, x + P - 1, top + P - 1], outline=(200, 200, 200))
+    return canvas
+
+
+def _draw_keypoints(view: np.ndarray, pred: Prediction) -> np.ndarray:
+    """The input panel with the predicted 2D keypoints as small dots."""
+    P = view.shape[0]
+    im = Image.fromarray(view.copy())
+    d = ImageDraw.Draw(im)
+    xy = (image_to_crop(pred.kp2d, pred.crop) + 1.0) * P / 2.0  # view pixel coordinates (edge based)
+    r = max(2, P // 90)
+    for x, y in xy:
+        d.ellipse([x - r, y - r, x + r, y + r], fill=(255, 40, 40), outline=(0, 0, 0))
+    return np.asarray(im)
+
+
+def preview_image(pred: Prediction, view: np.ndarray, device: str | torch.device = "cpu",
+                  keypoints: bool = True) -> Image.Image:
+    """The paper's figure row for one image: the input (``view``, the crop at the panel
+    size, with the predicted keypoints), the predicted shape and the textured shape from
+    the predicted camera, and the textured shape from novel views (60, 180, -60 degrees)."""
+    P = int(view.shape[0])
+    views = [(None, "lambert", False), (None, "none", True)] + [(a, "lambert", True) for a in PREVIEW_VIEWS]
+    renders = render_views(pred, views, P, device)
+    first = _draw_keypoints(view, pred) if keypoints else view
+    labels = ["input", "shape (predicted camera)", "textured"] + [f"{a:+.0f} deg" for a in PREVIEW_VIEWS]
+    title = f"{os.path.basename(pred.source)}  --  {pred.category} model, texture {pred.texture_mode}"
+    return _label_row([first] + renders, labels, title)
+
+
+def transfer_preview(view_a: np.ndarray, view_b: np.ndarray, result: Prediction,
+                     device: str | torch.device = "cpu") -> Image.Image:
+    """A, B, and B's shape with A's texture from B's camera and from two novel views."""
+    P = int(view_a.shape[0])
+    renders = render_views(result, [(None, "none", True), (60.0, "lambert", True), (-60.0, "lambert", True)], P,
+                           device)
+    labels = ["A (texture)", "B (shape, camera)", "B with A's texture", "+60 deg", "-60 deg"]
+    title = f"texture transfer: {os.path.basename(result.texture_source)} onto {os.path.basename(result.source)}"
+    return _label_row([view_a, view_b] + renders, labels, title)
+
+
+def turntable_frames(pred: Prediction, frames: int = 36, size: int = 256,
+                     device: str | torch.device = "cpu") -> list[np.ndarray]:
+    """``frames`` textured, lightly shaded views turning 360 degrees about the vertical
+    axis from the predicted camera."""
+    angles = [360.0 * k / frames for k in range(frames)]
+    return render_views(pred, [(a, "lambert", True) for a in angles], size, device)
+
+
+def save_png(image: Image.Image | np.ndarray, path: str | os.PathLike) -> None:
+    """Write a PNG atomically."""
+    im = image if isinstance(image, Image.Image) else Image.fromarray(np.asarray(image))
+    with atomic_path(path) as tmp:
+        im.save(tmp, format="PNG")
+
+
+def save_gif(frames: Sequence[np.ndarray], path: str | os.PathLike, duration_ms: int = 80) -> None:
+    """Write an animated, looping GIF atomically (Pillow)."""
+    ims = [Image.fromarray(f).quantize(colors=255, method=Image.Quantize.MEDIANCUT) for f in frames]
+    with atomic_path(path) as tmp:
+        ims[0].save(tmp, format="GIF", save_all=True, append_images=ims[1:], duration=int(duration_ms), loop=0,
+                    disposal=2)
