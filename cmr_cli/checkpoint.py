@@ -25,6 +25,7 @@ import hashlib
 import json
 import os
 import pickle
+import warnings
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -137,7 +138,9 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     if not p.is_file():
         raise CmrError("no such checkpoint file", p)
     try:
-        payload = torch.load(p, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # torch warns about odd pickle protocols: noise, the error says it
+            warnings.simplefilter("ignore")
+            payload = torch.load(p, map_location=map_location, weights_only=True)
     except (zipfile.BadZipFile, EOFError) as e:
         raise CmrError(f"checkpoint is truncated or corrupt ({type(e).__name__})", p) from e
     except pickle.UnpicklingError as e:

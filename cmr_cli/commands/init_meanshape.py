@@ -40,6 +40,9 @@ def init_meanshape_cmd(
     from ..ui import console
     from ..utils import atomic_path
 
+    if sfm_file.is_dir():
+        raise CmrError(f"is a folder, not an SfM file: give the file `cmr sfm` wrote, e.g. "
+                       f"{sfm_file / 'sfm_train.mat'}", sfm_file)
     t0 = time.perf_counter()
     sf = read_sfm(sfm_file)
     if sf.S is None:

@@ -165,6 +165,9 @@ def sfm(
     from ..ui import console
     from ..utils import atomic_write_text
 
+    if annotations.is_dir():
+        raise CmrError(f"is a folder, not an annotation file: give the file, e.g. {annotations / 'train.mat'}",
+                       annotations)
     out = output or default_output(annotations)
     anns, spec, kp, bbox, bad = _load(annotations, category, skip_bad)
     if shape is not None:
