@@ -137,7 +137,7 @@ def texel_table(faces: np.ndarray, face_uvs: np.ndarray, H: int, W: int) -> Texe
 
 
 def sampled_uv_image(image: Tensor, verts: Tensor, cam: Tensor, faces: Tensor, table: TexelTable,
-                     depth_tol: float = 0.05) -> tuple[Tensor, Tensor]:
+                     depth_tol: float = 0.1) -> tuple[Tensor, Tensor]:
     """The appendix baseline texture (see the module doc).
 
     Args:
@@ -161,16 +161,23 @@ def sampled_uv_image(image: Tensor, verts: Tensor, cam: Tensor, faces: Tensor, t
     shift = 1.0 / S
     ndc = torch.cat([p[..., :2] + shift, p[..., 2:]], -1)
     vn = project_with_depth(verts, cam)
-    vn = torch.cat([vn[..., :2] + shift, vn[..., 2:]], -1)
+    # A hundredth of a pixel off the grid: on a symmetric mesh the plane x = 0 (and the
+    # poles) project exactly onto pixel centres, where the rasteriser's edge ties can
+    # leave the front faces out and report a face behind them.
+    vn = torch.cat([vn[..., :1] + shift + 0.013 / S, vn[..., 1:2] + shift + 0.007 / S, vn[..., 2:]], -1)
     frag = rasterize(vn, faces, RasterSettings(image_size=S, faces_per_pixel=1, blur_radius=0.0))
-    zbuf = torch.where(frag.pix_to_face[..., 0] >= 0, frag.zbuf[..., 0], torch.full_like(frag.zbuf[..., 0], 1e9))
+    big = 1e9
+    zbuf = torch.where(frag.pix_to_face[..., 0] >= 0, frag.zbuf[..., 0], torch.full_like(frag.zbuf[..., 0], big))
+    # A pixel no face covers (its centre exactly on a shared vertex or edge) takes the
+    # nearest depth of its 3 x 3 neighbours.
+    zbuf = torch.where(zbuf < big / 2, zbuf, -F.max_pool2d(-zbuf[:, None], 3, stride=1, padding=1)[:, 0])
     col = ((ndc[..., 0] + 1.0) * S / 2.0).floor().long()
     row = ((ndc[..., 1] + 1.0) * S / 2.0).floor().long()
     inside = (col >= 0) & (col < S) & (row >= 0) & (row < S)
     flat = (row.clamp(0, S - 1) * S + col.clamp(0, S - 1))
     zmap = zbuf.reshape(B, -1).gather(1, flat)
     tol = depth_tol * cam[:, :1].abs()
-    vis = inside & (ndc[..., 2] <= zmap + tol)
+    vis = inside & (zmap < big / 2) & (ndc[..., 2] <= zmap + tol)
     colour = F.grid_sample(image, ndc[:, None, :, :2], mode="bilinear", padding_mode="border",
                            align_corners=False)[:, :, 0]  # (B, 3, T)
     mvis = vis[:, table.mirror]

@@ -124,7 +124,8 @@ def choose_box(width: int, height: int, bbox0: np.ndarray | None = None, mask: n
 
 def crop_square(image: np.ndarray, box: CropBox | tuple, size: int) -> np.ndarray:
     """The ``(size, size, 3)`` uint8 crop of ``image (H, W, 3)`` for ``box = (x0, y0, L)``:
-    crop pixel ``x'`` shows original pixel ``x0 + x' L / size`` (bilinear, white outside);
+    crop pixel ``x'`` shows original pixel ``x0 + x' L / size`` (bilinear; white where that
+    lies outside the image, i.e. below -0.5 or past ``W - 0.5``);
     a box much larger than ``size`` is area-averaged first."""
     import cv2
 
@@ -136,14 +137,15 @@ def crop_square(image: np.ndarray, box: CropBox | tuple, size: int) -> np.ndarra
     margin = 2.0 + 2.0 / c
     ox, oy = math.floor(x0 - margin), math.floor(y0 - margin)
     w, h = math.ceil(x0 + L + margin) + 1 - ox, math.ceil(y0 + L + margin) + 1 - oy
-    # Clip the region to the image plus the margin: never allocate more than the image.
-    rx0, ry0 = max(ox, -int(margin) - 1), max(oy, -int(margin) - 1)
-    rx1, ry1 = min(ox + w, W + int(margin) + 1), min(oy + h, H + int(margin) + 1)
-    ox, oy, w, h = rx0, ry0, max(1, rx1 - rx0), max(1, ry1 - ry0)
-    region = np.full((h, w, 3), 255, np.uint8)
-    sx0, sy0, sx1, sy1 = max(ox, 0), max(oy, 0), min(ox + w, W), min(oy + h, H)
-    if sx1 > sx0 and sy1 > sy0:
-        region[sy0 - oy:sy1 - oy, sx0 - ox:sx1 - ox] = image[sy0:sy1, sx0:sx1]
+    # Only the part of the region inside the image is resampled (edge pixels replicated),
+    # then the crop is white where its source lies outside the image: no white bleeds
+    # into the image's edge pixels.
+    sx0, sy0 = max(ox, 0), max(oy, 0)
+    sx1, sy1 = min(ox + w, W), min(oy + h, H)
+    if sx1 <= sx0 or sy1 <= sy0:
+        return np.full((S, S, 3), 255, np.uint8)
+    region = np.ascontiguousarray(image[sy0:sy1, sx0:sx1])
+    ox, oy, w, h = sx0, sy0, sx1 - sx0, sy1 - sy0
     fx = fy = 1.0
     if c < 1.0:
         nw, nh = max(1, round(w * c)), max(1, round(h * c))
@@ -154,8 +156,13 @@ def crop_square(image: np.ndarray, box: CropBox | tuple, size: int) -> np.ndarra
     bx = scale * (ox + 0.5 / fx - 0.5 - x0)
     by = scale * (oy + 0.5 / fy - 0.5 - y0)
     M = np.array([[ax, 0.0, bx], [0.0, ay, by]])
-    return cv2.warpAffine(region, M, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                          borderValue=(255, 255, 255))
+    out = cv2.warpAffine(region, M, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    # White exactly where the crop pixel's source lies outside the image.
+    xs = x0 + np.arange(S) * (L / S)
+    ys = y0 + np.arange(S) * (L / S)
+    out[:, (xs < -0.5) | (xs > W - 0.5)] = 255
+    out[(ys < -0.5) | (ys > H - 0.5)] = 255
+    return out
 
 
 def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray | None = None,
