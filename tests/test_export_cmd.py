@@ -45,7 +45,7 @@ def make_net(seed: int = 0) -> CMRNet:
         m[:, 1] *= 1.6  # long along the body axis, flat, with a bent back: not a sphere
         m[:, 2] *= 0.7
         m[:, 1] -= 0.3 * m[:, 2] ** 2
-        net.vert2kp_logits.copy_(3 * torch.randn_like(net.vert2kp_logits))
+        net.vert2kp_logits.copy_(30 * torch.randn_like(net.vert2kp_logits))  # near one-hot: on the surface
         net.shape_predictor.pred_layer.weight.normal_(0, 0.02)
     return net.eval()
 

@@ -152,3 +152,23 @@ def test_a_truncated_glb_fails_to_load(glb):
     res = render_glb(glb[: len(glb) // 2])
     assert not res.ok and res.error
     assert texture_failures(res) and "did not load" in texture_failures(res)[0]
+
+
+def test_cmr_export_mean_shape_opens_with_named_keypoints(tmp_path):
+    from cmr_cli.cli import main
+    from cmr_cli.data import load_category
+    from test_export_cmd import make_net, save_net
+
+    ckpt = save_net(make_net(), tmp_path / "model.pt")
+    out = tmp_path / "mean.glb"
+    assert main(["export", str(ckpt), "--mean-shape", "-o", str(out)]) == 0
+    res = render_glb(out.read_bytes())
+    assert res.ok, res.error
+    save(res.image, "viewer-mean-shape.png")
+    names = list(load_category("cub").keypoints)
+    assert set(names) <= set(res.nodes)
+    shape = next(m for m in res.meshes if m["mesh"] == "mean_shape")
+    assert shape["vertices"] == 162 and shape["map"] is None
+    # The white body renders grey, the red keypoint markers red.
+    c = pixel_classes(res.image)
+    assert c["grey"].sum() > 0.5 * c["object"].sum() > 0 and c["red"].sum() > 20
