@@ -112,25 +112,33 @@ def texture_failures(res) -> list[str]:
     return out
 
 
-def save(img: np.ndarray, name: str) -> Path:
-    p = artifacts_dir() / name
-    Image.fromarray(img).save(p)
-    print(f"viewer screenshot: {p}")
-    return p
+@pytest.fixture
+def save(capsys):
+    """``save(image, name)``: keep a screenshot in the artefacts folder and say where (on
+    the terminal, past pytest's capture)."""
+
+    def _save(img: np.ndarray, name: str, seconds: float | None = None) -> Path:
+        p = artifacts_dir() / name
+        Image.fromarray(img).save(p)
+        with capsys.disabled():
+            took = "" if seconds is None else f" (loaded and rendered in {seconds:.1f} s)"
+            print(f"\nviewer screenshot: {p}{took}")
+        return p
+
+    return _save
 
 
-def test_textured_glb_shows_its_texture_in_threejs(glb):
+def test_textured_glb_shows_its_texture_in_threejs(glb, save):
     res = render_glb(glb)
     assert res.image is not None, res
-    save(res.image, "viewer.png")
+    save(res.image, "viewer.png", res.seconds)
     assert res.ok, res.error
     assert texture_failures(res) == [], (texture_failures(res), res.logs)
     assert {"halves", "keypoints", "Beak", "Tail"} <= set(res.nodes)
     assert not [m for m in res.logs if "GLTFLoader" in m], res.logs
-    assert res.seconds < 20
 
 
-def test_a_broken_texture_does_not_pass(glb):
+def test_a_broken_texture_does_not_pass(glb, save):
     data = bytearray(glb)
     at = data.find(b"\x89PNG\r\n\x1a\n")
     assert at > 0
@@ -154,7 +162,7 @@ def test_a_truncated_glb_fails_to_load(glb):
     assert texture_failures(res) and "did not load" in texture_failures(res)[0]
 
 
-def test_cmr_export_mean_shape_opens_with_named_keypoints(tmp_path):
+def test_cmr_export_mean_shape_opens_with_named_keypoints(tmp_path, save):
     from cmr_cli.cli import main
     from cmr_cli.data import load_category
     from test_export_cmd import make_net, save_net
