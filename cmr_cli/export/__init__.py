@@ -20,6 +20,9 @@ Frames: meshes are held in the canonical frame (+X object's right->left, +Y crow
   :func:`sample_spherical_image` -- its stages.
 - :func:`export_mesh` -- write by extension; :func:`glb_bytes`, :func:`write_glb`,
   :func:`write_obj`, :func:`write_ply` -- the writers.
+- :mod:`cmr_cli.export.shapes` (imported on its own) -- a model's learned mean shape with
+  its keypoints (:func:`~cmr_cli.export.shapes.model_mean_shape`) and shape space (PCA of
+  predicted deformations, :func:`~cmr_cli.export.shapes.shape_pca`), for ``cmr export``.
 """
 
 from .atlas import (Atlas, bake_atlas, bake_texture, compute_atlas, rasterize_atlas,
