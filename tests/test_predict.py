@@ -205,6 +205,35 @@ def test_whole_image_is_padded_white_to_a_square(tmp_path):
     assert np.all(c.image[16:44, :, 1] == 200) and np.all(c.image[16:44, :, 0] == 0)
 
 
+def test_any_image_mode_and_exif_orientation(tmp_path):
+    """Grayscale, RGBA (composited on white), 16-bit, WebP and an EXIF-rotated JPEG give
+    the crop of the image as a viewer shows it."""
+    rng = np.random.default_rng(2)
+    base = np.kron(rng.integers(0, 256, (6, 8, 3), dtype=np.uint8), np.ones((8, 8, 1), np.uint8))  # 48 x 64
+    g = base[..., 0]
+    Image.fromarray(g).save(tmp_path / "g.png")
+    assert np.array_equal(prepare_image(tmp_path / "g.png", 32).image,
+                          crop_square(np.repeat(g[..., None], 3, 2), choose_box(64, 48), 32))
+    rgba = np.dstack([base, np.full(g.shape, 255, np.uint8)])
+    rgba[:, :32, 3] = 0  # left half transparent -> white
+    Image.fromarray(rgba).save(tmp_path / "a.png")
+    c = prepare_image(tmp_path / "a.png", 64)
+    assert np.all(c.image[:, :31] == 255) and np.array_equal(c.image[8:56, 33:], base[:, 33:])
+    Image.fromarray(g.astype(np.uint16) * 257).save(tmp_path / "g16.png")
+    assert np.array_equal(prepare_image(tmp_path / "g16.png", 32).image, prepare_image(tmp_path / "g.png", 32).image)
+    Image.fromarray(base).save(tmp_path / "w.webp", lossless=True)
+    assert np.array_equal(prepare_image(tmp_path / "w.webp", 64).image[8:56], base)
+    # EXIF orientation 6 (rotate 90 clockwise to display): stored 64 x 48, displayed 48 x 64.
+    stored = np.ascontiguousarray(np.rot90(base, 1))
+    im = Image.fromarray(stored)
+    ex = im.getexif()
+    ex[0x0112] = 6
+    im.save(tmp_path / "r.jpg", exif=ex, quality=100, subsampling=0)
+    c = prepare_image(tmp_path / "r.jpg", 64)
+    assert c.image_size == (64, 48)
+    assert np.abs(c.image[8:56].astype(int) - base.astype(int)).mean() < 6
+
+
 def test_large_image_is_area_averaged(tmp_path):
     """A fine checkerboard much larger than the crop averages to grey (no aliasing)."""
     yy, xx = np.mgrid[:800, :800]
@@ -245,11 +274,14 @@ def test_sampled_texture_paints_visible_texels_and_leaves_holes_magenta():
     q = np.array([np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0])
     cam2 = torch.tensor([[0.8, 0.0, 0.0, *q]], dtype=torch.float32)
     uv2, painted2 = sampled_uv_image(image, torch.from_numpy(sm.verts)[None].float(), cam2, faces, table)
+    # R maps (x, y, z) -> (z, y, -x): the x > 0 half faces the camera and z < 0 lands on
+    # the red left. The x < 0 half is hidden and takes its mirror's colours.
     side = np.abs(d[..., 0]) > 0.3
-    assert painted2[0].numpy()[side].all()
+    assert painted2[0].numpy()[side].all() and not painted2[0].numpy()[(d[..., 1] > 0.99)].all()
     col = uv2[0].permute(1, 2, 0).numpy()
-    assert np.allclose(col[side & (d[..., 0] > 0)], col[side & (d[..., 0] > 0)][:, ::-1][:, ::-1])
-    assert not np.any(np.all(np.isclose(col[side], [1, 0, 1]), -1))
+    for sx in (side & (d[..., 0] > 0), side & (d[..., 0] < 0)):
+        assert np.allclose(col[sx & (d[..., 2] < -0.2)], [1, 0, 0], atol=1e-4)
+        assert np.allclose(col[sx & (d[..., 2] > 0.2)], [0, 0, 1], atol=1e-4)
 
 
 def test_sampled_mode_through_the_predictor(assets, predictor):
