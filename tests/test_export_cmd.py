@@ -369,3 +369,18 @@ def test_prediction_bad_input(tmp_path, capsys):
     assert main(["export", str(other), "-o", str(tmp_path / "o.glb")]) == 1
     one_line_error(capsys, "not a cmr prediction")
     assert not (tmp_path / "o.glb").exists() and not (tmp_path / "bird.fbx").exists()
+
+
+def test_prediction_json_names_the_npz(tmp_path, capsys):
+    from cmr_cli.predict.result import save_prediction, write_prediction_json
+
+    pred = make_prediction()
+    npz = save_prediction(pred, tmp_path / "bird.npz")
+    js = write_prediction_json(pred, tmp_path / "bird.json", {"mesh": "elsewhere/bird.npz"})  # found beside it
+    assert main(["export", str(js), "-o", str(tmp_path / "b.glb"), "--no-texture"]) == 0
+    _, pos = glb_positions(tmp_path / "b.glb")
+    assert np.allclose(pos, canonical_to_gltf(pred.verts), atol=1e-6)
+    js2 = write_prediction_json(pred, tmp_path / "glb.json", {"mesh": str(tmp_path / "bird.glb")})
+    assert main(["export", str(js2), "-o", str(tmp_path / "c.glb")]) == 1
+    one_line_error(capsys, "not the mesh", "PRED.npz")
+    assert npz.is_file() and not (tmp_path / "c.glb").exists()

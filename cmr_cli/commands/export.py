@@ -11,7 +11,9 @@ from a saved prediction.
   ``OUTDIR/shape_space.png`` (a grid of renders), ``shape_space.json`` (the figures and
   files) and ``shape_space.npz`` (centre, modes, sigma).
 - ``cmr export PRED.npz -o OUT.glb|.obj|.ply`` -- a prediction saved by ``cmr predict``
-  (:func:`cmr_cli.predict.result.prediction_mesh`: xatlas atlas, baked texture).
+  (:func:`cmr_cli.predict.result.prediction_mesh`: xatlas atlas, baked texture); a
+  ``cmr predict --json`` file works too when the mesh it names is such an ``.npz`` (the
+  JSON alone holds no mesh).
 
 Every file is written atomically; the output extension, the checkpoint and the
 collection's category are checked before any work is done.
@@ -183,11 +185,35 @@ def _export_shape_space(checkpoint: Path, collection: Path, outdir: Path, split:
                   f"look at {png}", highlight=False)
 
 
+def _prediction_file(source: Path) -> Path:
+    """The ``.npz`` behind ``source``: itself, or for a ``cmr predict --json`` file the
+    prediction it names under ``files.mesh`` (as written, else beside the JSON)."""
+    if source.suffix.lower() != ".json":
+        return source
+    try:
+        doc = json.loads(source.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CmrError(f"cannot read the JSON file ({type(e).__name__}: {str(e)[:120]})", source) from e
+    if not isinstance(doc, dict) or doc.get("format") != "cmr-prediction-json":
+        raise CmrError("not a cmr prediction JSON (cmr predict --json writes one)", source)
+    mesh = (doc.get("files") or {}).get("mesh") if isinstance(doc.get("files"), dict) else None
+    if not isinstance(mesh, str) or not mesh.lower().endswith(".npz"):
+        raise CmrError("the JSON holds the camera and keypoints, not the mesh"
+                       + (f" (its mesh went to {mesh})" if isinstance(mesh, str) else "")
+                       + ": save the prediction itself with `cmr predict IMAGE -o PRED.npz` and export that", source)
+    for cand in (Path(mesh), source.parent / Path(mesh).name):
+        if cand.is_file():
+            return cand
+    raise CmrError(f"the prediction it names ({mesh}) is not there", source)
+
+
 def _export_prediction(source: Path, output: Path, atlas_size: int, texture: bool, markers: bool, frame: str) -> None:
     from ..export import export_mesh
     from ..predict.result import load_prediction, prediction_mesh
     from ..ui import console
 
+    _check_outputs(output, source, textured=texture)
+    source = _prediction_file(source)
     _check_outputs(output, source, textured=texture)
     if atlas_size < 16 or atlas_size > 8192:
         raise CmrError(f"--atlas-size must be between 16 and 8192, got {atlas_size}")
@@ -202,7 +228,8 @@ def _export_prediction(source: Path, output: Path, atlas_size: int, texture: boo
 
 def export(
     source: Path = typer.Argument(..., metavar="CHECKPOINT|PRED.npz",
-                                  help="A checkpoint written by `cmr train`, or a prediction saved by `cmr predict`."),
+                                  help="A checkpoint written by `cmr train`, or a prediction saved by `cmr predict` "
+                                       "(its .npz, or the --json file that names it)."),
     output: Path = typer.Option(..., "-o", "--output",
                                 help="Mesh file (.glb, .obj, .ply); with --shape-space an output folder."),
     mean_shape: bool = typer.Option(False, "--mean-shape", help="Export the checkpoint's learned mean shape."),
@@ -237,7 +264,7 @@ def export(
         raise CmrError("no such file", source)
     if source.is_dir():
         raise CmrError("is a folder; give a checkpoint file or a prediction .npz", source)
-    is_prediction = source.suffix.lower() == ".npz"
+    is_prediction = source.suffix.lower() in (".npz", ".json")
     if is_prediction:
         if mean_shape or shape_space is not None:
             raise CmrError("--mean-shape and --shape-space export from a checkpoint, not from a prediction file",
