@@ -15,8 +15,8 @@ from ..errors import CmrError
 
 __all__ = ["train_command", "evaluate_command", "register_train", "register_evaluate", "print_scores"]
 
-_PRESET_HELP = ("cpu: 64 px crops, batch 16, Adam 5e-4, 60 epochs, 32 x 64 UV texture, 64 px renders - sized "
-                "for a 2-core machine; paper: the release's 256 px, batch 16, Adam 1e-4, 500 epochs, 128 x 256 UV.")
+_PRESET_HELP = ("cpu: 64 px crops, batch 16, Adam 1e-3 with a cosine decay, 40 epochs or 55 minutes, 32 x 64 UV "
+                "texture, 64 px renders - sized for a 2-core machine; paper: the release's 256 px, batch 16, Adam 1e-4, 500 epochs, 128 x 256 UV.")
 
 
 def _uv(value: Optional[str]) -> tuple[int, int] | None:
@@ -39,10 +39,13 @@ def train_command(
     meanshape: Optional[Path] = typer.Option(None, "--meanshape", help="Mean shape from `cmr init-meanshape`."),
     category: Optional[str] = typer.Option(None, "--category", help="cub | aeroplane | car | SPEC.json."),
     preset: str = typer.Option("cpu", "--preset", help=_PRESET_HELP),
-    epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs (preset: cpu 60, paper 500)."),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs (preset: cpu 40, paper 500)."),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Batch size (16)."),
     image_size: Optional[int] = typer.Option(None, "--image-size", help="Crop size in pixels (cpu 64, paper 256)."),
-    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (cpu 5e-4, paper 1e-4)."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (cpu 1e-3, paper 1e-4)."),
+    lr_schedule: Optional[str] = typer.Option(None, "--lr-schedule",
+                                              help="constant (paper, the release) or cosine (cpu: warm-up, then "
+                                                   "a cosine decay to 2% that ends with the run or its time budget)."),
     uv_size: Optional[str] = typer.Option(None, "--uv-size", help="UV texture HxW (cpu 32x64, paper 128x256)."),
     tex_upconv: Optional[int] = typer.Option(None, "--tex-upconv", help="Upsampling blocks of the texture head."),
     mask_size: Optional[int] = typer.Option(None, "--mask-size", help="Silhouette render size of the mask loss."),
@@ -73,7 +76,7 @@ def train_command(
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop after this many steps in all."),
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes",
                                                 help="Stop after this many minutes of training in all (a "
-                                                     "checkpoint is written; --resume continues)."),
+                                                     "checkpoint is written; --resume continues; cpu preset: 55)."),
     num_workers: Optional[int] = typer.Option(None, "--num-workers", help="DataLoader worker processes (0)."),
     amp: bool = typer.Option(False, "--amp", help="Mixed precision for the network (CUDA only)."),
     val_every: Optional[int] = typer.Option(None, "--val-every", help="Validate every N epochs (5)."),
@@ -101,7 +104,8 @@ def train_command(
         except ValueError as e:
             raise CmrError(f"--weight {k}: {v!r} is not a number") from e
     uv = _uv(uv_size)
-    given = dict(epochs=epochs, batch_size=batch_size, image_size=image_size, lr=lr, tex_upconv=tex_upconv,
+    given = dict(epochs=epochs, batch_size=batch_size, image_size=image_size, lr=lr, lr_schedule=lr_schedule,
+                 tex_upconv=tex_upconv,
                  mask_size=mask_size, tex_render_size=tex_size, render_camera=render_camera,
                  texture_loss=texture_loss, seed=seed, max_steps=max_steps, max_minutes=max_minutes, num_workers=num_workers,
                  backbone_weights=str(backbone_weights) if backbone_weights else None,

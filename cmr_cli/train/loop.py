@@ -42,7 +42,7 @@ from ..ui import styled
 from ..utils import atomic_write_text, resolve_device
 from .files import RunFiles
 from .objective import Objective, RasterRenderer, Renderer
-from .options import TrainOptions
+from .options import TrainOptions, lr_factor
 
 __all__ = ["TrainData", "load_training_data", "load_meanshape_topology", "build_model", "make_optimizer",
            "StepOutcome",
@@ -469,7 +469,8 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
     def save(path: Path, epoch: int, batch: int, seconds: float):
         if not main_rank:
             return
-        ts = {"epoch": epoch, "batch": batch, "step": step, "nan_skipped": nan_total, "seconds": seconds,
+        ts = {"epoch": epoch, "batch": batch, "step": step, "horizon": horizon, "nan_skipped": nan_total,
+              "seconds": seconds,
               "rng": _rng_state()}
         if scaler is not None:
             ts["scaler"] = scaler.state_dict()
@@ -484,6 +485,11 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
     t_run = time.perf_counter()
     last_save = time.monotonic()
     consecutive_nan = 0
+    base_lrs = [opts.lr, opts.lr * opts.vert2kp_lr_mult]  # make_optimizer's two groups
+    # The step the learning-rate schedule ends at: the run's last step, or with a time budget
+    # (--max-minutes) the step the budget is expected to end at, re-estimated after every
+    # epoch from this call's pace (validation and vis included).
+    horizon = min(total_steps, int((ckpt.train_state.get("horizon") if ckpt is not None else None) or total_steps))
     budget_hit = False
     steps_this_call = 0
     images_seen = 0
@@ -514,6 +520,9 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
             for bi, batch in enumerate(loader, start=first):
                 batch = batch.to(dev, non_blocking=True)
                 t0 = time.perf_counter()
+                lr_f = lr_factor(opts, step / max(horizon, 1))
+                for g, base in zip(optimizer.param_groups, base_lrs):
+                    g["lr"] = base * lr_f
                 res = train_step(net, objective, optimizer, batch, opts, scaler, forward=forward)
                 dt_step = time.perf_counter() - t0
                 step += 1
@@ -542,7 +551,7 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                     bar.update(task, completed=step, info=line)
                 if step % opts.log_every == 0:
                     metrics.write({"type": "step", "step": step, "epoch": epoch + 1, "batch": bi + 1,
-                                   "loss": res.total, **res.terms, "images_per_s": ips,
+                                   "loss": res.total, **res.terms, "images_per_s": ips, "lr": opts.lr * lr_f,
                                    "time": elapsed0 + time.perf_counter() - t_run,
                                    "images": batch.index.tolist() if not info.active else None})
                 over_time = (opts.max_minutes is not None
@@ -594,6 +603,10 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
 
                 vb = _c([vis_ds[i] for i in range(len(vis_ds))]).to(dev)
                 save_grid(run_dir / "vis" / f"epoch_{done:04d}.png", render_grid(net, vb.image, vb.mask, rend))
+            if opts.max_minutes is not None and steps_this_call > 0:
+                spent = time.perf_counter() - t_run
+                left = opts.max_minutes * 60 - (elapsed0 + spent)
+                horizon = max(step + 1, min(total_steps, step + int(left * steps_this_call / max(spent, 1e-9))))
             save(run_dir / "latest.pt", done, 0, elapsed0 + time.perf_counter() - t_run)
             last_save = time.monotonic()
             if main_rank and (done % opts.save_every == 0 or done == opts.epochs):

@@ -5,13 +5,18 @@
 rendered at 256 px, the release's loss weights.
 
 ``cpu`` is sized for a 2-core machine to train on a few thousand images in under an
-hour: 64 px crops (the ResNet-18 trunk then ends at 2 x 2), batch 16, Adam lr 5e-4,
+hour: 64 px crops (the ResNet-18 trunk then ends at 2 x 2), batch 16, Adam lr 1e-3 with a
+short warm-up and a cosine decay (:func:`lr_factor`; the release keeps its rate constant),
 a 32 x 64 UV texture from 3 small upsampling blocks, masks and textures rendered at
 64 px with 4 faces per pixel; same loss weights and mesh (subdivision 3). Its keypoint
 assignment logits learn 30 times faster than the rest (``vert2kp_lr_mult``): Adam moves a
 logit by about the learning rate per step, and a row must gain ~log(V) = 6.5 on one vertex
 to become peaked, which takes the release ~10^4 steps; the cpu preset runs only a few
 thousand steps in all.
+
+The cpu preset also stops after 55 minutes of training (``max_minutes``) whatever the
+collection size; its cosine schedule is timed to end there (on the project's 2-core machine
+2,000 images x 40 epochs take about an hour, so the budget ends the run first).
 
 Every field can be overridden on the command line; the resolved options are stored in
 the checkpoint and in ``RUN_DIR/options.json``.
@@ -26,7 +31,7 @@ from typing import Any, Mapping
 from ..errors import CmrError
 from ..losses import TEXTURE_LOSSES, LossWeights
 
-__all__ = ["TrainOptions", "PRESETS", "preset_options"]
+__all__ = ["TrainOptions", "PRESETS", "preset_options", "LR_SCHEDULES", "lr_factor"]
 
 
 @dataclass
@@ -36,8 +41,11 @@ class TrainOptions:
     preset: str = "cpu"
     image_size: int = 64
     batch_size: int = 16
-    epochs: int = 60
-    lr: float = 5e-4
+    epochs: int = 40
+    lr: float = 1e-3
+    lr_schedule: str = "cosine"
+    warmup: float = 0.03
+    lr_final: float = 0.02
     vert2kp_lr_mult: float = 30.0
     beta1: float = 0.9
     weight_decay: float = 0.0
@@ -74,7 +82,7 @@ class TrainOptions:
     amp: bool = False
     backbone_weights: str | None = None
     max_steps: int | None = None
-    max_minutes: float | None = None
+    max_minutes: float | None = 55.0
 
     def validate(self) -> "TrainOptions":
         def need(cond, msg):
@@ -85,6 +93,9 @@ class TrainOptions:
         need(self.batch_size >= 2, f"--batch-size must be at least 2 (batch norm), got {self.batch_size}")
         need(self.epochs >= 1, f"--epochs must be at least 1, got {self.epochs}")
         need(math.isfinite(self.lr) and self.lr > 0, f"--lr must be positive, got {self.lr}")
+        need(self.lr_schedule in LR_SCHEDULES,
+             f"--lr-schedule must be {' or '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        need(0 <= self.warmup < 1 and 0 <= self.lr_final <= 1, "warmup must be in [0, 1) and lr_final in [0, 1]")
         need(math.isfinite(self.vert2kp_lr_mult) and self.vert2kp_lr_mult > 0, "vert2kp_lr_mult must be positive")
         need(self.render_camera in ("sfm", "pred"), f"--render-camera must be sfm or pred, got {self.render_camera!r}")
         need(self.texture_loss in TEXTURE_LOSSES,
@@ -107,6 +118,9 @@ class TrainOptions:
     @staticmethod
     def from_dict(d: Mapping[str, Any]) -> "TrainOptions":
         names = {f.name for f in fields(TrainOptions)}
+        d = dict(d)
+        d.setdefault("lr_schedule", "constant")  # runs written before schedules existed
+        d.setdefault("max_minutes", None)
         return TrainOptions(**{k: v for k, v in d.items() if k in names})
 
     def model_config(self, num_keypoints: int):
@@ -119,9 +133,29 @@ class TrainOptions:
                            tex_convs=self.tex_convs).validate()
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def lr_factor(opts: TrainOptions, progress: float) -> float:
+    """The learning-rate multiplier at ``progress`` in [0, 1] of the run.
+
+    ``constant``: 1 (the release). ``cosine``: a linear warm-up from 0.1 to 1 over the
+    first ``warmup`` of the run, then a cosine from 1 down to ``lr_final`` at the end.
+    Progress is steps done over the run's steps, or, with ``max_minutes``, the larger of
+    that and the time used over the time budget, so the schedule ends when the run does.
+    """
+    if opts.lr_schedule == "constant":
+        return 1.0
+    p = min(max(float(progress), 0.0), 1.0)
+    if opts.warmup > 0 and p < opts.warmup:
+        return 0.1 + 0.9 * p / opts.warmup
+    q = (p - opts.warmup) / max(1.0 - opts.warmup, 1e-12)
+    return opts.lr_final + (1.0 - opts.lr_final) * 0.5 * (1.0 + math.cos(math.pi * q))
+
+
 PRESETS: dict[str, dict] = {
     "cpu": {},
-    "paper": dict(image_size=256, batch_size=16, epochs=500, lr=1e-4, vert2kp_lr_mult=1.0, uv_height=128, uv_width=256, tex_upconv=5,
+    "paper": dict(image_size=256, batch_size=16, epochs=500, max_minutes=None, lr=1e-4, lr_schedule="constant", vert2kp_lr_mult=1.0, uv_height=128, uv_width=256, tex_upconv=5,
                   tex_channels=256, tex_fc_layers=2, tex_convs=2, mask_size=256, tex_render_size=256,
                   faces_per_pixel=8, save_every=20, vis_every=10, val_every=10),
 }

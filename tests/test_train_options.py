@@ -1,0 +1,43 @@
+"""Training presets and the learning-rate schedule."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cmr_cli.errors import CmrError
+from cmr_cli.train.options import TrainOptions, lr_factor, preset_options
+
+
+def test_cosine_schedule_shape():
+    o = preset_options("cpu")
+    assert o.lr_schedule == "cosine" and o.max_minutes == 55.0
+    p = np.linspace(0, 1, 2001)
+    f = np.array([lr_factor(o, x) for x in p])
+    assert f[0] == pytest.approx(0.1) and lr_factor(o, o.warmup) == pytest.approx(1.0)
+    assert f[-1] == pytest.approx(o.lr_final)
+    w = p <= o.warmup
+    assert np.all(np.diff(f[w]) > 0) and np.all(np.diff(f[~w]) <= 1e-12)
+    # halfway through the decay the factor is halfway between 1 and the final value
+    assert lr_factor(o, o.warmup + (1 - o.warmup) / 2) == pytest.approx((1 + o.lr_final) / 2)
+    assert lr_factor(o, 2.0) == pytest.approx(o.lr_final) and lr_factor(o, -1.0) == pytest.approx(0.1)
+
+
+def test_paper_preset_is_the_release_constant_rate():
+    o = preset_options("paper")
+    assert o.lr == 1e-4 and o.lr_schedule == "constant" and o.max_minutes is None
+    assert all(lr_factor(o, x) == 1.0 for x in (0.0, 0.5, 1.0))
+
+
+def test_old_runs_keep_a_constant_rate_and_no_budget():
+    d = TrainOptions().to_dict()
+    del d["lr_schedule"], d["max_minutes"]
+    o = TrainOptions.from_dict(d)
+    assert o.lr_schedule == "constant" and o.max_minutes is None
+
+
+@pytest.mark.parametrize("kw", [dict(lr_schedule="step"), dict(warmup=1.0), dict(lr_final=-0.1),
+                                dict(max_minutes=0.0), dict(max_minutes=math.nan)])
+def test_bad_schedule_options(kw):
+    with pytest.raises(CmrError):
+        preset_options("cpu", **kw)
