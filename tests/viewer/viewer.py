@@ -159,7 +159,11 @@ def render_glb(glb: bytes, size: int = 256, timeout: float = 60.0) -> ViewerResu
         with open(log, "wb") as err:
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
             try:
-                got = done.wait(timeout)
+                deadline = time.monotonic() + timeout
+                got = False
+                while not got and time.monotonic() < deadline and proc.poll() is None:
+                    got = done.wait(0.1)
+                got = got or done.wait(0.5)  # a report that raced the browser's exit
             finally:
                 try:
                     os.killpg(proc.pid, signal.SIGTERM)
@@ -176,7 +180,9 @@ def render_glb(glb: bytes, size: int = 256, timeout: float = 60.0) -> ViewerResu
     seconds = time.perf_counter() - t0
     if not got:
         tail = "\n".join(stderr.strip().splitlines()[-15:])
-        raise RuntimeError(f"the viewer page did not report within {timeout:.0f} s; chromium said:\n{tail}")
+        why = (f"chromium exited ({proc.returncode}) before the page reported" if seconds < timeout
+               else f"the viewer page did not report within {timeout:.0f} s")
+        raise RuntimeError(f"{why}; chromium said:\n{tail}")
     d = json.loads(results[0])
     image = None
     if d.get("png"):
