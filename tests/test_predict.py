@@ -424,3 +424,24 @@ def test_cli_help_does_not_import_torch():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert "predict" in r.stdout and "texture-transfer" in r.stdout
     assert r.stdout.strip().endswith("NO-TORCH"), r.stdout[-300:]
+
+
+def test_views_line_up_with_the_crop_and_novel_views_fit_the_frame(assets, predictor):
+    from cmr_cli.camera import project
+    from cmr_cli.predict.views import render_views, turntable_frames
+
+    [p] = predictor.predict([prepare_image(assets["a"], S)], ["a"])
+    P = 96
+    [img] = render_views(p, [(None, "lambert", False)], P)
+    kn = project(torch.from_numpy(p.verts)[None], torch.from_numpy(p.cam)[None])[0].numpy()
+    px = (kn + 1) * P / 2  # crop coordinate x_n sits at view pixel (x_n + 1) P / 2 (index), x_n = 2 x' / S - 1
+    obj = np.any(img < 250, axis=2)
+    cols, rows = np.flatnonzero(obj.any(0)), np.flatnonzero(obj.any(1))
+    lo, hi = np.floor(px.min(0)), np.ceil(px.max(0))
+    assert abs(cols[0] - max(lo[0], 0)) <= 1.5 and abs(cols[-1] - min(hi[0], P - 1)) <= 1.5
+    assert abs(rows[0] - max(lo[1], 0)) <= 1.5 and abs(rows[-1] - min(hi[1], P - 1)) <= 1.5
+    frames = turntable_frames(p, frames=6, size=40)
+    assert len(frames) == 6
+    for f in frames:
+        edge = np.concatenate([f[0], f[-1], f[:, 0], f[:, -1]])
+        assert np.all(edge >= 250) and np.any(f < 200)  # the whole mesh in the frame, not cut

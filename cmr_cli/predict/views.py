@@ -3,8 +3,9 @@
 
 Renders use :mod:`cmr_cli.render` on the CPU or the GPU (whatever ``device`` says). A view
 is a camera: the predicted one, or the predicted one turned by an angle about the image's
-vertical axis (applied after the predicted rotation) and re-centred
-(:func:`cmr_cli.train.vis.novel_view_cameras`, the training visualisation's).
+vertical axis (applied after the predicted rotation; as
+:func:`cmr_cli.train.vis.novel_view_cameras`, the training visualisation's), with a scale
+and translation that fit the mesh's bounding sphere in the frame.
 
 Pixel alignment: a view of ``P`` pixels cut from the same crop box puts crop coordinate
 ``x_n`` at view pixel centre ``x_n + 1 / P`` (see :func:`cmr_cli.train.objective.to_render_ndc`),
@@ -38,6 +39,21 @@ def _renderer():
     return RasterRenderer(faces_per_pixel=4, sigma=2e-5)
 
 
+def _fitted(cam: torch.Tensor, verts: torch.Tensor, fill: float = 0.92) -> torch.Tensor:
+    """``cam (1, 7)`` with its scale and translation replaced so that the mesh's bounding
+    sphere fills ``fill`` of the frame, centred: the same size from every angle (so a
+    turntable does not zoom) and never cut by the frame."""
+    from ..camera import quat_to_rotmat
+
+    v = verts[0]
+    c3 = (v.min(0).values + v.max(0).values) / 2
+    r = (v - c3).norm(dim=-1).max().clamp_min(1e-6)
+    s = fill / r
+    R = quat_to_rotmat(cam[:, 3:7])[0]
+    t = -s * (R @ c3)[:2]
+    return torch.cat([s.view(1, 1), t.view(1, 2), cam[:, 3:7]], dim=-1)
+
+
 @torch.no_grad()
 def render_views(pred: Prediction, views: Sequence[tuple[float | None, str, bool]], size: int = 256,
                  device: str | torch.device = "cpu", chunk: int = 12) -> list[np.ndarray]:
@@ -66,7 +82,8 @@ def render_views(pred: Prediction, views: Sequence[tuple[float | None, str, bool
             idx = [i for i, v in enumerate(part) if v[1] == shading]
             if not idx:
                 continue
-            cams = torch.cat([cam if part[i][0] is None else novel_view_cameras(cam, verts, float(part[i][0]))
+            cams = torch.cat([cam if part[i][0] is None else _fitted(novel_view_cameras(cam, verts, float(part[i][0])),
+                                                                     verts)
                               for i in idx])
             n = len(idx)
             v = to_render_ndc(verts.expand(n, -1, -1), cams, size)
