@@ -234,6 +234,21 @@ def test_any_image_mode_and_exif_orientation(tmp_path):
     assert np.abs(c.image[8:56].astype(int) - base.astype(int)).mean() < 6
 
 
+def test_large_jpeg_is_decoded_reduced_with_the_same_crop(tmp_path):
+    from cmr_cli.data.images import load_image
+
+    yy, xx = np.mgrid[:1200, :1600]
+    img = np.stack([128 + 100 * np.sin(xx / 53.0), 128 + 100 * np.cos(yy / 41.0), (xx + yy) / 2800 * 255],
+                   -1).astype(np.uint8)
+    Image.fromarray(img).save(tmp_path / "big.jpg", quality=92)
+    for box in (None, np.array([400.0, 200.0, 1199.0, 999.0])):
+        c = prepare_image(tmp_path / "big.jpg", S, bbox=box, view_size=64)
+        ref = crop_square(load_image(tmp_path / "big.jpg"), choose_box(1600, 1200, box), S)
+        assert c.image_size == (1600, 1200) and c.box == choose_box(1600, 1200, box)
+        d = np.abs(c.image.astype(int) - ref.astype(int))
+        assert d.mean() < 1.0 and d.max() <= 4
+
+
 def test_large_image_is_area_averaged(tmp_path):
     """A fine checkerboard much larger than the crop averages to grey (no aliasing)."""
     yy, xx = np.mgrid[:800, :800]

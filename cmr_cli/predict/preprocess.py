@@ -165,10 +165,49 @@ def crop_square(image: np.ndarray, box: CropBox | tuple, size: int) -> np.ndarra
     return out
 
 
+def _decode_reduced(path, W: int, H: int, k: int, max_pixels: int) -> np.ndarray:
+    """Decode a JPEG at ``1/k`` scale (libjpeg's DCT scaling; ``k`` in 2, 4, 8) in its
+    displayed orientation -> ``(h, w, 3)`` uint8; errors as :func:`load_image`."""
+    import warnings
+
+    from PIL import Image, ImageOps
+
+    from ..data.images import ImageDecodeError, to_rgb_array
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                sw, sh = im.size
+                im.draft("RGB" if im.mode not in ("L", "CMYK") else im.mode, (-(-sw // k), -(-sh // k)))
+                im.load()
+                return to_rgb_array(ImageOps.exif_transpose(im))
+    except MemoryError as e:
+        raise ImageDecodeError("image is too large to decode (out of memory)", path) from e
+    except Exception as e:
+        raise ImageDecodeError(f"cannot decode image: corrupt or truncated file ({e})", path) from e
+
+
+def _draft_factor(path, box_side: float, crop: int) -> int:
+    """The JPEG DCT scale ``k`` (1, 2, 4 or 8) that keeps at least twice the pixels the
+    largest crop needs (1 for other formats)."""
+    if Path(path).suffix.lower() not in (".jpg", ".jpeg", ".jpe", ".jfif"):
+        return 1
+    k = 1
+    while k < 8 and box_side / (2 * k) >= 2 * crop:
+        k *= 2
+    return k
+
+
 def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray | None = None,
                   mask: str | os.PathLike | np.ndarray | None = None, view_size: int | None = None,
                   max_pixels: int = MAX_PIXELS) -> InputCrop:
     """Decode ``path`` (any mode, EXIF orientation applied, bomb limit) and crop it.
+
+    A JPEG much larger than the crop is decoded at 1/2, 1/4 or 1/8 scale (libjpeg's DCT
+    scaling, several times faster), keeping at least twice the resolution the crop (and
+    the view) needs; the box is mapped onto the reduced pixels (pixel centres: ``x_s =
+    (x + 0.5) w / W - 0.5``), so the crop is the same up to resampling.
 
     Args:
         crop_size: the network's input side ``S``.
@@ -180,8 +219,9 @@ def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray |
         DataError / CmrError naming the file: unreadable, truncated or too large image, a
         box outside the image, a mask of the wrong size or empty.
     """
-    img = load_image(path, max_pixels=max_pixels)
-    H, W = img.shape[:2]
+    from ..data.images import image_size
+
+    W, H = image_size(path, max_pixels=max_pixels)  # header only: missing, unreadable, bomb
     m = None
     mask_path = None
     if mask is not None:
@@ -190,10 +230,24 @@ def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray |
         else:
             mask_path = Path(mask)
             m = load_mask(mask_path, max_pixels=max_pixels)
-    try:
-        box = choose_box(W, H, bbox, m, image_path=path, mask_path=mask_path)
-    except DataError:
-        raise
-    crop = crop_square(img, box, crop_size)
-    view = crop_square(img, box, view_size) if view_size else None
+    box = choose_box(W, H, bbox, m, image_path=path, mask_path=mask_path)
+    k = _draft_factor(path, box.size, max(crop_size, view_size or 0))
+    img = None
+    if k > 1:
+        img = _decode_reduced(path, W, H, k, max_pixels)
+        h, w = img.shape[:2]
+        if (w, h) == (W, H):
+            k = 1  # the decoder did not scale (not a baseline JPEG after all)
+    if img is None:
+        img = load_image(path, max_pixels=max_pixels)
+        h, w = H, W
+    if img.shape[:2] != (H, W) and k == 1:
+        raise DataError(f"image decodes to {img.shape[1]} x {img.shape[0]} but its header says {W} x {H}", path)
+    if k > 1:
+        fx, fy = w / W, h / H
+        rbox = CropBox((box.x0 + 0.5) * fx - 0.5, (box.y0 + 0.5) * fy - 0.5, box.size * fx, box.source)
+    else:
+        rbox = box
+    crop = crop_square(img, rbox, crop_size)
+    view = crop_square(img, rbox, view_size) if view_size else None
     return InputCrop(crop, box, (W, H), view)
