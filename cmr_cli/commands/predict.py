@@ -20,7 +20,8 @@ TEXTURE_MODE_HELP = ("predicted: the model's texture flow; sampled: the paper's 
                      "pixels painted onto the mesh, mirrored, holes magenta).")
 
 
-def _targets(out: Path, flag: Optional[Path], stem: str, ext: str, many: bool) -> Optional[Path]:
+def _targets(flag: Optional[Path], stem: str, ext: str, many: bool) -> Optional[Path]:
+    """The file for one image of ``--preview`` / ``--turntable`` / ``--json`` (a folder with several images)."""
     if flag is None:
         return None
     return flag / f"{stem}{ext}" if many else flag
@@ -55,7 +56,7 @@ def predict(
     """
     from .. import ui
     from ..predict.preprocess import parse_bbox
-    from ..predict.run import IMAGE_EXTENSIONS, OUTPUT_FORMATS, image_files, is_folder_target, unique_stems
+    from ..predict.run import OUTPUT_FORMATS, image_files, is_folder_target, unique_stems
 
     if texture_mode not in ("predicted", "sampled"):
         raise CmrError(f"--texture-mode must be predicted or sampled, got {texture_mode!r}")
@@ -99,8 +100,8 @@ def predict(
     stems = unique_stems(files)
     jobs = []
     for f, s, o in zip(files, stems, many_out):
-        extra = [_targets(output, preview, s, ".png", many), _targets(output, turntable, s, ".gif", many),
-                 _targets(output, json_out, s, ".json", many)]
+        extra = [_targets(preview, s, ".png", many), _targets(turntable, s, ".gif", many),
+                 _targets(json_out, s, ".json", many)]
         jobs.append((f, o, *extra))
     inputs = list(files) + ([mask] if mask else []) + ([model] if model else [])
     for f, o, pv, tt, js in jobs:

@@ -120,20 +120,25 @@ class Prediction:
         self.keypoint_names = [str(n) for n in self.keypoint_names]
         V, F, K = len(self.verts), len(self.faces), len(self.kp3d)
         checks = [
-            (self.verts.ndim == 2 and self.verts.shape[1] == 3 and V > 0, f"verts must be (V, 3), got {self.verts.shape}"),
-            (self.faces.ndim == 2 and self.faces.shape[1] == 3 and F > 0, f"faces must be (F, 3), got {self.faces.shape}"),
+            (self.verts.ndim == 2 and self.verts.shape[1] == 3 and V > 0,
+             f"verts must be (V, 3), got {self.verts.shape}"),
+            (self.faces.ndim == 2 and self.faces.shape[1] == 3 and F > 0,
+             f"faces must be (F, 3), got {self.faces.shape}"),
             (F > 0 and self.faces.min() >= 0 and self.faces.max() < V, "faces index vertices outside the mesh"),
             (self.face_uvs.shape == (F, 3, 2), f"face_uvs must be ({F}, 3, 2), got {self.face_uvs.shape}"),
             (self.cam.shape == (7,), f"cam must have 7 numbers, got {self.cam.shape}"),
             (self.crop.shape == (3,), f"crop must be [x0, y0, L], got shape {self.crop.shape}"),
-            (self.uv_image.ndim == 3 and self.uv_image.shape[0] == 3, f"uv_image must be (3, H, W), got {self.uv_image.shape}"),
+            (self.uv_image.ndim == 3 and self.uv_image.shape[0] == 3,
+             f"uv_image must be (3, H, W), got {self.uv_image.shape}"),
             (self.kp3d.ndim == 2 and self.kp3d.shape[1] == 3, f"kp3d must be (K, 3), got {self.kp3d.shape}"),
             (self.kp2d.shape == (K, 2), f"kp2d must be ({K}, 2), got {self.kp2d.shape}"),
             (len(self.keypoint_names) == K, f"{len(self.keypoint_names)} keypoint names for {K} keypoints"),
-            (self.mean_verts.shape == self.verts.shape, f"mean_verts must be {self.verts.shape}, got {self.mean_verts.shape}"),
+            (self.mean_verts.shape == self.verts.shape,
+             f"mean_verts must be {self.verts.shape}, got {self.mean_verts.shape}"),
             (self.texture_mode in TEXTURE_MODES, f"unknown texture mode {self.texture_mode!r}"),
             (self.image_size.shape == (2,), f"image_size must be [W, H], got shape {self.image_size.shape}"),
-            (all(np.all(np.isfinite(a)) for a in (self.verts, self.cam, self.crop, self.kp3d, self.kp2d, self.uv_image)),
+            (all(np.all(np.isfinite(a))
+                 for a in (self.verts, self.cam, self.crop, self.kp3d, self.kp2d, self.uv_image)),
              "prediction holds NaN or infinite values"),
         ]
         for ok, msg in checks:
