@@ -52,7 +52,7 @@ def predict(
 ):
     """Predict a textured 3D mesh and a camera for each image.
 
-    Without --bbox or --mask the whole image is the object's box (padded white to a square), as in the release's demo. The mesh gets an xatlas UV atlas with the predicted texture baked into it; glTF is +Y up with the object's head towards +Z.
+    Without --bbox or --mask the whole image is the object's box (padded white to a square), as in the release's demo. The mesh gets an xatlas UV atlas with the predicted texture baked into it; glTF is +Y up with the object's head towards +Z. With several images (or a folder) -o, --preview, --json and --turntable are folders; images that cannot be read are skipped and listed at the end, and the exit status is then 1.
     """
     from .. import ui
     from ..predict.preprocess import parse_bbox
