@@ -27,6 +27,7 @@ weights are cast to float32.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 from typing import NamedTuple, Sequence
@@ -189,6 +190,35 @@ def sampled_uv_image(image: Tensor, verts: Tensor, cam: Tensor, faces: Tensor, t
 
 # --------------------------------------------------------------------------- the predictor
 
+@contextlib.contextmanager
+def _no_weight_init():
+    """Skip the random initialisation of new layers (``torch.nn.init`` and the layers'
+    ``reset_parameters``), a tenth of a second of start-up, when a checkpoint's weights
+    replace them anyway."""
+    from torch import nn
+
+    names = ("uniform_", "normal_", "kaiming_uniform_", "kaiming_normal_", "xavier_uniform_", "xavier_normal_",
+             "trunc_normal_", "zeros_", "ones_", "constant_")
+    saved = {n: getattr(nn.init, n) for n in names if hasattr(nn.init, n)}
+    layers = (nn.Linear, nn.Conv2d, nn.BatchNorm1d, nn.BatchNorm2d)
+    resets = {c: c.reset_parameters for c in layers}
+
+    def skip(tensor, *args, **kwargs):
+        return tensor
+
+    try:
+        for n in saved:
+            setattr(nn.init, n, skip)
+        for c in layers:
+            c.reset_parameters = lambda self: None
+        yield
+    finally:
+        for n, f in saved.items():
+            setattr(nn.init, n, f)
+        for c, f in resets.items():
+            c.reset_parameters = f
+
+
 class Predictor:
     """A CMR model ready for inference.
 
@@ -237,8 +267,9 @@ class Predictor:
             cfg = ModelConfig.from_dict(ck.model_config)
             mesh = {k: (v.float() if isinstance(v, Tensor) and v.is_floating_point() else v)
                     for k, v in ck.mesh.items()}
-            net = CMRNet(cfg, MeshTopology.from_dict(mesh))
-            net.load_state_dict(state)
+            with _no_weight_init():  # every weight is overwritten by the strict load below
+                net = CMRNet(cfg, MeshTopology.from_dict(mesh))
+            net.load_state_dict(state, strict=True)
         except (KeyError, RuntimeError, TypeError, ValueError) as e:
             raise CmrError(f"checkpoint does not describe a model this cmr can build ({type(e).__name__}: "
                            f"{str(e).splitlines()[0][:160]})", path) from e
