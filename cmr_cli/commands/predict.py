@@ -46,7 +46,8 @@ def predict(
     output_format: str = typer.Option("glb", "--format", help="With several images: glb | obj | ply | npz."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
     batch_size: int = typer.Option(16, "--batch-size", help="Images per network batch."),
-    atlas_size: int = typer.Option(1024, "--atlas-size", help="Side of the baked texture atlas, pixels."),
+    atlas_size: int = typer.Option(0, "--atlas-size", help="Side of the baked texture atlas, pixels (0: "
+                                                             "4 x the model's UV width, 256..1024)."),
     markers: bool = typer.Option(False, "--markers", help="GLB: show the keypoints as small red markers."),
     preview_size: int = typer.Option(256, "--preview-size", help="Panel size of --preview and --turntable."),
 ):
@@ -62,7 +63,7 @@ def predict(
         raise CmrError(f"--texture-mode must be predicted or sampled, got {texture_mode!r}")
     if batch_size < 1:
         raise CmrError(f"--batch-size must be at least 1, got {batch_size}")
-    if not 16 <= atlas_size <= 8192:
+    if atlas_size != 0 and not 16 <= atlas_size <= 8192:
         raise CmrError(f"--atlas-size must be between 16 and 8192, got {atlas_size}")
     if not 32 <= preview_size <= 2048:
         raise CmrError(f"--preview-size must be between 32 and 2048, got {preview_size}")
@@ -108,6 +109,7 @@ def predict(
         check_not_inputs(output_files_for(o) + [p for p in (pv, tt, js) if p is not None], inputs)
 
     pr = Predictor.load(model, device)
+    atlas_size = atlas_size or pr.auto_atlas_size
     from ..predict.batch import run_predictions
 
     res = run_predictions(pr, jobs, box=box, mask=mask, texture_mode=texture_mode, batch_size=batch_size,

@@ -25,14 +25,15 @@ def texture_transfer(
     category: Optional[str] = typer.Option(None, "--category", help="Refuse a checkpoint of any other category "
                                                                     "(e.g. cub)."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
-    atlas_size: int = typer.Option(1024, "--atlas-size", help="Side of the baked texture atlas, pixels."),
+    atlas_size: int = typer.Option(0, "--atlas-size", help="Side of the baked texture atlas, pixels (0: "
+                                                             "4 x the model's UV width, 256..1024)."),
     preview_size: int = typer.Option(256, "--preview-size", help="Panel size of the preview."),
 ):
     """Put A's predicted texture on B's predicted shape, seen from B's predicted camera."""
     from .. import ui
     from ..predict.run import OUTPUT_FORMATS, check_not_inputs, output_files_for, write_prediction
 
-    if not 16 <= atlas_size <= 8192:
+    if atlas_size != 0 and not 16 <= atlas_size <= 8192:
         raise CmrError(f"--atlas-size must be between 16 and 8192, got {atlas_size}")
     stem = f"{image_a.stem}_on_{image_b.stem}"
     if output is None:
@@ -51,6 +52,7 @@ def texture_transfer(
     pa = Predictor.load(model, device)
     pb = pa if model_b is None else Predictor.load(model_b, device)
     check_compatible(pa, pb, category)
+    atlas_size = atlas_size or pb.auto_atlas_size
     r = transfer_texture(pa, pb, image_a, image_b, view_size=preview_size if preview else None)
     written = write_prediction(r.result, output, atlas_size)
     if preview is not None:
