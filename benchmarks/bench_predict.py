@@ -9,7 +9,8 @@ Prints, as medians over ``--runs``:
 2. where one image's time goes, in a fresh process: ``python + imports`` (interpreter
    start, ``cmr_cli.cli``, torch and the predictor modules), ``model load`` (checkpoint
    read, digest check, widening, net build), ``decode + crop``, ``network``,
-   ``atlas + bake`` (xatlas on the predicted mesh and the texture bake), ``write`` (PNG
+   ``atlas + bake`` (xatlas on the predicted mesh and the texture bake, at the CLI's
+   default atlas size for the model), ``write`` (PNG
    encoding and the atomic GLB write);
 3. batch: ``--batch`` images predicted in batches of ``--batch-size`` (decode + crop +
    network + host copy, no export), images per second; and the same with export to GLB
@@ -50,7 +51,7 @@ t1 = time.perf_counter()
 pr = Predictor.load(sys.argv[1], "cpu"); t2 = time.perf_counter()
 c = prepare_image(sys.argv[2], pr.crop_size); t3 = time.perf_counter()
 [p] = pr.predict([c], [sys.argv[2]]); t4 = time.perf_counter()
-m = prediction_mesh(p, 1024); t5 = time.perf_counter()
+m = prediction_mesh(p, pr.auto_atlas_size); t5 = time.perf_counter()
 export_mesh(m, sys.argv[3]); t6 = time.perf_counter()
 print(json.dumps({"imports": t1 - t0, "model load": t2 - t1, "decode + crop": t3 - t2, "network": t4 - t3,
                   "atlas + bake": t5 - t4, "write": t6 - t5}))
@@ -142,7 +143,8 @@ def main() -> None:
         jobs = [(n, tmp / "out" / f"{i:04d}.glb", None, None, None) for i, n in enumerate(names)]
         exp_rates = []
         for _ in range(max(1, args.runs // 2)):
-            res = run_predictions(pr, jobs, batch_size=args.batch_size, stop_on_error=True)
+            res = run_predictions(pr, jobs, batch_size=args.batch_size, atlas_size=pr.auto_atlas_size,
+                                  stop_on_error=True)
             exp_rates.append(res.done / res.seconds)
 
     print()
@@ -154,7 +156,7 @@ def main() -> None:
     print(f"{f'batch of {args.batch}, batches of {args.batch_size}, no export':<44}{_median(rates):>10.1f} images/s"
           f"   (target >= 20)")
     print(f"{'  network alone':<44}{_median(net_rates):>10.1f} images/s")
-    print(f"{'  with GLB export (shared atlas, 1024)':<44}{_median(exp_rates):>10.1f} images/s")
+    print(f"{f'  with GLB export (shared atlas, {pr.auto_atlas_size})':<44}{_median(exp_rates):>10.1f} images/s")
     print(f"load average at start {load[0]:.2f}; at end {os.getloadavg()[0]:.2f}")
 
 

@@ -340,6 +340,9 @@ def test_predict_glb_obj_ply_preview_json_turntable(tmp_path, assets, capsys):
     m = trimesh.load(tmp_path / "m.obj", process=False)
     assert len(m.faces) == len(p.faces) and m.visual.uv.shape == (len(m.vertices), 2)
     assert m.visual.material.image.size == (128, 128)
+    # Default atlas: 4 x the UV width (32), at least 256.
+    assert main(["predict", str(assets["a"]), "-o", str(tmp_path / "d.obj"), "--model", str(assets["ckpt"])]) == 0
+    assert Image.open(tmp_path / "d.png").size == (256, 256)
     assert main(["predict", str(assets["a"]), "-o", str(tmp_path / "m.ply"), "--model", str(assets["ckpt"])]) == 0
     assert len(trimesh.load(tmp_path / "m.ply").faces) == len(p.faces)
 
