@@ -304,6 +304,10 @@ def test_sampled_mode_through_the_predictor(assets, predictor):
     assert p.texture_mode == "sampled" and p.uv_image.shape == (3, 16, 32)
     magenta = np.all(np.isclose(p.uv_image.transpose(1, 2, 0), [1, 0, 1]), -1)
     assert 0 < magenta.mean() < 0.9  # some texels painted, the back holes left
+    # Painted from a larger crop of the same box: the same texels, the same colours up to resampling.
+    [q] = predictor.predict([prepare_image(assets["a"], S, detail_size=96)], ["a"], texture_mode="sampled")
+    magenta_q = np.all(np.isclose(q.uv_image.transpose(1, 2, 0), [1, 0, 1]), -1)
+    assert (magenta == magenta_q).mean() > 0.9 and not np.array_equal(q.uv_image, p.uv_image)
 
 
 # --------------------------------------------------------------------------- the command

@@ -66,6 +66,9 @@ def run_predictions(predictor, jobs: Sequence[tuple], *, box: np.ndarray | None 
     res = BatchResult()
     stop = len(jobs) == 1 if stop_on_error is None else stop_on_error
     tm = res.timings
+    from .predictor import SAMPLED_DETAIL_SIZE
+
+    detail = SAMPLED_DETAIL_SIZE if texture_mode == "sampled" else None
     shared_atlas = None
     if len(jobs) > 1:
         from ..export import compute_atlas
@@ -84,7 +87,8 @@ def run_predictions(predictor, jobs: Sequence[tuple], *, box: np.ndarray | None 
                 need_view = job[2] is not None
                 try:
                     crops.append(prepare_image(job[0], predictor.crop_size, bbox=box, mask=mask,
-                                               view_size=preview_size if need_view else None))
+                                               view_size=preview_size if need_view else None,
+                                               detail_size=detail))
                     ok.append(job)
                 except CmrError as e:
                     if stop:

@@ -17,7 +17,8 @@ Texture modes (``texture_mode``):
   mesh (its sphere direction's face and barycentrics, from rasterising the spherical UV
   map once per topology); the point is projected with the predicted camera, and where it
   is visible (no nearer surface in the depth map of the mesh rendered from that camera)
-  the texel takes the input pixel it lands on. A texel whose own point is hidden takes
+  the texel takes the input pixel it lands on (from a 256 px crop of the same box,
+  :data:`SAMPLED_DETAIL_SIZE`, not the network's smaller input, where one is given). A texel whose own point is hidden takes
   its mirror texel's colour when that one is visible (the object is symmetric); texels
   seen neither way stay magenta (:data:`HOLE_COLOUR`).
 
@@ -42,11 +43,13 @@ from ..errors import CmrError
 from .preprocess import InputCrop
 from .result import Prediction, crop_to_image
 
-__all__ = ["MODEL_ENV", "DEFAULT_MODEL_NAME", "HOLE_COLOUR", "default_model_path", "resolve_model_path",
+__all__ = ["MODEL_ENV", "DEFAULT_MODEL_NAME", "HOLE_COLOUR", "SAMPLED_DETAIL_SIZE", "default_model_path", "resolve_model_path",
            "Predictor", "TexelTable", "texel_table", "sampled_uv_image", "mirror_texel_index"]
 
 MODEL_ENV = "CMR_MODEL"
 DEFAULT_MODEL_NAME = "synth-birds-cpu.pt"
+SAMPLED_DETAIL_SIZE = 256
+"""Crop size the ``sampled`` texture paints from (the release's input size)."""
 HOLE_COLOUR = (1.0, 0.0, 1.0)
 """Magenta: texels of a ``sampled`` texture that no visible pixel paints."""
 
@@ -296,35 +299,42 @@ class Predictor:
             self._table = texel_table(self.faces_np, self.face_uvs_np, cfg.uv_height, cfg.uv_width).to(self.device)
         return self._table
 
-    def batch_tensor(self, crops: Sequence[InputCrop]) -> Tensor:
-        """``(B, 3, S, S)`` float32 in [0, 1] on the device from the crops' uint8 images."""
-        arr = np.stack([c.image for c in crops])  # (B, S, S, 3) uint8
+    def batch_tensor(self, crops: Sequence[InputCrop], field: str = "image") -> Tensor:
+        """``(B, 3, S, S)`` float32 in [0, 1] on the device from the crops' uint8 images
+        (``field="detail"``: their larger crops)."""
+        arr = np.stack([getattr(c, field) for c in crops])  # (B, S, S, 3) uint8
         t = torch.from_numpy(arr).to(self.device, non_blocking=True)
         return t.permute(0, 3, 1, 2).float().div_(255.0)
 
     @torch.no_grad()
-    def run(self, image: Tensor, texture_mode: str = "predicted"):
+    def run(self, image: Tensor, texture_mode: str = "predicted", detail: Tensor | None = None):
         """The network on ``image (B, 3, S, S)``: ``(ModelOutput, uv_image (B, 3, Huv, Wuv))``
-        with the texture of ``texture_mode`` (``predicted`` | ``sampled``)."""
+        with the texture of ``texture_mode`` (``predicted`` | ``sampled``); ``sampled``
+        paints from ``detail (B, 3, T, T)`` (the same crops, larger) when given."""
         if texture_mode not in ("predicted", "sampled"):
             raise CmrError(f"unknown texture mode {texture_mode!r}: use predicted or sampled")
         out = self.net(image, texture=texture_mode == "predicted")
         if texture_mode == "predicted":
             uv = out.uv_image
         else:
-            uv, _ = sampled_uv_image(image, out.verts, out.cam, self.net.faces, self.texel_table())
+            src = image if detail is None else detail
+            uv, _ = sampled_uv_image(src, out.verts, out.cam, self.net.faces, self.texel_table())
         return out, uv.clamp(0.0, 1.0)
 
     @torch.no_grad()
     def predict(self, crops: Sequence[InputCrop], sources: Sequence[str], texture_mode: str = "predicted"
                 ) -> list[Prediction]:
-        """One :class:`Prediction` per crop (one batch through the network)."""
+        """One :class:`Prediction` per crop (one batch through the network); ``sampled``
+        paints from the crops' ``detail`` images when they all have one."""
         if len(crops) != len(sources):
             raise ValueError("one source name per crop")
         if not crops:
             return []
         image = self.batch_tensor(crops)
-        out, uv = self.run(image, texture_mode)
+        detail = None
+        if texture_mode == "sampled" and all(c.detail is not None for c in crops):
+            detail = self.batch_tensor(crops, "detail")
+        out, uv = self.run(image, texture_mode, detail)
         kp_n = project(out.kp3d, out.cam)
         # One device -> host copy per tensor.
         verts, cam, kp3, kpn, uvn = (t.float().cpu().numpy() for t in (out.verts, out.cam, out.kp3d, kp_n, uv))

@@ -60,12 +60,15 @@ class InputCrop(NamedTuple):
         box: the :class:`CropBox`.
         image_size: ``(W, H)`` of the original (displayed) image.
         view: ``(P, P, 3)`` uint8 crop at the preview size, or None.
+        detail: ``(T, T, 3)`` uint8 crop at a larger size for the ``sampled`` texture
+            (the paper's baseline paints from the full-resolution input), or None.
     """
 
     image: np.ndarray
     box: CropBox
     image_size: tuple[int, int]
     view: np.ndarray | None = None
+    detail: np.ndarray | None = None
 
 
 def parse_bbox(text: str) -> np.ndarray:
@@ -201,7 +204,7 @@ def _draft_factor(path, box_side: float, crop: int) -> int:
 
 def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray | None = None,
                   mask: str | os.PathLike | np.ndarray | None = None, view_size: int | None = None,
-                  max_pixels: int = MAX_PIXELS) -> InputCrop:
+                  detail_size: int | None = None, max_pixels: int = MAX_PIXELS) -> InputCrop:
     """Decode ``path`` (any mode, EXIF orientation applied, bomb limit) and crop it.
 
     A JPEG much larger than the crop is decoded at 1/2, 1/4 or 1/8 scale (libjpeg's DCT
@@ -214,6 +217,7 @@ def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray |
         bbox: ``(4,)`` 0-indexed inclusive box, or None.
         mask: a mask file or ``(H, W)`` array the size of the image, or None.
         view_size: also cut the same box at this size (for previews).
+        detail_size: also cut it at this size (for the ``sampled`` texture).
 
     Raises:
         DataError / CmrError naming the file: unreadable, truncated or too large image, a
@@ -231,7 +235,7 @@ def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray |
             mask_path = Path(mask)
             m = load_mask(mask_path, max_pixels=max_pixels)
     box = choose_box(W, H, bbox, m, image_path=path, mask_path=mask_path)
-    k = _draft_factor(path, box.size, max(crop_size, view_size or 0))
+    k = _draft_factor(path, box.size, max(crop_size, view_size or 0, detail_size or 0))
     img = None
     if k > 1:
         img = _decode_reduced(path, W, H, k, max_pixels)
@@ -250,4 +254,5 @@ def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray |
         rbox = box
     crop = crop_square(img, rbox, crop_size)
     view = crop_square(img, rbox, view_size) if view_size else None
-    return InputCrop(crop, box, (W, H), view)
+    detail = crop_square(img, rbox, detail_size) if detail_size else None
+    return InputCrop(crop, box, (W, H), view, detail)
