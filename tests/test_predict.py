@@ -420,6 +420,10 @@ def test_bad_input_is_one_line_and_exit_1(tmp_path, assets, capsys, monkeypatch)
     assert main(["predict", a, "-o", str(tmp_path / "x.glb"), "--preview", a] + ck) == 1
     _one_line_error(capsys, "overwrite an input")
     assert assets["b"].read_bytes() == before
+    assert main(["predict", a, a, "-o", str(tmp_path / "two.glb")] + ck) == 1
+    _one_line_error(capsys, "must be a folder")
+    assert main(["predict", a, "-o", str(tmp_path / "same.obj"), "--preview", str(tmp_path / "same.png")] + ck) == 1
+    _one_line_error(capsys, "same file")  # the OBJ's texture is same.png
     assert main(["predict", a, "-o", str(tmp_path / "x.stl")] + ck) == 1
     _one_line_error(capsys, ".stl")
     assert main(["predict", a, "-o", str(tmp_path / "x.glb"), "--texture-mode", "magic"] + ck) == 1

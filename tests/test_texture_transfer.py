@@ -98,6 +98,9 @@ def test_category_and_mesh_checks(tmp_path, setup, capsys):
     assert "same mesh" in err()
     assert main(["texture-transfer", a, b, "--model", ck, "-o", str(Path(b).with_suffix(".obj"))]) == 1  # b.png
     assert "overwrite an input" in err()
+    assert main(["texture-transfer", a, b, "--model", ck, "-o", str(tmp_path / "s.obj"), "--preview",
+                 str(tmp_path / "s.png")]) == 1
+    assert "another name" in err()
     assert main(["texture-transfer", a, str(tmp_path / "missing.jpg"), "--model", ck, "-o",
                  str(tmp_path / "x.glb")]) == 1
     assert "missing.jpg" in err()

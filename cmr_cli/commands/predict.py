@@ -85,8 +85,9 @@ def predict(
         else:
             many_out = [output]
     else:
-        if output.exists() and not output.is_dir():
-            raise CmrError("with several images -o must be a folder, and this is a file", output)
+        if output.is_file() or (not output.exists() and output.suffix.lower() in OUTPUT_FORMATS):
+            raise CmrError(f"with several images ({len(files)}) -o must be a folder; --format picks the files' "
+                           "format", output)
         many_out = [output / f"{s}{fmt}" for s in unique_stems(files)]
     for flag, name, ext in ((preview, "--preview", ".png"), (turntable, "--turntable", ".gif"),
                             (json_out, "--json", ".json")):
@@ -105,8 +106,16 @@ def predict(
                  _targets(json_out, s, ".json", many)]
         jobs.append((f, o, *extra))
     inputs = list(files) + ([mask] if mask else []) + ([model] if model else [])
+    seen: dict = {}
     for f, o, pv, tt, js in jobs:
-        check_not_inputs(output_files_for(o) + [p for p in (pv, tt, js) if p is not None], inputs)
+        outs = output_files_for(o) + [p for p in (pv, tt, js) if p is not None]
+        check_not_inputs(outs, inputs)
+        for p in outs:
+            key = str(p.resolve())
+            if key in seen:
+                raise CmrError(f"two outputs would be the same file (for {seen[key]} and {f.name}): give "
+                               "--preview / --json / --turntable other names or folders", p)
+            seen[key] = f.name
 
     pr = Predictor.load(model, device)
     atlas_size = atlas_size or pr.auto_atlas_size

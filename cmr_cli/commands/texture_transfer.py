@@ -44,6 +44,9 @@ def texture_transfer(
         raise CmrError(f"unknown output format {output.suffix or '(no extension)'!r}: use "
                        + ", ".join(OUTPUT_FORMATS), output)
     outs = output_files_for(output) + ([preview] if preview else [])
+    if len({str(p.resolve()) for p in outs}) < len(outs):
+        raise CmrError("the preview would overwrite the mesh's own files (an OBJ writes <stem>.png): give "
+                       "--preview another name", preview)
     check_not_inputs(outs, [image_a, image_b] + [m for m in (model, model_b) if m])
 
     from ..predict.predictor import Predictor
