@@ -85,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rv = app(args=args, prog_name="cmr", standalone_mode=False)
         code = rv if isinstance(rv, int) else 0
+        if code == 130:  # typer turns Ctrl-C into a silent exit status 130 (no command returns it)
+            err_console.print(styled(("interrupted", "bold red")))
     except CmrError as e:
         if debug:
             traceback.print_exc()
@@ -92,6 +94,8 @@ def main(argv: list[str] | None = None) -> int:
         code = 1
     except typer.Exit as e:
         code = e.exit_code
+        if isinstance(e.__cause__, KeyboardInterrupt):  # the same, should typer raise it
+            err_console.print(styled(("interrupted", "bold red")))
     except typer.Abort:
         err_console.print(styled(("interrupted", "bold red")))
         code = 130

@@ -149,7 +149,7 @@ def load_mat(path: str | os.PathLike, what: str = "MATLAB file") -> dict:
 
 _MI_DATA = {1, 2, 3, 4, 5, 6, 7, 9, 12, 13, 16, 17, 18}  # miINT8 ... miUTF32 (no 8, 10, 11: reserved)
 _MI_MATRIX, _MI_COMPRESSED = 14, 15
-_MX_CLASSES = set(range(1, 16))  # cell, struct, object, char, sparse, numeric; not function / opaque
+_MX_CLASSES = set(range(1, 16)) - {5}  # cell, struct, object, char, numeric; not sparse, function, opaque
 _MAX_DEPTH = 64
 _CHUNK = 1 << 20
 
@@ -266,10 +266,13 @@ def _matrix(src, end: int, depth: int, e: str) -> None:
     t, n = struct.unpack(e + "II", src.read(8))
     if (t, n) != (6, 8) or src.pos + 8 > end:
         raise _BadMat("malformed array flags")
-    mc = struct.unpack(e + "II", src.read(8))[0] & 0xFF
+    flags = struct.unpack(e + "II", src.read(8))[0]
+    mc = flags & 0xFF
+    if flags & 0x800:
+        raise _BadMat("holds complex numbers, which an annotation file does not")
     if mc not in _MX_CLASSES:
-        raise _BadMat(f"holds a MATLAB value of class {mc} (an object, function handle or the like), "
-                      "which an annotation file does not")
+        raise _BadMat(f"holds a MATLAB value of class {mc} (a sparse matrix, object, function handle or the "
+                      "like), which an annotation file does not")
     dims = _ints(*_element(src, end, depth, e, want=True), e)
     if not dims or len(dims) > 32 or min(dims) < 0:
         raise _BadMat("malformed array dimensions")
@@ -291,12 +294,17 @@ def _matrix(src, end: int, depth: int, e: str) -> None:
             per = len(names) // fnl[0]
         if count * per * 8 > end - src.pos:
             raise _BadMat(f"an array declares {count} elements, more than the file holds")
+    kinds = []
     while src.pos < end:
         if end - src.pos < 8:
             raise _BadMat("element sizes are inconsistent")
-        _element(src, end, depth, e)
+        kinds.append(_element(src, end, depth, e)[0])
     if src.pos != end:
         raise _BadMat("element sizes are inconsistent")
+    if mc >= 4 and (len(kinds) != 1 or kinds[0] == _MI_MATRIX):  # char and numeric: one data element
+        raise _BadMat("an array's data is malformed")
+    if mc < 4 and any(k != _MI_MATRIX for k in kinds):  # cell, struct, object: arrays only
+        raise _BadMat("a cell or struct holds something other than arrays")
 
 
 def check_mat_structure(path: str | os.PathLike, what: str = "MATLAB file") -> None:
@@ -316,8 +324,10 @@ def check_mat_structure(path: str | os.PathLike, what: str = "MATLAB file") -> N
         with open(p, "rb") as f:
             size = os.fstat(f.fileno()).st_size
             head = f.read(128)
-            if len(head) < 128 or 0 in head[:4]:
-                raise _BadMat("not a MATLAB v5/v7 file" if len(head) >= 128 else "too short for a MATLAB file")
+            if len(head) >= 4 and 0 in head[:4]:  # how scipy tells a v4 file
+                raise _BadMat("not a MATLAB v5/v7 file (v4 files cannot hold the struct arrays needed)")
+            if len(head) < 128:
+                raise _BadMat("too short for a MATLAB file")
             endian = {b"IM": "<", b"MI": ">"}.get(head[126:128])
             if endian is None:
                 raise _BadMat("no MATLAB v5 header")

@@ -140,6 +140,10 @@ def load_category(spec: str | os.PathLike | CategorySpec) -> CategorySpec:
         obj = json.loads(p.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CmrError(f"not valid JSON: {e}", s) from e
+    except RecursionError as e:
+        raise CmrError("not a category spec: JSON nested too deeply", s) from e
+    except ValueError as e:  # e.g. an integer of more digits than Python converts
+        raise CmrError(f"not valid JSON: {str(e).splitlines()[0][:120]}", s) from e
     return spec_from_dict(obj, s)
 
 

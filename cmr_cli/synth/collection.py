@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import shutil
 import time
 from dataclasses import dataclass
@@ -163,9 +164,13 @@ def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int 
         ctx = mp.get_context("spawn")   # safe whatever the parent imported (torch, threads)
         saved = {k: os.environ.get(k) for k in _THREAD_VARS}
         os.environ.update({k: "1" for k in _THREAD_VARS})   # one thread per worker process
+        # Workers start with Ctrl-C ignored (inherited), so one pressed while they are still
+        # starting up prints no traceback; the parent stops them.
+        old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
         try:
             pool = ctx.Pool(workers, initializer=_worker_init)
         finally:
+            signal.signal(signal.SIGINT, old_int)
             for k, v in saved.items():
                 if v is None:
                     os.environ.pop(k, None)

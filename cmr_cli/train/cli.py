@@ -85,6 +85,8 @@ def train_command(
     save_every: Optional[int] = typer.Option(None, "--save-every", help="Keep epoch_NNNN.pt every N epochs (10)."),
     checkpoint_minutes: Optional[float] = typer.Option(None, "--checkpoint-minutes",
                                                        help="Also refresh latest.pt every N minutes (10)."),
+    checkpoint_every_steps: Optional[int] = typer.Option(None, "--checkpoint-every-steps",
+                                                         help="Also refresh latest.pt every N steps (off)."),
 ):
     """Train the CMR model on an annotated image collection."""
     from ..losses import TERMS
@@ -104,6 +106,8 @@ def train_command(
         except ValueError as e:
             raise CmrError(f"--weight {k}: {v!r} is not a number") from e
     uv = _uv(uv_size)
+    if checkpoint_every_steps is not None and checkpoint_every_steps < 1:
+        raise CmrError(f"--checkpoint-every-steps must be at least 1, got {checkpoint_every_steps}")
     given = dict(epochs=epochs, batch_size=batch_size, image_size=image_size, lr=lr, lr_schedule=lr_schedule,
                  tex_upconv=tex_upconv,
                  mask_size=mask_size, tex_render_size=tex_size, render_camera=render_camera,
@@ -112,7 +116,8 @@ def train_command(
                  uv_height=uv[0] if uv else None, uv_width=uv[1] if uv else None,
                  texture=False if no_texture else None, amp=True if amp else None,
                  weights=weights or None, val_every=val_every, val_max_images=val_max_images,
-                 vis_every=vis_every, save_every=save_every, checkpoint_minutes=checkpoint_minutes)
+                 vis_every=vis_every, save_every=save_every, checkpoint_minutes=checkpoint_minutes,
+                 checkpoint_every_steps=checkpoint_every_steps)
     files = resolve_files(collection, "train", annotations, images, sfm, meanshape, category, True, True)
     if subdivisions is not None:
         from .loop import load_meanshape_topology

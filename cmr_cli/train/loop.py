@@ -237,12 +237,26 @@ def check_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> bool:
     has_run = run_dir.is_dir() and any((run_dir / n).exists() for n in RUN_FILES)
     if resume and overwrite:
         raise CmrError("--resume and --overwrite exclude each other")
-    if has_run and not (resume or overwrite):
+    started_only = has_run and not (run_dir / "latest.pt").exists() and not any(run_dir.glob("epoch_*.pt"))
+    if has_run and not (resume or overwrite) and not started_only:
         raise CmrError("the output folder holds another run: use --resume to continue it or --overwrite to "
                        "replace it", run_dir)
     if resume and not (run_dir / "latest.pt").is_file():
+        if started_only:
+            raise CmrError("--resume: the run in the output folder was stopped before its first checkpoint; "
+                           "start it again without --resume", run_dir)
         raise CmrError("--resume: no latest.pt in the output folder to resume from", run_dir)
     return has_run
+
+
+def _remove_stale_temp_files(run_dir: Path) -> None:
+    """Temporary files that a killed run left behind (``atomic_path``'s ``.NAME.*.tmp*`` and
+    the epoch copies' ``.epoch_NNNN.pt.tmp``); they never hold a finished file."""
+    for d in (run_dir, run_dir / "vis"):
+        if d.is_dir():
+            for p in d.glob(".*.tmp*"):
+                if p.is_file():
+                    p.unlink(missing_ok=True)
 
 
 def _clear_run(run_dir: Path) -> None:
@@ -254,15 +268,23 @@ def _clear_run(run_dir: Path) -> None:
         shutil.rmtree(run_dir / "vis")
 
 
-def _truncate_metrics(path: Path, step: int) -> None:
+def _truncate_metrics(path: Path, step: int, epochs_done: int | None = None) -> None:
+    """Keep the records a checkpoint at ``step`` (``epochs_done`` whole epochs) covers: a run
+    killed after writing an epoch's record but before its end-of-epoch checkpoint resumes
+    inside that epoch and writes the record again. Cut lines (a kill mid-write) go."""
     if not path.is_file():
         return
     keep = []
     for line in path.read_text(encoding="utf-8").splitlines():
         try:
-            if int(json.loads(line).get("step", 0)) <= step:
-                keep.append(line)
-        except (ValueError, json.JSONDecodeError):
+            rec = json.loads(line)
+            if int(rec.get("step", 0)) > step:
+                continue
+            if (epochs_done is not None and rec.get("type") in ("epoch", "val")
+                    and int(rec.get("epoch", 0)) > epochs_done):
+                continue
+            keep.append(line)
+        except (ValueError, TypeError, AttributeError, json.JSONDecodeError):
             continue
     atomic_write_text(path, "".join(k + "\n" for k in keep))
 
@@ -451,8 +473,11 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
     # ---------------------------------------------------------------- the folder
     if main_rank:
         run_dir.mkdir(parents=True, exist_ok=True)
-        if overwrite:
-            _clear_run(run_dir)
+        _remove_stale_temp_files(run_dir)
+        stopped_early = (ckpt is None and any((run_dir / n).exists() for n in RUN_FILES)
+                         and not (run_dir / "latest.pt").exists() and not any(run_dir.glob("epoch_*.pt")))
+        if overwrite or stopped_early:
+            _clear_run(run_dir)  # a run stopped before its first checkpoint is started again
         (run_dir / "vis").mkdir(exist_ok=True)
     meta_opts = {"train": opts.to_dict(), "texture_loss": opts.texture_loss, "backbone": backbone,
                  "files": {k: (str(v) if v is not None else None) for k, v in vars(files).items()},
@@ -461,7 +486,7 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
         if ckpt is None:
             atomic_write_text(run_dir / "options.json", json.dumps(meta_opts, indent=2) + "\n")
         else:
-            _truncate_metrics(run_dir / "metrics.jsonl", step)
+            _truncate_metrics(run_dir / "metrics.jsonl", step, start_epoch)
     metrics = _Metrics(run_dir / "metrics.jsonl", enabled=main_rank)
     ds.build_cache()
     D.barrier()
