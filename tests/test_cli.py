@@ -76,3 +76,24 @@ def test_square_brackets_in_paths_and_messages_print_verbatim(tmp_path, capsys):
     assert "Traceback" not in err and "internal error" not in err
     flat = err.replace("\n", "")
     assert "a[red]b[bold]" in flat and "[/]x[/red].jpg" in flat
+
+
+def test_help_imports_nothing_heavy():
+    """Every ``cmr`` start registers every command: registering must not import torch,
+    scipy (the ``.mat`` reader, about a second on a loaded machine) or the data layer."""
+    code = ("import sys\nfrom cmr_cli.cli import main\nmain(['--help'])\nmain(['check', '--help'])\n"
+            "print('HEAVY:' + ','.join(m for m in ('torch', 'scipy', 'cmr_cli.data', 'cv2', 'trimesh', 'xatlas')"
+            " if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "check" in r.stdout and "--min-visible" in r.stdout, r.stdout[-300:] + r.stderr[-300:]
+    assert r.stdout.strip().splitlines()[-1] == "HEAVY:", r.stdout[-300:]
+
+
+def test_check_defaults_agree_with_the_data_layer():
+    """``cmr check`` repeats two constants of :mod:`cmr_cli.data.validate` so that
+    registering it imports nothing heavy; they must stay the same."""
+    from cmr_cli.commands import check
+    from cmr_cli.data import validate
+
+    assert (check.DEFAULT_MIN_VISIBLE, check.RELEASE_MIN_VISIBLE) == \
+        (validate.DEFAULT_MIN_VISIBLE, validate.RELEASE_MIN_VISIBLE)

@@ -1,20 +1,27 @@
-"""``cmr check``: validate an annotated image collection before training on it."""
+"""``cmr check``: validate an annotated image collection before training on it.
+
+Registering the command imports nothing heavy (every ``cmr`` start registers every
+command): the data layer (scipy's ``.mat`` reader), numpy and rich's tables are imported
+in the command's body.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import typer
-from rich.table import Table
 
 from ..errors import CmrError
-from ..ui import console, err_console, progress, styled
+
+DEFAULT_MIN_VISIBLE = 4
+"""``--min-visible``'s default: :data:`cmr_cli.data.validate.DEFAULT_MIN_VISIBLE` (a test
+checks they agree), repeated here so that registering the command does not import the
+data layer."""
+RELEASE_MIN_VISIBLE = 7
+""":data:`cmr_cli.data.validate.RELEASE_MIN_VISIBLE`, for the help text (likewise)."""
 
 
 def register(app: typer.Typer) -> None:
-    from ..data.validate import DEFAULT_MIN_VISIBLE, RELEASE_MIN_VISIBLE
-
     @app.command("check")
     def check(
         annotations: Path = typer.Argument(..., help="CUB-layout annotation file (.mat, struct array 'images')."),
@@ -36,7 +43,11 @@ def register(app: typer.Typer) -> None:
 def run_check(annotations: Path, images: Path, category: str | None, skip_bad: bool, min_visible: int):
     """Validate and print the summary; raises CmrError (exit 1) on the first problem
     without ``skip_bad``, or when no image is usable."""
+    import numpy as np
+    from rich.table import Table
+
     from ..data.validate import REASONS, validate_file
+    from ..ui import console, err_console, progress, styled
 
     if not Path(images).is_dir():
         raise CmrError("no such images folder (--images)", images)
