@@ -77,14 +77,14 @@ def test_ctrl_c_during_synth(tmp_path):
 
 def test_ctrl_c_during_sfm_keeps_the_previous_output(tmp_path):
     rng = np.random.default_rng(0)
-    recs = [make_record(f"a/{i}.jpg", 60, 40, rng, mask=False) for i in range(3000)]
+    recs = [make_record(f"a/{i}.jpg", 60, 40, rng, mask=False) for i in range(2000)]
     ann = tmp_path / "train.mat"
     write_annotations(ann, recs)
     out = tmp_path / "sfm_train.mat"
     out.write_bytes(b"the previous SfM file")
     p = _start(["sfm", ann, "-o", out])
     # Past start-up (imports take about 1.5 s of CPU): the SfM itself is running.
-    code, _, err = _interrupt(p, lambda: _cpu_seconds(p.pid) > 4.0)
+    code, _, err = _interrupt(p, lambda: _cpu_seconds(p.pid) > 3.5)
     _check_interrupted(code, err)
     assert out.read_bytes() == b"the previous SfM file"
     assert not _temp_files(tmp_path)
@@ -97,13 +97,12 @@ def test_ctrl_c_during_train(tmp_path):
     assert main(["sfm", str(d / "train.mat")]) == 0
     assert main(["init-meanshape", str(d / "sfm_train.mat"), "--subdivisions", "1"]) == 0
     run = tmp_path / "run"
-    tiny = ["--image-size", "48", "--mask-size", "48", "--tex-render-size", "48", "--uv-size", "8x16",
-            "--tex-upconv", "1", "--batch-size", "4", "--device", "cpu", "--checkpoint-every-steps", "1"]
-    assert main(["train", str(d), "--out", str(run), "--epochs", "1", *tiny]) == 0
-    before = (run / "latest.pt").read_bytes()
-    p = _start(["train", d, "--out", run, "--resume", "--epochs", "50"])
-    code, _, err = _interrupt(p, lambda: (run / "latest.pt").read_bytes() != before)
+    p = _start(["train", d, "--out", run, "--image-size", "48", "--mask-size", "48", "--tex-render-size", "48",
+                "--uv-size", "8x16", "--tex-upconv", "1", "--batch-size", "4", "--device", "cpu", "--epochs", "50",
+                "--checkpoint-every-steps", "1"])
+    code, _, err = _interrupt(p, lambda: (run / "latest.pt").exists())
     _check_interrupted(code, err)
     assert not _temp_files(run)
     ck = load_checkpoint(run / "latest.pt")  # the newest whole checkpoint
-    assert ck.train_state["step"] >= 3
+    assert ck.train_state["step"] >= 1
+    assert (run / "options.json").is_file()

@@ -90,12 +90,12 @@ def test_huge_mat_file_refused_by_size(tmp_path, monkeypatch):
 
 
 def test_mat_zlib_bomb_refused_before_it_expands(tmp_path, monkeypatch):
-    """64 MB of zeros compress to ~64 kB; with a 16 MB bound the file is refused while it is
-    scanned, in bounded chunks: nothing near 64 MB is ever allocated."""
+    """16 MB of zeros compress to ~16 kB; with a 4 MB bound the file is refused while it is
+    scanned, in bounded chunks: nothing near 16 MB is ever allocated."""
     p = tmp_path / "bomb.mat"
-    scipy.io.savemat(str(p), {"images": np.zeros((8192, 8192), np.uint8)}, do_compression=True)
+    scipy.io.savemat(str(p), {"images": np.zeros((4096, 4096), np.uint8)}, do_compression=True)
     assert p.stat().st_size < 1 << 20
-    monkeypatch.setattr(A, "MAX_MAT_BYTES", 16 << 20)
+    monkeypatch.setattr(A, "MAX_MAT_BYTES", 4 << 20)
     tracemalloc.start()
     try:
         with pytest.raises(CmrError, match="expands to more than"):
@@ -103,7 +103,7 @@ def test_mat_zlib_bomb_refused_before_it_expands(tmp_path, monkeypatch):
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    assert peak < 8 << 20, peak
+    assert peak < 3 << 20, peak
     # Under the default bound the same file is read (the scan is not a false alarm).
     monkeypatch.setattr(A, "MAX_MAT_BYTES", 4 << 30)
     with pytest.raises(CmrError, match="is not a struct|images"):

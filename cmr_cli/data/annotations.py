@@ -389,6 +389,17 @@ def _num(x, name: str, path, i: int, rel: str | None) -> float:
     return float(a[0])
 
 
+def _opt_num(x, name: str, path, i: int) -> float:
+    """An optional per-camera number (``error``, ``valid``): one number, NaN allowed."""
+    try:
+        a = np.asarray(x, dtype=np.float64).ravel()
+    except (TypeError, ValueError) as e:
+        raise DataError(f"field '{name}' is not a number", path, i) from e
+    if a.size != 1:
+        raise DataError(f"field '{name}' must be one number", path, i)
+    return float(a[0])
+
+
 def read_annotations(path: str | os.PathLike, num_keypoints: int | None = None,
                      with_masks: bool = True) -> list[ImageAnnotation]:
     """Read a CUB-layout ``images`` struct array.
@@ -455,6 +466,8 @@ def parse_image(el, path, i: int, num_keypoints: int | None = None,
         if m.size:
             if m.ndim != 2:
                 raise DataError(f"field 'mask' must be H x W, got shape {m.shape}", path, i, rel)
+            if m.dtype.kind not in "biuf":
+                raise DataError(f"field 'mask' must be numeric, got {m.dtype.kind!r} values", path, i, rel)
             mask_shape = (int(m.shape[0]), int(m.shape[1]))
             if with_masks:
                 mask = (m > 0).astype(np.uint8)
@@ -465,7 +478,7 @@ def parse_image(el, path, i: int, num_keypoints: int | None = None,
             if v.size == 1:
                 try:
                     setattr(rec, k, int(v[0]))
-                except (TypeError, ValueError):
+                except (TypeError, ValueError, OverflowError):
                     raise DataError(f"field '{k}' is not a number", path, i, rel) from None
     return rec
 
@@ -527,17 +540,25 @@ def read_sfm(path: str | os.PathLike, num_images: int | None = None) -> SfmAnnot
             raise DataError(f"camera must have rot 3 x 3 and trans of 2 values, got {r.shape} and {t.size}", path, i)
         rot[i], scale[i], trans[i] = r, s, t
         if hasattr(el, "error"):
-            error[i] = float(np.asarray(el.error, dtype=np.float64).ravel()[0])
+            error[i] = _opt_num(el.error, "error", path, i)
         if hasattr(el, "valid"):
-            valid[i] = bool(np.asarray(el.valid).ravel()[0])
+            valid[i] = bool(_opt_num(el.valid, "valid", path, i))
     S = conv = None
     if "S" in data:
-        S = np.asarray(data["S"], dtype=np.float64)
+        try:
+            S = np.asarray(data["S"], dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise CmrError("'S' is not numeric", path) from e
         if S.ndim != 2 or S.shape[0] != 3:
             raise CmrError(f"'S' must be 3 x K, got shape {S.shape}", path)
     if "conv_tri" in data:
-        c = np.asarray(data["conv_tri"])
+        try:
+            c = np.asarray(data["conv_tri"], dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise CmrError("'conv_tri' is not numeric", path) from e
         if c.size:
+            if c.size % 3 or not np.all(np.isfinite(c)) or np.any(c != np.round(c)):
+                raise CmrError("'conv_tri' must be T x 3 whole 1-based keypoint indices", path)
             conv = c.reshape(-1, 3).astype(np.int64) - 1
             if S is not None and (conv.min() < 0 or conv.max() >= S.shape[1]):
                 raise CmrError("'conv_tri' indexes keypoints outside S", path)
