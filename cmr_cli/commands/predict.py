@@ -107,15 +107,17 @@ def predict(
         jobs.append((f, o, *extra))
     inputs = list(files) + ([mask] if mask else []) + ([model] if model else [])
     seen: dict = {}
+    all_outs = []
     for f, o, pv, tt, js in jobs:
         outs = output_files_for(o) + [p for p in (pv, tt, js) if p is not None]
-        check_not_inputs(outs, inputs)
         for p in outs:
             key = str(p.resolve())
             if key in seen:
                 raise CmrError(f"two outputs would be the same file (for {seen[key]} and {f.name}): give "
                                "--preview / --json / --turntable other names or folders", p)
             seen[key] = f.name
+        all_outs.extend(outs)
+    check_not_inputs(all_outs, inputs)  # once: linear in the number of images
 
     pr = Predictor.load(model, device)
     atlas_size = atlas_size or pr.auto_atlas_size

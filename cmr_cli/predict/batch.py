@@ -60,12 +60,10 @@ def run_predictions(predictor, jobs: Sequence[tuple], *, box: np.ndarray | None 
         stop_on_error: raise on the first bad image (default: when there is one job).
     """
     from .. import ui
-    from .views import preview_image, save_gif, save_png, turntable_frames
 
     t_start = time.perf_counter()
     res = BatchResult()
     stop = len(jobs) == 1 if stop_on_error is None else stop_on_error
-    tm = res.timings
     from .predictor import SAMPLED_DETAIL_SIZE
 
     detail = SAMPLED_DETAIL_SIZE if texture_mode == "sampled" else None
@@ -80,63 +78,75 @@ def run_predictions(predictor, jobs: Sequence[tuple], *, box: np.ndarray | None 
         bar.start()
     try:
         for start in range(0, len(jobs), batch_size):
-            chunk = jobs[start:start + batch_size]
-            t0 = time.perf_counter()
-            crops, ok = [], []
-            for job in chunk:
-                need_view = job[2] is not None
-                try:
-                    crops.append(prepare_image(job[0], predictor.crop_size, bbox=box, mask=mask,
-                                               view_size=preview_size if need_view else None,
-                                               detail_size=detail))
-                    ok.append(job)
-                except CmrError as e:
-                    if stop:
-                        raise
-                    res.failed.append((job[0], str(e)))
-                    if bar:
-                        bar.advance(task)
-            t1 = time.perf_counter()
-            tm["decode"] += t1 - t0
-            preds = predictor.predict(crops, [str(j[0]) for j in ok], texture_mode) if crops else []
-            tm["network"] += time.perf_counter() - t1
-            for crop, job, pred in zip(crops, ok, preds):
-                image, out, pv, tt, js = job
-                try:
-                    files = {}
-                    t2 = time.perf_counter()
-                    written = write_prediction(pred, Path(out), atlas_size, atlas=shared_atlas, markers=markers)
-                    files["mesh"] = str(written[0])
-                    if len(written) > 1:
-                        files["mesh_files"] = [str(p) for p in written]
-                    t3 = time.perf_counter()
-                    tm["export"] += t3 - t2
-                    if pv is not None:
-                        save_png(preview_image(pred, crop.view, predictor.device), pv)
-                        written.append(Path(pv))
-                        files["preview"] = str(pv)
-                    if tt is not None:
-                        save_gif(turntable_frames(pred, size=preview_size, device=predictor.device), tt)
-                        written.append(Path(tt))
-                        files["turntable"] = str(tt)
-                    t4 = time.perf_counter()
-                    tm["views"] += t4 - t3
-                    if js is not None:
-                        files["image"] = str(image)
-                        write_prediction_json(pred, js, files)
-                        written.append(Path(js))
-                    tm["json"] += time.perf_counter() - t4
-                    res.written.extend(written)
-                    res.done += 1
-                except CmrError as e:
-                    if stop:
-                        raise
-                    res.failed.append((image, str(e)))
-                if bar:
-                    bar.advance(task)
-            del crops, preds
+            _run_batch(predictor, jobs[start:start + batch_size], res, stop, bar, task, box=box, mask=mask,
+                       texture_mode=texture_mode, atlas_size=atlas_size, shared_atlas=shared_atlas,
+                       markers=markers, preview_size=preview_size, detail=detail)
     finally:
         if bar:
             bar.stop()
     res.seconds = time.perf_counter() - t_start
     return res
+
+
+def _run_batch(predictor, chunk: Sequence[tuple], res: BatchResult, stop: bool, bar, task, *, box, mask,
+               texture_mode: str, atlas_size: int, shared_atlas, markers: bool, preview_size: int,
+               detail: int | None) -> None:
+    """Decode, predict and write one batch into ``res``. Everything of the batch (crops,
+    predictions, meshes) is local to this call, so nothing of it outlives the batch: the
+    memory of a run does not grow with the number of images."""
+    tm = res.timings
+    t0 = time.perf_counter()
+    crops, ok = [], []
+    for job in chunk:
+        need_view = job[2] is not None
+        try:
+            crops.append(prepare_image(job[0], predictor.crop_size, bbox=box, mask=mask,
+                                       view_size=preview_size if need_view else None, detail_size=detail))
+            ok.append(job)
+        except CmrError as e:
+            if stop:
+                raise
+            res.failed.append((job[0], str(e)))
+            if bar:
+                bar.advance(task)
+    t1 = time.perf_counter()
+    tm["decode"] += t1 - t0
+    preds = predictor.predict(crops, [str(j[0]) for j in ok], texture_mode) if crops else []
+    tm["network"] += time.perf_counter() - t1
+    for crop, job, pred in zip(crops, ok, preds):
+        image, out, pv, tt, js = job
+        try:
+            files = {}
+            t2 = time.perf_counter()
+            written = write_prediction(pred, Path(out), atlas_size, atlas=shared_atlas, markers=markers)
+            files["mesh"] = str(written[0])
+            if len(written) > 1:
+                files["mesh_files"] = [str(p) for p in written]
+            t3 = time.perf_counter()
+            tm["export"] += t3 - t2
+            if pv is not None or tt is not None:
+                from .views import preview_image, save_gif, save_png, turntable_frames
+
+            if pv is not None:
+                save_png(preview_image(pred, crop.view, predictor.device), pv)
+                written.append(Path(pv))
+                files["preview"] = str(pv)
+            if tt is not None:
+                save_gif(turntable_frames(pred, size=preview_size, device=predictor.device), tt)
+                written.append(Path(tt))
+                files["turntable"] = str(tt)
+            t4 = time.perf_counter()
+            tm["views"] += t4 - t3
+            if js is not None:
+                files["image"] = str(image)
+                write_prediction_json(pred, js, files)
+                written.append(Path(js))
+            tm["json"] += time.perf_counter() - t4
+            res.written.extend(written)
+            res.done += 1
+        except CmrError as e:
+            if stop:
+                raise
+            res.failed.append((image, str(e)))
+        if bar:
+            bar.advance(task)

@@ -56,22 +56,43 @@ def output_files_for(out: Path, textured: bool = True) -> list[Path]:
     return output_files(out, textured)
 
 
-def _same(a: Path, b: Path) -> bool:
+def _file_id(p: Path):
+    """``(device, inode)`` of an existing file, else None."""
     try:
-        if a.exists() and b.exists():
-            return os.path.samefile(a, b)
-        return a.resolve() == b.resolve()
-    except OSError:
-        return False
+        st = p.stat()
+    except (OSError, ValueError):
+        return None
+    return st.st_dev, st.st_ino
+
+
+def _resolved(p: Path):
+    try:
+        return p.resolve()
+    except (OSError, RuntimeError, ValueError):
+        return None
 
 
 def check_not_inputs(outputs: Iterable[Path], inputs: Iterable[Path]) -> None:
-    """Refuse (CmrError) any output that is one of the inputs (same file or same path)."""
-    ins = [Path(p) for p in inputs if p is not None]
+    """Refuse (CmrError) any output that is one of the inputs: the same file (also
+    through a link) or the same path.
+
+    The inputs are indexed once (their inodes and resolved paths), so checking the
+    outputs of a folder of N images against its N inputs costs O(N) file lookups, not
+    O(N^2) (seconds at 1,000 images)."""
+    ids, paths = set(), set()
+    for i in inputs:
+        if i is None:
+            continue
+        fid, rp = _file_id(Path(i)), _resolved(Path(i))
+        if fid is not None:
+            ids.add(fid)
+        if rp is not None:
+            paths.add(rp)
     for o in outputs:
-        for i in ins:
-            if _same(Path(o), i):
-                raise CmrError("output would overwrite an input; choose another output name", o)
+        o = Path(o)
+        fid = _file_id(o)
+        if (fid is not None and fid in ids) or _resolved(o) in paths:
+            raise CmrError("output would overwrite an input; choose another output name", o)
 
 
 def unique_stems(paths: Sequence[Path]) -> list[str]:
