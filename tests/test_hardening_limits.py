@@ -136,3 +136,18 @@ def test_huge_or_hostile_category_json(tmp_path):
     digits.write_text(json.dumps({"keypoints": ["a"]})[:-1] + ', "n": ' + "9" * 5000 + "}")
     with pytest.raises(CmrError, match="not valid JSON"):
         C.load_category(digits)
+
+
+def test_a_folder_given_for_a_file_says_so(tmp_path, capsys):
+    from cmr_cli.cli import main
+
+    d = tmp_path / "birds"
+    d.mkdir()
+    assert main(["sfm", str(d)]) == 1
+    assert capsys.readouterr().err.strip() == (f"error: {d}: is a folder, not an annotation file: give the file, "
+                                               f"e.g. {d / 'train.mat'}")
+    assert main(["init-meanshape", str(d)]) == 1
+    assert capsys.readouterr().err.strip() == (f"error: {d}: is a folder, not an SfM file: give the file `cmr sfm` "
+                                               f"wrote, e.g. {d / 'sfm_train.mat'}")
+    with pytest.raises(CmrError, match="is a folder, not a SfM file"):
+        A.read_sfm(d)
