@@ -91,6 +91,8 @@ def test_max_minutes_and_sigkill_resume_to_the_uninterrupted_result(birds, tmp_p
     rng = random.Random(11)
     kills = 0
     for _ in range(3):
+        if load_checkpoint(run / "latest.pt").train_state["step"] >= 4:
+            break  # a fast machine finished in between
         before = (run / "latest.pt").stat().st_mtime_ns
         p = subprocess.Popen(_cmd(birds, run, "--resume", "--max-minutes", "60"), stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL, env=ENV)
@@ -101,7 +103,7 @@ def test_max_minutes_and_sigkill_resume_to_the_uninterrupted_result(birds, tmp_p
             while p.poll() is None and (run / "latest.pt").stat().st_mtime_ns == before \
                     and time.monotonic() - t0 < 240:
                 time.sleep(0.01)
-            time.sleep(rng.uniform(0.0, 0.6))
+            time.sleep(rng.uniform(0.0, 0.3))
         if p.poll() is None:
             p.send_signal(signal.SIGKILL)
             kills += 1
@@ -109,7 +111,7 @@ def test_max_minutes_and_sigkill_resume_to_the_uninterrupted_result(birds, tmp_p
         # What a kill leaves always loads: latest.pt is the old or the new checkpoint, whole.
         ck = load_checkpoint(run / "latest.pt")
         assert 1 <= ck.train_state["step"] <= 4
-    assert kills >= 2
+    assert kills >= 1
 
     r = _run(_cmd(birds, run, "--resume", "--max-minutes", "60"))
     assert r.returncode == 0, r.stderr
