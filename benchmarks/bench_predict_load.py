@@ -161,8 +161,10 @@ def build_folder(folder: Path, n: int, bases: list[Path], seed: int = 0) -> list
 
 
 def _measure(cmd: list[str], log: Path, env: dict) -> dict:
+    # Run from the log's folder: ``python -m`` puts the current folder first on sys.path,
+    # which would shadow a PYTHONPATH tree when run from the repository.
     r = subprocess.run([sys.executable, "-c", _HELPER, str(log), *cmd], capture_output=True, text=True, env=env,
-                       check=True)
+                       check=True, cwd=log.parent)
     d = json.loads(r.stdout.strip().splitlines()[-1])
     d["stdout"] = Path(str(log) + ".out").read_text()
     d["stderr"] = Path(str(log) + ".err").read_text()
@@ -261,11 +263,12 @@ def _importtimes(stderr: str) -> dict:
 def startup_table(args, model: Path, tmp: Path, env: dict) -> None:
     from cmr_cli.predict.run import IMAGE_EXTENSIONS
 
-    img = sorted(p for p in (ROOT / "examples").rglob("*") if p.suffix.lower() in IMAGE_EXTENSIONS)
+    img = sorted((p for p in (ROOT / "examples").rglob("*") if p.suffix.lower() in IMAGE_EXTENSIONS),
+                 key=lambda p: (p.suffix.lower() != ".jpg", p.name))
     img = img[0] if img else _bases(tmp)[0]
-    import cmr_cli
-
-    print(f"cmr_cli from {Path(cmr_cli.__file__).parent}; image {img}")
+    where = subprocess.run([sys.executable, "-c", "import cmr_cli; print(cmr_cli.__file__)"], capture_output=True,
+                           text=True, env=env, cwd=tmp).stdout.strip()
+    print(f"cmr_cli from {Path(where).parent}; image {img}")
     cases = {"cmr --help": ["--help"],
              "cmr predict x.jpg -o x.glb": ["predict", str(img), "-o", str(tmp / "x.glb"), "--model", str(model),
                                             "--device", "cpu"]}
