@@ -31,7 +31,6 @@ from functools import lru_cache
 import sys
 
 import numpy as np
-import scipy.sparse as sp
 
 __all__ = [
     "icosphere", "SymmetricMesh", "symmetric_icosphere", "symmetric_mesh", "expand_free",
@@ -214,8 +213,10 @@ def symmetric_icosphere(level: int = 3) -> SymmetricMesh:
 
 # --------------------------------------------------------------------------- Laplacian
 
-def cotangent_weights(verts: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+def cotangent_weights(verts: np.ndarray, faces: np.ndarray) -> "sp.csr_matrix":
     """Symmetric ``(V, V)`` matrix of cotangent weights ``w_ij = (cot a + cot b) / 2``."""
+    import scipy.sparse as sp
+
     v = np.asarray(verts, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     rows, cols, vals = [], [], []
@@ -233,12 +234,14 @@ def cotangent_weights(verts: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
     return W.tocsr()
 
 
-def cotangent_laplacian(verts: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+def cotangent_laplacian(verts: np.ndarray, faces: np.ndarray) -> "sp.csr_matrix":
     """Row-normalised cotangent Laplacian ``L = I - D^-1 W`` as a ``(V, V)`` CSR matrix.
 
     ``(L V)_i = v_i - sum_j w_ij v_j / sum_j w_ij``: zero on a flat patch, the mean
     curvature normal direction on a curved one. Rows sum to zero.
     """
+    import scipy.sparse as sp
+
     W = cotangent_weights(verts, faces)
     d = np.asarray(W.sum(axis=1)).ravel()
     d = np.where(np.abs(d) < 1e-12, 1.0, d)

@@ -198,3 +198,19 @@ def test_resolve_image_path(tmp_path):
         msg = str(e.value)
         assert what in msg, msg
         assert "train.mat" in msg and "image 5" in msg
+
+
+def test_rgba_blend_in_bands_equals_one_pass():
+    """A tall RGBA image is blended onto white in bands of rows; the result is the same as
+    blending it in one pass."""
+    import numpy as np
+    from PIL import Image
+
+    from cmr_cli.data.images import to_rgb_array
+
+    rng = np.random.default_rng(0)
+    a = rng.integers(0, 256, size=(4000, 300, 4), dtype=np.uint8)  # 1 MiB / 300 px -> 2 bands
+    f = a.astype(np.float32)
+    alpha = f[..., 3:4] / 255.0
+    want = np.clip(f[..., :3] * alpha + 255.0 * (1.0 - alpha) + 0.5, 0, 255).astype(np.uint8)
+    assert np.array_equal(to_rgb_array(Image.fromarray(a, "RGBA")), want)

@@ -143,10 +143,16 @@ def to_rgb_array(im: Image.Image) -> np.ndarray:
         im = im.convert("RGBA")
         mode = im.mode
     if mode == "RGBA":
-        a = np.asarray(im, dtype=np.float32)
-        alpha = a[..., 3:4] / 255.0
-        rgb = a[..., :3] * alpha + 255.0 * (1.0 - alpha)
-        return np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
+        # Blend onto white in bands of rows, so a large image needs little float memory.
+        src = np.asarray(im, dtype=np.uint8)
+        out = np.empty(src.shape[:2] + (3,), np.uint8)
+        step = max(1, (1 << 20) // max(1, src.shape[1]))
+        for r in range(0, src.shape[0], step):
+            a = src[r:r + step].astype(np.float32)
+            alpha = a[..., 3:4] / 255.0
+            rgb = a[..., :3] * alpha + 255.0 * (1.0 - alpha)
+            out[r:r + step] = np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
+        return out
     if mode in ("L", "1"):
         g = np.asarray(im.convert("L"), dtype=np.uint8)
         return np.repeat(g[..., None], 3, axis=2)
