@@ -384,3 +384,228 @@ def test_prediction_json_names_the_npz(tmp_path, capsys):
     assert main(["export", str(js2), "-o", str(tmp_path / "c.glb")]) == 1
     one_line_error(capsys, "not the mesh", "PRED.npz")
     assert npz.is_file() and not (tmp_path / "c.glb").exists()
+
+
+# --------------------------------------------------------------------------- review fixes
+
+def glb_accessor(doc, binary, name: str) -> np.ndarray:
+    """The first primitive's ``name`` attribute (POSITION, TEXCOORD_0, ...) as float32 rows."""
+    acc = doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"][name]]
+    view = doc["bufferViews"][acc["bufferView"]]
+    width = {"VEC2": 2, "VEC3": 3}[acc["type"]]
+    arr = np.frombuffer(binary, np.float32, acc["count"] * width, view.get("byteOffset", 0) + acc.get("byteOffset", 0))
+    return arr.reshape(-1, width)
+
+
+def glb_texture_size(doc, binary) -> tuple[int, int]:
+    import io
+
+    from PIL import Image
+
+    view = doc["bufferViews"][doc["images"][0]["bufferView"]]
+    start = view.get("byteOffset", 0)
+    return Image.open(io.BytesIO(binary[start:start + view["byteLength"]])).size
+
+
+def test_obj_export_never_replaces_the_photo_or_other_users_files(ckpt, tmp_path, monkeypatch, capsys):
+    """`cmr predict bird.png -o bird.npz; cmr export bird.npz -o bird.obj` must not turn the
+    photo bird.png into the texture atlas; nor may the implied .mtl / .png replace any
+    file an earlier export of that name did not write (unless --force, never the photo)."""
+    from PIL import Image
+
+    from cmr_cli.predict.result import save_prediction
+
+    monkeypatch.chdir(tmp_path)
+    pred = make_prediction()
+    pred.source = "bird.png"  # as cmr predict records `cmr predict bird.png`
+    save_prediction(pred, Path("bird.npz"))
+    Image.new("RGB", (40, 30), (200, 10, 10)).save("bird.png")
+    photo = Path("bird.png").read_bytes()
+    for extra in ([], ["--force"]):
+        assert main(["export", "bird.npz", "-o", "bird.obj", "--atlas-size", "64", *extra]) == 1
+        one_line_error(capsys, "bird.png", "the image the prediction came from")
+        assert Path("bird.png").read_bytes() == photo
+        assert not Path("bird.obj").exists() and not Path("bird.mtl").exists()
+    # The prediction in a sub-folder, the photo in the current folder (where predict ran).
+    Path("preds").mkdir()
+    save_prediction(pred, Path("preds/bird.npz"))
+    assert main(["export", "preds/bird.npz", "-o", "bird.obj", "--atlas-size", "64", "--force"]) == 1
+    one_line_error(capsys, "the image the prediction came from")
+    assert Path("bird.png").read_bytes() == photo
+    # Another user file: a picture pic.png, a material notes.mtl.
+    Image.new("RGB", (8, 8), (0, 90, 0)).save("pic.png")
+    pic = Path("pic.png").read_bytes()
+    assert main(["export", "bird.npz", "-o", "pic.obj", "--atlas-size", "64"]) == 1
+    one_line_error(capsys, "pic.png", "no earlier export of pic.obj", "--force")
+    assert Path("pic.png").read_bytes() == pic and not Path("pic.obj").exists()
+    Path("notes.mtl").write_text("newmtl mine\nKd 1 0 0\n")
+    assert main(["export", "bird.npz", "-o", "notes.obj", "--no-texture"]) == 1
+    one_line_error(capsys, "notes.mtl")
+    assert Path("notes.mtl").read_text() == "newmtl mine\nKd 1 0 0\n"
+    assert main(["export", "bird.npz", "-o", "notes.obj", "--no-texture", "--force"]) == 0  # asked for
+    assert Path("notes.mtl").read_text().startswith("# cmr")
+    capsys.readouterr()
+    # Re-exporting over an earlier export of the same name is fine (its .mtl names its .png) ...
+    assert main(["export", "bird.npz", "-o", "out/a.obj", "--atlas-size", "64"]) == 0
+    assert main(["export", "bird.npz", "-o", "out/a.obj", "--atlas-size", "32"]) == 0
+    assert Image.open("out/a.png").size == (32, 32)
+    # ... but an untextured one's .mtl names no .png: a picture put there later is the user's.
+    assert main(["export", "bird.npz", "-o", "out/c.obj", "--no-texture"]) == 0
+    Image.new("RGB", (8, 8)).save("out/c.png")
+    c = Path("out/c.png").read_bytes()
+    assert main(["export", "bird.npz", "-o", "out/c.obj", "--atlas-size", "64"]) == 1
+    one_line_error(capsys, "c.png")
+    assert Path("out/c.png").read_bytes() == c
+    # The mean shape's OBJ (a .mtl beside it) follows the same rule.
+    Path("mean.mtl").write_text("user's\n")
+    assert main(["export", str(ckpt[1]), "--mean-shape", "-o", "mean.obj"]) == 1
+    one_line_error(capsys, "mean.mtl")
+    assert Path("mean.mtl").read_text() == "user's\n" and not Path("mean.obj").exists()
+
+
+def test_prediction_json_resolves_from_its_own_folder(tmp_path, monkeypatch, capsys):
+    """`cmr predict ... -o out/bird.npz --json out/bird.json` records "out/bird.npz" (the
+    path as given); exported from another folder holding another out/bird.npz, the JSON's
+    own prediction is the one converted, and a prediction that is not the one the JSON
+    describes is refused."""
+    from cmr_cli.predict.result import save_prediction, write_prediction_json
+
+    a = make_prediction()
+    b = make_prediction()
+    b.source, b.verts, b.cam = "other.jpg", b.verts * 1.3, b.cam + np.float32(0.01)
+    (tmp_path / "out").mkdir()
+    save_prediction(a, tmp_path / "out" / "bird.npz")
+    js = write_prediction_json(a, tmp_path / "out" / "bird.json", {"mesh": "out/bird.npz"})
+    (tmp_path / "other" / "out").mkdir(parents=True)
+    save_prediction(b, tmp_path / "other" / "out" / "bird.npz")  # what the current folder would find
+    monkeypatch.chdir(tmp_path / "other")
+    assert main(["export", str(js), "-o", "a.glb", "--no-texture"]) == 0
+    _, pos = glb_positions(tmp_path / "other" / "a.glb")
+    assert np.allclose(pos, canonical_to_gltf(a.verts), atol=1e-6)
+    # From the folder cmr predict ran in: "out/bird.npz" is not out/out/bird.npz; found beside the JSON.
+    monkeypatch.chdir(tmp_path)
+    assert main(["export", "out/bird.json", "-o", "b.glb", "--no-texture"]) == 0
+    assert np.allclose(glb_positions(tmp_path / "b.glb")[1], canonical_to_gltf(a.verts), atol=1e-6)
+    # Only a different prediction where the JSON points: refused, naming the JSON.
+    js2 = write_prediction_json(a, tmp_path / "other" / "x.json", {"mesh": "out/bird.npz"})
+    monkeypatch.chdir(tmp_path / "other")
+    capsys.readouterr()
+    assert main(["export", str(js2), "-o", "c.glb", "--no-texture"]) == 1
+    one_line_error(capsys, "x.json", "not the prediction this JSON describes", "source")
+    # Same source, another camera: refused too.
+    c = make_prediction()
+    c.cam = c.cam.copy()
+    c.cam[0] += 1e-3
+    save_prediction(c, tmp_path / "other" / "c.npz")
+    js3 = write_prediction_json(a, tmp_path / "other" / "c.json", {"mesh": str(tmp_path / "other" / "c.npz")})
+    assert main(["export", str(js3), "-o", "c.glb", "--no-texture"]) == 1
+    one_line_error(capsys, "camera")
+    assert not (tmp_path / "other" / "c.glb").exists()
+
+
+def test_shape_view_rotation_looks_from_above():
+    """The shape-space figure's view: from the object's right side (canonical -X), head
+    (-Y) to the right, back (+Z) up, and from above: the direction to the viewer has
+    canonical z = sin(elevation) > 0 (it was -sin: the birds were seen from below)."""
+    from cmr_cli.export.shapes import shape_view_rotation
+
+    for a in (-40.0, 0.0, 30.0):
+        for e in (10.0, 25.0, 60.0):
+            R = shape_view_rotation(a, e)
+            assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+            to_viewer, up, right = R.T @ [0, 0, -1], R.T @ [0, -1, 0], R.T @ [1, 0, 0]
+            assert np.isclose(to_viewer[2], np.sin(np.deg2rad(e))) and to_viewer[2] > 0
+            assert up[2] > 0 and np.isclose(right[2], 0)  # back up; the horizon stays level
+            assert np.isclose(right[1], -np.cos(np.deg2rad(a)))  # head (-Y) to the right
+            assert (to_viewer[1] < 0) == (a < 0)  # negative azimuth: head towards the viewer
+            assert to_viewer[0] < 0  # the object's right side (+X is right -> left)
+    assert (shape_view_rotation().T @ [0, 0, -1])[2] > 0  # the default view too
+    R0 = shape_view_rotation(0, 0)
+    assert np.allclose(R0.T @ [0, 0, -1], [-1, 0, 0]) and np.allclose(R0.T @ [0, -1, 0], [0, 0, 1])
+
+
+def test_shape_renders_put_the_back_up_and_the_head_right():
+    """render_shapes draws the view's y downwards: a dorsal (+Z) bump is at the top of
+    the render, a head (-Y) bump on the right."""
+    from cmr_cli.export.shapes import shape_view_rotation
+
+    sm = symmetric_icosphere(2)
+    v = np.asarray(sm.verts, np.float64)
+
+    def bump(d):
+        return v + np.maximum(v @ np.asarray(d, float) - 0.7, 0)[:, None] * 4 * np.asarray(d, float)
+
+    for d, axis, sign in (([0, 0, 1], 0, -1), ([0, -1, 0], 1, +1)):
+        img = render_shapes(bump(d)[None], sm.faces, size=64, rotation=shape_view_rotation(0, 0))[0]
+        rows, cols = np.nonzero((img < 250).any(axis=2))
+        coord = (rows, cols)[axis]
+        mid = (coord.min() + coord.max()) / 2  # the bump pulls the extent, the body the mass
+        assert sign * (mid - coord.mean()) > 2, (d, mid, coord.mean())
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--grid-size", "0"], "--grid-size"), (["--grid-size", "-3"], "--grid-size"),
+    (["--grid-size", "4096"], "--grid-size"), (["--range", "inf"], "--range"), (["--range", "nan"], "--range"),
+    (["--range", "0"], "--range"), (["--range", "-1"], "--range"), (["--range", "1e6"], "--range"),
+    (["--steps", "1"], "--steps"), (["--steps", "100000"], "--steps"), (["--modes", "0"], "--modes"),
+    (["--modes", "500"], "--modes"), (["--max-images", "0"], "--max-images"), (["--batch-size", "0"], "--batch-size"),
+    (["--steps", "50", "--modes", "20", "--grid-size", "2048"], "shape_space.png would be"),
+])
+def test_shape_space_bad_numbers_fail_before_any_work(ckpt, birds, tmp_path, capsys, monkeypatch, args, needle):
+    import cmr_cli.commands.export as ex
+
+    net, path = ckpt
+
+    def no_work(*a, **k):
+        raise AssertionError("the model was loaded before the options were checked")
+
+    monkeypatch.setattr(ex, "_load_net", no_work)
+    out = tmp_path / "s"
+    assert main(["export", str(path), "--shape-space", str(birds), "-o", str(out), "--device", "cpu", *args]) == 1
+    one_line_error(capsys, needle)
+    assert not out.exists()
+
+
+def test_shape_space_obj_keeps_a_users_mtl(ckpt, birds, tmp_path, capsys):
+    net, path = ckpt
+    out = tmp_path / "s"
+    out.mkdir()
+    (out / "centre.mtl").write_text("mine\n")
+    assert main(["export", str(path), "--shape-space", str(birds), "-o", str(out), "--format", "obj"]) == 1
+    one_line_error(capsys, "centre.mtl")
+    assert sorted(p.name for p in out.iterdir()) == ["centre.mtl"]
+
+
+def test_mode_steps_refuses_infinite_range():
+    for bad in (float("inf"), float("nan"), 0.0, -2.0):
+        with pytest.raises(CmrError, match="range"):
+            mode_steps(5, bad)
+
+
+def test_export_of_a_saved_prediction_is_what_predict_writes(ckpt, tmp_path, capsys):
+    """`cmr predict IMG -o a.glb` == `cmr predict IMG -o a.npz; cmr export a.npz -o b.glb`:
+    no keypoint markers and the atlas side predict picks (this model's UV width 16 -> 256,
+    not 1024); --markers / --atlas-size still change them."""
+    from PIL import Image
+
+    net, path = ckpt
+    rng = np.random.default_rng(3)
+    img = tmp_path / "photo.png"
+    Image.fromarray(rng.integers(0, 255, (50, 60, 3), dtype=np.uint8)).save(img)
+    common = ["--model", str(path), "--device", "cpu"]
+    assert main(["predict", str(img), "-o", str(tmp_path / "a.glb"), *common]) == 0
+    assert main(["predict", str(img), "-o", str(tmp_path / "a.npz"), *common]) == 0
+    assert main(["export", str(tmp_path / "a.npz"), "-o", str(tmp_path / "b.glb")]) == 0
+    assert "256 px texture" in capsys.readouterr().out
+    (da, ba), (db, bb) = read_glb(tmp_path / "a.glb"), read_glb(tmp_path / "b.glb")
+    assert len(da["meshes"]) == len(db["meshes"]) == 1  # no marker meshes
+    for attr in ("POSITION", "TEXCOORD_0"):
+        assert np.array_equal(glb_accessor(da, ba, attr), glb_accessor(db, bb, attr)), attr
+    assert glb_texture_size(da, ba) == glb_texture_size(db, bb) == (256, 256)
+    assert [n.get("name") for n in da["nodes"]] == [n.get("name") for n in db["nodes"]]
+    assert (tmp_path / "a.glb").read_bytes() == (tmp_path / "b.glb").read_bytes()
+    # The flags still change them.
+    assert main(["export", str(tmp_path / "a.npz"), "-o", str(tmp_path / "c.glb"), "--markers",
+                 "--atlas-size", "128"]) == 0
+    dc, bc = read_glb(tmp_path / "c.glb")
+    assert len(dc["meshes"]) > 1 and glb_texture_size(dc, bc) == (128, 128)

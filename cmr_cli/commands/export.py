@@ -11,17 +11,23 @@ from a saved prediction.
   ``OUTDIR/shape_space.png`` (a grid of renders), ``shape_space.json`` (the figures and
   files) and ``shape_space.npz`` (centre, modes, sigma).
 - ``cmr export PRED.npz -o OUT.glb|.obj|.ply`` -- a prediction saved by ``cmr predict``
-  (:func:`cmr_cli.predict.result.prediction_mesh`: xatlas atlas, baked texture); a
-  ``cmr predict --json`` file works too when the mesh it names is such an ``.npz`` (the
-  JSON alone holds no mesh).
+  (:func:`cmr_cli.predict.result.prediction_mesh`: xatlas atlas, baked texture), by
+  default the mesh ``cmr predict -o OUT`` writes (no keypoint markers; the atlas side
+  :attr:`~cmr_cli.predict.predictor.Predictor.auto_atlas_size` picks); a ``cmr predict
+  --json`` file works too when the mesh it names is such an ``.npz`` (the JSON alone holds
+  no mesh): a relative name is looked up from the JSON's folder first, and the ``.npz``
+  must be the prediction the JSON describes (same source and camera).
 
-Every file is written atomically; the output extension, the checkpoint and the
-collection's category are checked before any work is done.
+Every file is written atomically; the output extension, the checkpoint, the collection's
+category and the ``--shape-space`` numbers are checked before any work is done. An OBJ's
+implied ``.mtl`` / ``.png`` never replace the input or the prediction's source image, nor
+(without ``--force``) any existing file that no earlier export of the same name wrote.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Optional
 
@@ -35,14 +41,34 @@ def _mesh_kw(path: Path, markers: bool) -> dict:
     return {"markers": markers} if path.suffix.lower() == ".glb" else {}
 
 
-def _check_outputs(output: Path, source: Path, textured: bool) -> list[Path]:
+def _same_file(a: Path, b: Path) -> bool:
+    """Whether ``a`` and ``b`` are one file (the same path, or linked); False if either is missing."""
+    try:
+        return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
+    except (OSError, RuntimeError, ValueError):
+        return False
+
+
+def _check_outputs(output: Path, inputs, textured: bool, force: bool = False) -> list[Path]:
+    """The files writing ``output`` creates (:func:`cmr_cli.export.output_files`), after
+    refusing (CmrError) any that is one of ``inputs`` (``(path, what)`` pairs: the input
+    file, a prediction's source image), even with ``force``; and, unless ``force``, any
+    file besides ``output`` (an OBJ's ``.mtl`` / ``.png``) that exists and is not from an
+    earlier export of the same name (:func:`cmr_cli.export.writers.foreign_companions`):
+    the user named only ``output``."""
     from ..export import output_files
+    from ..export.writers import foreign_companions
 
     files = output_files(output, textured)  # raises on an unknown extension
-    src = source.resolve()
     for p in files:
-        if p.resolve() == src:
-            raise CmrError("the output would overwrite the input", p)
+        for path, what in inputs:
+            if path is not None and _same_file(p, Path(path)):
+                extra = "" if p == files[0] else f" (writing {output.name} also writes {p.name})"
+                raise CmrError(f"the output would overwrite {what}{extra}; choose another -o name", p)
+    if not force:
+        for p in foreign_companions(output, textured):
+            raise CmrError(f"writing {output.name} would also replace this existing file, which no earlier export of "
+                           f"{output.name} wrote: choose another -o name (or --force to replace it)", p)
     return files
 
 
@@ -56,12 +82,13 @@ def _load_net(checkpoint: Path, device: str):
     return net, ck, dev, names
 
 
-def _export_mean_shape(checkpoint: Path, output: Path, device: str, markers: bool, frame: str) -> None:
+def _export_mean_shape(checkpoint: Path, output: Path, device: str, markers: bool, frame: str,
+                       force: bool = False) -> None:
     from ..export import export_mesh
     from ..export.shapes import mean_shape_mesh, model_mean_shape
     from ..ui import console
 
-    _check_outputs(output, checkpoint, textured=False)
+    _check_outputs(output, [(checkpoint, "the checkpoint")], textured=False, force=force)
     net, ck, _, names = _load_net(checkpoint, device)
     ms = model_mean_shape(net, names, ck.category.get("name", ""))
     written = export_mesh(mean_shape_mesh(ms), output, frame=frame, **_mesh_kw(output, markers))
@@ -100,9 +127,43 @@ def _step_name(mode: int, k: float, ext: str) -> str:
     return f"mode{mode + 1}_{k:+.1f}sd{ext}"
 
 
+#: Limits of ``--shape-space``'s numbers (checked before any work).
+MAX_MODES = 20
+MAX_STEPS = 50
+MAX_RANGE = 10.0
+MAX_GRID_SIZE = 2048
+MAX_FIGURE_PIXELS = 64_000_000
+
+
+def check_shape_space_options(modes: int, steps: int, extent: float, grid_size: int, batch_size: int = 1,
+                              max_images: Optional[int] = None) -> None:
+    """Refuse (one-line CmrError) ``--shape-space`` numbers out of range: ``1 <= modes <=
+    MAX_MODES``, ``2 <= steps <= MAX_STEPS``, a finite ``0 < range <= MAX_RANGE``,
+    ``1 <= grid_size <= MAX_GRID_SIZE``, a figure of at most ``MAX_FIGURE_PIXELS``,
+    ``batch_size >= 1`` and ``max_images >= 1`` when given."""
+    if not 1 <= modes <= MAX_MODES:
+        raise CmrError(f"--modes must be between 1 and {MAX_MODES}, got {modes}")
+    if not 2 <= steps <= MAX_STEPS:
+        raise CmrError(f"--steps must be between 2 and {MAX_STEPS}, got {steps}")
+    if not (np.isfinite(extent) and 0 < extent <= MAX_RANGE):
+        raise CmrError(f"--range must be a number of standard deviations above 0 and at most {MAX_RANGE:g}, "
+                       f"got {extent}")
+    if not 1 <= grid_size <= MAX_GRID_SIZE:
+        raise CmrError(f"--grid-size must be between 1 and {MAX_GRID_SIZE} pixels, got {grid_size}")
+    w, h = 120 + steps * grid_size, 54 + modes * grid_size
+    if w * h > MAX_FIGURE_PIXELS:
+        raise CmrError(f"shape_space.png would be {w} x {h} pixels (at most {MAX_FIGURE_PIXELS // 1_000_000} "
+                       "million): lower --grid-size, --steps or --modes")
+    if batch_size < 1:
+        raise CmrError(f"--batch-size must be at least 1, got {batch_size}")
+    if max_images is not None and max_images < 1:
+        raise CmrError(f"--max-images must be at least 1, got {max_images}")
+
+
 def _export_shape_space(checkpoint: Path, collection: Path, outdir: Path, split: str, images: Optional[Path],
                         modes: int, steps: int, extent: float, fmt: str, device: str, batch_size: int,
-                        max_images: Optional[int], markers: bool, frame: str, grid_size: int) -> None:
+                        max_images: Optional[int], markers: bool, frame: str, grid_size: int,
+                        force: bool = False) -> None:
     from ..export import EXPORT_FORMATS, TexturedMesh, export_mesh
     from ..export.shapes import mode_steps, predict_deformations, render_shape_grid, shape_pca
     from ..ui import console, progress
@@ -111,16 +172,17 @@ def _export_shape_space(checkpoint: Path, collection: Path, outdir: Path, split:
     ext = "." + fmt.lower().lstrip(".")
     if ext not in EXPORT_FORMATS:
         raise CmrError(f"unknown mesh format {fmt!r}: use " + ", ".join(e[1:] for e in EXPORT_FORMATS))
-    if modes < 1:
-        raise CmrError(f"--modes must be at least 1, got {modes}")
-    if batch_size < 1:
-        raise CmrError(f"--batch-size must be at least 1, got {batch_size}")
+    check_shape_space_options(modes, steps, extent, grid_size, batch_size, max_images)
     ks = mode_steps(steps, extent)
     if outdir.exists() and not outdir.is_dir():
         raise CmrError("is a file; the shape space needs an output folder", outdir)
+    planned = [f"centre{ext}"] + [_step_name(m, k, ext) for m in range(modes) for k in ks if abs(k) >= 1e-12]
+    for name in planned:
+        _check_outputs(outdir / name, [(checkpoint, "the checkpoint"), (collection, "the collection")],
+                       textured=False, force=force)
     net, ck, dev, names = _load_net(checkpoint, device)
     ds, files = _collection_dataset(collection, split, images, ck, checkpoint)
-    n = len(ds) if max_images is None else min(len(ds), max(int(max_images), 0))
+    n = len(ds) if max_images is None else min(len(ds), int(max_images))
     if n < modes + 1:
         raise CmrError(f"{modes} modes need the deformations of at least {modes + 1} images; "
                        f"the collection gives {n}", files.annotations)
@@ -185,11 +247,12 @@ def _export_shape_space(checkpoint: Path, collection: Path, outdir: Path, split:
                   f"look at {png}", highlight=False)
 
 
-def _prediction_file(source: Path) -> Path:
-    """The ``.npz`` behind ``source``: itself, or for a ``cmr predict --json`` file the
-    prediction it names under ``files.mesh`` (as written, else beside the JSON)."""
-    if source.suffix.lower() != ".json":
-        return source
+def _prediction_json(source: Path) -> tuple[dict, list[Path]]:
+    """A ``cmr predict --json`` file's contents and where the prediction ``.npz`` it
+    names under ``files.mesh`` may be, in order: relative to the JSON's folder, then the
+    name alone beside the JSON, then (``cmr predict`` writes the path as it was given)
+    relative to the current folder; an absolute path as it is, then its name beside the
+    JSON. Only existing files are listed."""
     try:
         doc = json.loads(source.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -201,26 +264,104 @@ def _prediction_file(source: Path) -> Path:
         raise CmrError("the JSON holds the camera and keypoints, not the mesh"
                        + (f" (its mesh went to {mesh})" if isinstance(mesh, str) else "")
                        + ": save the prediction itself with `cmr predict IMAGE -o PRED.npz` and export that", source)
-    for cand in (Path(mesh), source.parent / Path(mesh).name):
-        if cand.is_file():
-            return cand
-    raise CmrError(f"the prediction it names ({mesh}) is not there", source)
+    m = Path(mesh)
+    cands = [m, source.parent / m.name] if m.is_absolute() else [source.parent / m, source.parent / m.name, m]
+    out, seen = [], set()
+    for c in cands:
+        key = os.path.abspath(c)
+        if key not in seen and c.is_file():
+            seen.add(key)
+            out.append(c)
+    if not out:
+        raise CmrError(f"the prediction it names ({mesh}) is not there (looked in the JSON's folder"
+                       + ("" if m.is_absolute() else " and the current folder") + ")", source)
+    return doc, out
 
 
-def _export_prediction(source: Path, output: Path, atlas_size: int, texture: bool, markers: bool, frame: str) -> None:
+def _json_mismatch(doc: dict, pred) -> Optional[str]:
+    """Why ``pred`` is not the prediction the JSON ``doc`` describes (its source, its
+    camera within 1e-6, its vertex count), or None when it is."""
+    if doc.get("source") != pred.source:
+        return f"its source is {pred.source!r}, the JSON's {doc.get('source')!r}"
+    try:
+        cam = doc["camera"]
+        want = np.array([cam["scale"], *cam["translation"], *cam["quaternion_wxyz"]], np.float64)
+    except (KeyError, TypeError, ValueError):
+        return "the JSON has no camera to check it against"
+    if want.shape != (7,) or not np.all(np.abs(want - np.asarray(pred.cam, np.float64)) <= 1e-6):
+        return "its camera differs from the JSON's"
+    if "num_verts" in doc and doc["num_verts"] != pred.num_verts:
+        return f"it has {pred.num_verts} vertices, the JSON {doc['num_verts']}"
+    return None
+
+
+def _load_source(source: Path):
+    """``(npz, prediction, json doc | None)`` for a prediction ``.npz`` or the ``cmr predict
+    --json`` file naming one (checked to be the prediction that JSON describes)."""
+    from ..predict.result import load_prediction
+
+    if source.suffix.lower() != ".json":
+        return source, load_prediction(source), None
+    doc, cands = _prediction_json(source)
+    first = None
+    for c in cands:
+        try:
+            pred = load_prediction(c)
+        except CmrError as e:
+            first = first or str(e)
+            continue
+        why = _json_mismatch(doc, pred)
+        if why is None:
+            return c, pred, doc
+        first = first or f"{c} is not the prediction this JSON describes ({why})"
+    raise CmrError(first + (f" (nor is any other of {', '.join(map(str, cands[1:]))})" if len(cands) > 1 else ""),
+                   source)
+
+
+def _source_images(npz: Path, pred, doc: Optional[dict]) -> list[Path]:
+    """Where the image a prediction came from may be: its ``source`` as written, beside
+    the prediction file, and the JSON's ``files.image``."""
+    names = [pred.source] if pred.source else []
+    files = doc.get("files") if isinstance(doc, dict) else None
+    if isinstance(files, dict) and isinstance(files.get("image"), str):
+        names.append(files["image"])
+    out = []
+    for n in names:
+        p = Path(n)
+        out += [p] if p.is_absolute() else [p, npz.parent / p, npz.parent / p.name]
+    return out
+
+
+def _auto_atlas_size(pred) -> int:
+    """The atlas side ``cmr predict`` picks for the model that made ``pred`` (its UV
+    image's width is the model's): :attr:`cmr_cli.predict.predictor.Predictor.auto_atlas_size`."""
+    from types import SimpleNamespace
+
+    from ..predict.predictor import Predictor
+
+    H, W = (int(v) for v in np.shape(pred.uv_image)[1:3])
+    model = SimpleNamespace(net=SimpleNamespace(cfg=SimpleNamespace(uv_height=H, uv_width=W)))
+    return int(Predictor.auto_atlas_size.fget(model))
+
+
+def _export_prediction(source: Path, output: Path, atlas_size: int, texture: bool, markers: bool, frame: str,
+                       force: bool = False) -> None:
     from ..export import export_mesh
-    from ..predict.result import load_prediction, prediction_mesh
+    from ..predict.result import prediction_mesh
     from ..ui import console
 
-    _check_outputs(output, source, textured=texture)
-    source = _prediction_file(source)
-    _check_outputs(output, source, textured=texture)
-    if atlas_size < 16 or atlas_size > 8192:
-        raise CmrError(f"--atlas-size must be between 16 and 8192, got {atlas_size}")
-    pred = load_prediction(source)
+    _check_outputs(output, [(source, "the input")], textured=texture, force=True)  # the rest once it is loaded
+    if atlas_size != 0 and not 16 <= atlas_size <= 8192:
+        raise CmrError(f"--atlas-size must be between 16 and 8192 (0: as cmr predict picks it), got {atlas_size}")
+    npz, pred, doc = _load_source(source)
+    _check_outputs(output, [(source, "the input"), (npz, "the prediction file")]
+                   + [(p, "the image the prediction came from") for p in _source_images(npz, pred, doc)],
+                   textured=texture, force=force)
+    if texture and atlas_size == 0:
+        atlas_size = _auto_atlas_size(pred)
     tm = prediction_mesh(pred, atlas_size, "predicted" if texture else "none")
     written = export_mesh(tm, output, frame=frame, **_mesh_kw(output, markers))
-    console.print(f"{pred.source or source.name}: {pred.num_verts} vertices, {len(pred.faces)} faces"
+    console.print(f"{pred.source or npz.name}: {pred.num_verts} vertices, {len(pred.faces)} faces"
                   + (f", {atlas_size} px texture" if texture else ", untextured"), highlight=False)
     for p in written:
         console.print(f"wrote {p}", highlight=False)
@@ -243,16 +384,24 @@ def export(
     steps: int = typer.Option(5, "--steps", help="Meshes per mode, from -range to +range standard deviations."),
     extent: float = typer.Option(2.0, "--range", help="Largest multiple of the standard deviation along a mode."),
     fmt: str = typer.Option("glb", "--format", help="Shape-space mesh format: glb, obj or ply."),
-    markers: bool = typer.Option(True, "--markers/--no-markers",
-                                 help="GLB: small marker meshes at the keypoint nodes."),
-    atlas_size: int = typer.Option(1024, "--atlas-size", help="Prediction export: texture atlas side in pixels."),
+    markers: Optional[bool] = typer.Option(None, "--markers/--no-markers",
+                                           help="GLB: small marker meshes at the keypoint nodes (default: on for "
+                                                "--mean-shape and --shape-space; off for a prediction, as cmr "
+                                                "predict writes it)."),
+    atlas_size: int = typer.Option(0, "--atlas-size", help="Prediction export: texture atlas side in pixels (0: as "
+                                                           "cmr predict picks it, 4 x the model's UV width, "
+                                                           "256..1024)."),
     texture: bool = typer.Option(True, "--texture/--no-texture", help="Prediction export: bake the texture."),
     frame: str = typer.Option("gltf", "--frame", help="gltf (+Y up, head towards +Z) or canonical (the model's "
                                                       "frame, untransformed)."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
     batch_size: int = typer.Option(16, "--batch-size", help="Images per forward pass (--shape-space)."),
     max_images: Optional[int] = typer.Option(None, "--max-images", help="Use only the first N images (--shape-space)."),
-    grid_size: int = typer.Option(160, "--grid-size", help="Pixels per render in shape_space.png."),
+    grid_size: int = typer.Option(160, "--grid-size",
+                                  help=f"Pixels per render in shape_space.png (1..{MAX_GRID_SIZE})."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing .mtl / .png beside an OBJ output that no "
+                                                      "earlier export of that name wrote (never the input or the "
+                                                      "prediction's source image)."),
 ):
     """Meshes from a checkpoint (learned mean shape, learned shape space) or from a saved prediction.
 
@@ -269,15 +418,16 @@ def export(
         if mean_shape or shape_space is not None:
             raise CmrError("--mean-shape and --shape-space export from a checkpoint, not from a prediction file",
                            source)
-        _export_prediction(source, output, atlas_size, texture, markers, frame)
+        _export_prediction(source, output, atlas_size, texture, bool(markers), frame, force)
         return 0
     if mean_shape and shape_space is not None:
         raise CmrError("give one of --mean-shape (one file) and --shape-space (a folder), not both")
+    markers = True if markers is None else markers
     if mean_shape:
-        _export_mean_shape(source, output, device, markers, frame)
+        _export_mean_shape(source, output, device, markers, frame, force)
     elif shape_space is not None:
         _export_shape_space(source, shape_space, output, split, images, modes, steps, extent, fmt, device, batch_size,
-                            max_images, markers, frame, grid_size)
+                            max_images, markers, frame, grid_size, force)
     else:
         raise CmrError("say what to export from the checkpoint: --mean-shape, or --shape-space DIR", source)
     return 0

@@ -189,8 +189,8 @@ def mode_steps(steps: int, extent: float = 2.0) -> np.ndarray:
     (an odd ``steps`` includes 0, the centre)."""
     if steps < 2:
         raise CmrError(f"--steps must be at least 2, got {steps}")
-    if not extent > 0:
-        raise CmrError(f"the range must be positive, got {extent}")
+    if not (np.isfinite(extent) and extent > 0):
+        raise CmrError(f"the range must be a finite positive number, got {extent}")
     return np.linspace(-extent, extent, int(steps))
 
 
@@ -198,12 +198,16 @@ def shape_view_rotation(azimuth_deg: float = -40.0, elevation_deg: float = 25.0)
     """``(3, 3)`` rotation from the canonical frame to the view (x right, y down, z away
     from the viewer): the object seen from its right side, head to the right and back up,
     turned by ``azimuth_deg`` about its dorsal axis (negative: the head towards the viewer)
-    and looked at from ``elevation_deg`` above."""
+    and looked at from ``elevation_deg`` above (positive: the direction to the viewer,
+    ``R.T @ (0, 0, -1)`` in the canonical frame, has ``z = sin(elevation) > 0``, so the
+    back, not the belly, is seen)."""
     side = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
     a, e = np.deg2rad(azimuth_deg), np.deg2rad(elevation_deg)
     rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
     # Looking from above: tilt the view about its x axis (top of the object towards the viewer).
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(e), np.sin(e)], [0.0, -np.sin(e), np.cos(e)]])
+    # In view coordinates (y down, z away) the object's dorsal axis is -y; turning it
+    # towards the viewer (-z) by e: y' = cos(e) y - sin(e) z, z' = sin(e) y + cos(e) z.
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(e), -np.sin(e)], [0.0, np.sin(e), np.cos(e)]])
     return rx @ side @ rz
 
 

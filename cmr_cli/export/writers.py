@@ -8,7 +8,7 @@ from pathlib import Path
 from ..errors import CmrError
 from .textured import TexturedMesh
 
-__all__ = ["EXPORT_FORMATS", "export_mesh", "output_files"]
+__all__ = ["EXPORT_FORMATS", "export_mesh", "output_files", "foreign_companions"]
 
 #: Supported extensions and what each writes.
 EXPORT_FORMATS = {
@@ -36,6 +36,43 @@ def output_files(path: str | os.PathLike, textured: bool = True) -> list[Path]:
             out.append(path.with_name(path.stem + ".png"))
         return out
     return [path]
+
+
+def _head(path: Path, limit: int = 65536) -> list[str]:
+    """The first ``limit`` bytes of a text file as lines ([] if unreadable or not text)."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read(limit)
+        return data.decode("utf-8").splitlines()
+    except (OSError, UnicodeDecodeError):
+        return []
+
+
+def foreign_companions(path: str | os.PathLike, textured: bool = True) -> list[Path]:
+    """The files besides ``path`` itself that writing ``path`` would replace and that are
+    not from an earlier export of the same name: for ``bird.obj``, an existing
+    ``bird.mtl`` that cmr did not write (its first line is not ``# cmr``), and an existing
+    ``bird.png`` (textured) unless such a cmr ``bird.mtl`` names it (``map_Kd bird.png``).
+    ``[]`` for ``.glb`` / ``.ply`` (one file) and when nothing would be replaced.
+
+    The user names only ``path``; these are implied by it, so a caller should refuse to
+    replace them (e.g. the photo ``bird.png`` a prediction ``bird.npz`` came from).
+    """
+    files = output_files(path, textured)
+    if len(files) == 1:
+        return []
+    mtl = files[1]
+    png = files[2] if len(files) > 2 else None
+    out = []
+    lines = _head(mtl) if mtl.is_file() else []
+    ours = bool(lines) and lines[0].strip() == "# cmr"
+    if mtl.exists() and not ours:
+        out.append(mtl)
+    if png is not None and png.exists():
+        named = ours and any([t.strip() for t in ln.split(None, 1)] == ["map_Kd", png.name] for ln in lines)
+        if not (named and png.is_file()):
+            out.append(png)
+    return out
 
 
 def export_mesh(mesh: TexturedMesh, path: str | os.PathLike, *, frame: str = "gltf", **kw) -> list[Path]:
