@@ -200,3 +200,23 @@ def test_output_onto_an_input_is_refused_in_linear_time(tmp_path, monkeypatch):
         monkeypatch.setattr(run, name, lambda p, real=real: lookups.append(p) or real(p))
     run.check_not_inputs([tmp_path / "out" / f"i{i}.glb" for i in range(300)], ins)  # none is an input
     assert len(lookups) <= 4 * 300
+
+
+def test_obj_output_never_replaces_a_users_png_or_mtl(tmp_path, model, capsys):
+    """`cmr predict photo.jpg -o bird.obj` writes bird.mtl and bird.png beside the OBJ; an
+    unrelated bird.png or bird.mtl already there is refused and left byte-identical, while a
+    previous cmr export of the same name is replaced."""
+    img = tmp_path / "photo.jpg"
+    Image.new("RGB", (64, 64), (200, 50, 50)).save(img)
+    argv = ["predict", str(img), "-o", str(tmp_path / "bird.obj"), "--model", str(model)]
+    for name in ("bird.png", "bird.mtl"):
+        theirs = tmp_path / name
+        theirs.write_bytes(b"the user's own file")
+        assert main(argv) == 1
+        err = capsys.readouterr().err
+        assert name in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+        assert theirs.read_bytes() == b"the user's own file" and not (tmp_path / "bird.obj").exists()
+        theirs.unlink()
+    assert main(argv) == 0
+    first = (tmp_path / "bird.png").read_bytes()
+    assert main(argv) == 0 and (tmp_path / "bird.png").read_bytes() == first  # its own export: replaced

@@ -118,6 +118,13 @@ def predict(
             seen[key] = f.name
         all_outs.extend(outs)
     check_not_inputs(all_outs, inputs)  # once: linear in the number of images
+    from ..export.writers import foreign_companions
+
+    for _, o, *_rest in jobs:
+        foreign = foreign_companions(o)
+        if foreign:
+            raise CmrError(f"writing {o.name} would replace {foreign[0].name}, which cmr did not write; "
+                           "choose another output name or move that file", foreign[0])
 
     pr = Predictor.load(model, device)
     atlas_size = atlas_size or pr.auto_atlas_size
