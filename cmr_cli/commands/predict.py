@@ -121,7 +121,7 @@ def predict(
     from ..export.writers import foreign_companions
 
     for _, o, *_rest in jobs:
-        foreign = foreign_companions(o)
+        foreign = foreign_companions(o) if o.suffix.lower() == ".obj" else []
         if foreign:
             raise CmrError(f"writing {o.name} would replace {foreign[0].name}, which cmr did not write; "
                            "choose another output name or move that file", foreign[0])
