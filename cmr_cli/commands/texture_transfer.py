@@ -23,18 +23,22 @@ def texture_transfer(
     model_b: Optional[Path] = typer.Option(None, "--model-b", help="Another checkpoint for B (same category "
                                                                    "and mesh)."),
     category: Optional[str] = typer.Option(None, "--category", help="Refuse a checkpoint of any other category "
-                                                                    "(e.g. cub)."),
+                                                                    "(a built-in spec key such as cub, or the "
+                                                                    "category's name, e.g. bird)."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
     atlas_size: int = typer.Option(0, "--atlas-size", help="Side of the baked texture atlas, pixels (0: "
                                                              "4 x the model's UV width, 256..1024)."),
-    preview_size: int = typer.Option(256, "--preview-size", help="Panel size of the preview."),
+    preview_size: int = typer.Option(256, "--preview-size", help="Panel size of the preview, 32..2048 pixels."),
 ):
     """Put A's predicted texture on B's predicted shape, seen from B's predicted camera."""
     from .. import ui
     from ..predict.run import OUTPUT_FORMATS, check_not_inputs, output_files_for, write_prediction
 
+    # Every argument is checked here, before a model is loaded or a file written.
     if atlas_size != 0 and not 16 <= atlas_size <= 8192:
         raise CmrError(f"--atlas-size must be between 16 and 8192, got {atlas_size}")
+    if not 32 <= preview_size <= 2048:  # the range of cmr predict --preview-size
+        raise CmrError(f"--preview-size must be between 32 and 2048, got {preview_size}")
     stem = f"{image_a.stem}_on_{image_b.stem}"
     if output is None:
         output = Path.cwd() / f"{stem}.glb"
@@ -43,6 +47,11 @@ def texture_transfer(
     if output.suffix.lower() not in OUTPUT_FORMATS:
         raise CmrError(f"unknown output format {output.suffix or '(no extension)'!r}: use "
                        + ", ".join(OUTPUT_FORMATS), output)
+    if preview is not None and preview.is_dir():
+        raise CmrError("--preview names a folder; give a .png file", preview)
+    for p in output_files_for(output):  # the mesh, and an OBJ's .mtl / .png
+        if p.is_dir():
+            raise CmrError("an output file would replace this folder; give -o another name", p)
     outs = output_files_for(output) + ([preview] if preview else [])
     if len({str(p.resolve()) for p in outs}) < len(outs):
         raise CmrError("the preview would overwrite the mesh's own files (an OBJ writes <stem>.png): give "
@@ -57,11 +66,14 @@ def texture_transfer(
     check_compatible(pa, pb, category)
     atlas_size = atlas_size or pb.auto_atlas_size
     r = transfer_texture(pa, pb, image_a, image_b, view_size=preview_size if preview else None)
-    written = write_prediction(r.result, output, atlas_size)
-    if preview is not None:
+    panel = None
+    if preview is not None:  # rendered before any file is written
         from ..predict.views import save_png, transfer_preview
 
-        save_png(transfer_preview(r.view_a, r.view_b, r.result, pb.device), preview)
+        panel = transfer_preview(r.view_a, r.view_b, r.result, pb.device)
+    written = write_prediction(r.result, output, atlas_size)
+    if panel is not None:
+        save_png(panel, preview)
         written.append(preview)
     for p in written:
         ui.console.print(f"wrote {p}")

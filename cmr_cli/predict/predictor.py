@@ -222,6 +222,20 @@ def _no_weight_init():
             c.reset_parameters = f
 
 
+def _first_non_finite(tensors: dict) -> str | None:
+    """The name of the first floating-point tensor of ``tensors`` holding a NaN or an
+    infinity (None when all are finite).
+
+    A tensor's sum is finite when all its values are (a NaN or an infinity makes it NaN or
+    infinite), and summing allocates nothing, unlike ``isfinite(v).all()``; a non-finite
+    sum of finite values (an overflow) is told apart by the exact check."""
+    for k, v in tensors.items():
+        if (isinstance(v, Tensor) and v.is_floating_point() and v.numel()
+                and not bool(torch.isfinite(v.sum())) and not bool(torch.isfinite(v).all())):
+            return str(k)
+    return None
+
+
 class Predictor:
     """A CMR model ready for inference.
 
@@ -256,7 +270,8 @@ class Predictor:
         float32; the optimizer state is not needed.
 
         Raises:
-            CmrError: missing / corrupt / foreign checkpoint, or one this cmr cannot build.
+            CmrError: missing / corrupt / foreign checkpoint, one this cmr cannot build, or one
+                holding a NaN or infinite weight (named).
         """
         from ..checkpoint import load_checkpoint
         from ..model import CMRNet, MeshTopology, ModelConfig
@@ -266,10 +281,17 @@ class Predictor:
         dev = resolve_device(device)
         ck = load_checkpoint(path)
         state = {k: (v.float() if v.is_floating_point() else v) for k, v in ck.model.items()}
+        # After the cast: a float64 weight past float32's range is infinite too.
+        bad = _first_non_finite(state)
+        if bad is not None:
+            raise CmrError(f"checkpoint holds NaN/inf weights: {bad}", path)
         try:
             cfg = ModelConfig.from_dict(ck.model_config)
             mesh = {k: (v.float() if isinstance(v, Tensor) and v.is_floating_point() else v)
                     for k, v in ck.mesh.items()}
+            bad = _first_non_finite(mesh)
+            if bad is not None:
+                raise CmrError(f"checkpoint's mesh holds NaN/inf values: {bad}", path)
             with _no_weight_init():  # every weight is overwritten by the strict load below
                 net = CMRNet(cfg, MeshTopology.from_dict(mesh))
             net.load_state_dict(state, strict=True)
@@ -322,10 +344,17 @@ class Predictor:
         return out, uv.clamp(0.0, 1.0)
 
     @torch.no_grad()
-    def predict(self, crops: Sequence[InputCrop], sources: Sequence[str], texture_mode: str = "predicted"
-                ) -> list[Prediction]:
+    def predict(self, crops: Sequence[InputCrop], sources: Sequence[str], texture_mode: str = "predicted",
+                errors: str = "raise") -> list:
         """One :class:`Prediction` per crop (one batch through the network); ``sampled``
-        paints from the crops' ``detail`` images when they all have one."""
+        paints from the crops' ``detail`` images when they all have one.
+
+        An image whose prediction is not valid (NaN or infinite outputs) is a
+        :class:`CmrError` naming its source: raised (``errors="raise"``), or put in the
+        list in the place of its Prediction (``errors="keep"``, so a batch can skip that
+        image and keep the others)."""
+        if errors not in ("raise", "keep"):
+            raise ValueError(f"errors must be 'raise' or 'keep', got {errors!r}")
         if len(crops) != len(sources):
             raise ValueError("one source name per crop")
         if not crops:
@@ -341,10 +370,16 @@ class Predictor:
         res = []
         for i, (c, src) in enumerate(zip(crops, sources)):
             box = c.box.as_array()
-            res.append(Prediction(
-                source=str(src), verts=verts[i], faces=self.faces_np, face_uvs=self.face_uvs_np, cam=cam[i],
-                crop=box, uv_image=uvn[i], kp3d=kp3[i], kp2d=crop_to_image(kpn[i], box),
-                keypoint_names=self.keypoint_names, category=self.category, mean_verts=self.mean_verts_np,
-                texture_mode=texture_mode, image_size=np.array(c.image_size, np.int64), crop_size=self.crop_size,
-                crop_from=c.box.source, model=str(self.path)))
+            try:
+                res.append(Prediction(
+                    source=str(src), verts=verts[i], faces=self.faces_np, face_uvs=self.face_uvs_np, cam=cam[i],
+                    crop=box, uv_image=uvn[i], kp3d=kp3[i], kp2d=crop_to_image(kpn[i], box),
+                    keypoint_names=self.keypoint_names, category=self.category, mean_verts=self.mean_verts_np,
+                    texture_mode=texture_mode, image_size=np.array(c.image_size, np.int64),
+                    crop_size=self.crop_size, crop_from=c.box.source, model=str(self.path)))
+            except ValueError as e:
+                err = CmrError(f"the model ({self.path.name}) gave no valid prediction for this image: {e}", src)
+                if errors == "raise":
+                    raise err from e
+                res.append(err)
         return res

@@ -60,6 +60,10 @@ def image_to_crop(xy: np.ndarray, crop) -> np.ndarray:
     return np.stack([2.0 * (p[..., 0] - x0) / L - 1.0, 2.0 * (p[..., 1] - y0) / L - 1.0], axis=-1)
 
 
+_FLOAT_ARRAYS = ("verts", "face_uvs", "cam", "crop", "uv_image", "kp3d", "kp2d", "mean_verts")
+"""The float arrays of a :class:`Prediction`; all must be finite."""
+
+
 @dataclass
 class Prediction:
     """What the model predicts for one image (V vertices, F faces, K keypoints).
@@ -107,8 +111,19 @@ class Prediction:
     texture_source: str = ""
 
     def __post_init__(self):
+        """Coerce the arrays and check them (raises ValueError naming the field: shapes
+        consistent and non-empty, faces whole numbers inside the mesh, every float array
+        finite, the crop side positive). :func:`load_prediction` and
+        :meth:`~cmr_cli.predict.predictor.Predictor.predict` turn it into a CmrError naming
+        the file / image."""
+        raw_faces = np.asarray(self.faces)
+        if raw_faces.dtype.kind == "f" and raw_faces.size and not (
+                np.all(np.isfinite(raw_faces)) and np.all(raw_faces == np.round(raw_faces))):
+            raise ValueError("faces must be whole vertex indices")
+        if raw_faces.dtype.kind not in "iuf" and raw_faces.size:
+            raise ValueError(f"faces must be integer vertex indices, got dtype {raw_faces.dtype}")
         self.verts = np.asarray(self.verts, np.float32)
-        self.faces = np.asarray(self.faces, np.int64)
+        self.faces = np.asarray(raw_faces, np.int64)
         self.face_uvs = np.asarray(self.face_uvs, np.float32)
         self.cam = np.asarray(self.cam, np.float32).reshape(-1)
         self.crop = np.asarray(self.crop, np.float64).reshape(-1)
@@ -118,32 +133,40 @@ class Prediction:
         self.mean_verts = np.asarray(self.mean_verts, np.float32)
         self.image_size = np.asarray(self.image_size, np.int64).reshape(-1)
         self.keypoint_names = [str(n) for n in self.keypoint_names]
-        V, F, K = len(self.verts), len(self.faces), len(self.kp3d)
+        V, F, K = (a.shape[0] if a.ndim else 0 for a in (self.verts, self.faces, self.kp3d))
+        # Lazy checks, in order: a later one may assume the earlier ones hold.
         checks = [
-            (self.verts.ndim == 2 and self.verts.shape[1] == 3 and V > 0,
-             f"verts must be (V, 3), got {self.verts.shape}"),
-            (self.faces.ndim == 2 and self.faces.shape[1] == 3 and F > 0,
-             f"faces must be (F, 3), got {self.faces.shape}"),
-            (F > 0 and self.faces.min() >= 0 and self.faces.max() < V, "faces index vertices outside the mesh"),
-            (self.face_uvs.shape == (F, 3, 2), f"face_uvs must be ({F}, 3, 2), got {self.face_uvs.shape}"),
-            (self.cam.shape == (7,), f"cam must have 7 numbers, got {self.cam.shape}"),
-            (self.crop.shape == (3,), f"crop must be [x0, y0, L], got shape {self.crop.shape}"),
-            (self.uv_image.ndim == 3 and self.uv_image.shape[0] == 3,
-             f"uv_image must be (3, H, W), got {self.uv_image.shape}"),
-            (self.kp3d.ndim == 2 and self.kp3d.shape[1] == 3, f"kp3d must be (K, 3), got {self.kp3d.shape}"),
-            (self.kp2d.shape == (K, 2), f"kp2d must be ({K}, 2), got {self.kp2d.shape}"),
-            (len(self.keypoint_names) == K, f"{len(self.keypoint_names)} keypoint names for {K} keypoints"),
-            (self.mean_verts.shape == self.verts.shape,
-             f"mean_verts must be {self.verts.shape}, got {self.mean_verts.shape}"),
-            (self.texture_mode in TEXTURE_MODES, f"unknown texture mode {self.texture_mode!r}"),
-            (self.image_size.shape == (2,), f"image_size must be [W, H], got shape {self.image_size.shape}"),
-            (all(np.all(np.isfinite(a))
-                 for a in (self.verts, self.cam, self.crop, self.kp3d, self.kp2d, self.uv_image)),
-             "prediction holds NaN or infinite values"),
+            (lambda: self.verts.ndim == 2 and self.verts.shape[1] == 3 and V > 0,
+             lambda: f"verts must be (V, 3) with V >= 1, got {self.verts.shape}"),
+            (lambda: self.faces.ndim == 2 and self.faces.shape[1] == 3 and F > 0,
+             lambda: f"faces must be (F, 3) with F >= 1, got {self.faces.shape}"),
+            (lambda: self.faces.min() >= 0 and self.faces.max() < V,
+             lambda: "faces index vertices outside the mesh"),
+            (lambda: self.face_uvs.shape == (F, 3, 2),
+             lambda: f"face_uvs must be ({F}, 3, 2), got {self.face_uvs.shape}"),
+            (lambda: self.cam.shape == (7,), lambda: f"cam must have 7 numbers, got {self.cam.shape}"),
+            (lambda: self.crop.shape == (3,), lambda: f"crop must be [x0, y0, L], got shape {self.crop.shape}"),
+            (lambda: self.uv_image.ndim == 3 and self.uv_image.shape[0] == 3 and min(self.uv_image.shape[1:]) >= 1,
+             lambda: f"uv_image must be (3, H, W) with H, W >= 1, got {self.uv_image.shape}"),
+            (lambda: self.kp3d.ndim == 2 and self.kp3d.shape[1] == 3,
+             lambda: f"kp3d must be (K, 3), got {self.kp3d.shape}"),
+            (lambda: self.kp2d.shape == (K, 2), lambda: f"kp2d must be ({K}, 2), got {self.kp2d.shape}"),
+            (lambda: len(self.keypoint_names) == K,
+             lambda: f"{len(self.keypoint_names)} keypoint names for {K} keypoints"),
+            (lambda: self.mean_verts.shape == self.verts.shape,
+             lambda: f"mean_verts must be {self.verts.shape}, got {self.mean_verts.shape}"),
+            (lambda: self.texture_mode in TEXTURE_MODES, lambda: f"unknown texture mode {self.texture_mode!r}"),
+            (lambda: self.image_size.shape == (2,),
+             lambda: f"image_size must be [W, H], got shape {self.image_size.shape}"),
         ]
+        for name in _FLOAT_ARRAYS:
+            a = getattr(self, name)
+            checks.append((lambda a=a: bool(np.all(np.isfinite(a))),
+                           lambda name=name: f"{name} holds NaN or infinite values"))
+        checks.append((lambda: self.crop[2] > 0, lambda: f"crop side L must be positive, got {self.crop[2]:g}"))
         for ok, msg in checks:
-            if not ok:
-                raise ValueError(msg)
+            if not ok():
+                raise ValueError(msg())
 
     @property
     def num_verts(self) -> int:

@@ -14,7 +14,7 @@ from ..errors import CmrError
 from .preprocess import prepare_image
 from .result import Prediction
 
-__all__ = ["TransferResult", "check_compatible", "transfer_texture", "combine"]
+__all__ = ["TransferResult", "category_names", "check_compatible", "transfer_texture", "combine"]
 
 
 class TransferResult(NamedTuple):
@@ -29,11 +29,26 @@ class TransferResult(NamedTuple):
     view_b: np.ndarray | None
 
 
+def category_names(category: str) -> set[str]:
+    """The lower-case names ``category`` (a ``--category`` value) accepts: itself, and for
+    a built-in spec key (``cub``, ``aeroplane``, ``car``) also the spec's display name
+    (``bird`` for ``cub``), which is what a checkpoint records."""
+    from ..data.category import BUILTIN, load_category
+
+    c = str(category).strip().lower()
+    names = {c}
+    if c in BUILTIN:
+        names.add(load_category(c).name.lower())
+    return names
+
+
 def check_compatible(pa, pb, category: str | None = None) -> None:
-    """Refuse (CmrError) models of another category than ``category``, or two models
-    whose category (keypoints) or mesh (faces, UV map) differ."""
+    """Refuse (CmrError) models of another category than ``category`` (a built-in spec key
+    such as ``cub`` or a category name such as ``bird``, see :func:`category_names`), or
+    two models whose category (keypoints) or mesh (faces, UV map) differ."""
+    accepted = category_names(category) if category is not None else None
     for p in (pa, pb):
-        if category is not None and p.category.lower() != str(category).lower():
+        if accepted is not None and p.category.lower() not in accepted:
             raise CmrError(f"checkpoint is a model of category {p.category or '(unnamed)'!r}, not {category!r}",
                            p.path)
     if pa is pb:
