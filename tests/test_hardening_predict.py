@@ -126,10 +126,10 @@ def test_batch_runner_keeps_nothing_of_a_finished_batch(tmp_path, model):
     refs: list[list] = []
     alive_at_call: list[int] = []
 
-    def spy(crops, sources, texture_mode="predicted"):
+    def spy(crops, sources, texture_mode="predicted", **kw):
         gc.collect()
         alive_at_call.append(sum(r() is not None for batch in refs for r in batch))
-        preds = real(crops, sources, texture_mode)
+        preds = real(crops, sources, texture_mode, **kw)
         refs.append([weakref.ref(p) for p in preds] + [weakref.ref(c.image) for c in crops])
         return preds
 

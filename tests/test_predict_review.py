@@ -274,3 +274,39 @@ def test_good_file_still_loads_and_malformed_one_exports_nothing(tmp_path, asset
         assert main(["export", str(tmp_path / "bad.npz"), "-o", str(tmp_path / "bad.glb")]) == 1
         _err(capsys, "bad.npz", key)
         assert not (tmp_path / "bad.glb").exists()
+
+
+def test_folder_run_skips_an_image_without_a_valid_prediction(tmp_path, monkeypatch, capsys):
+    """A model that gives NaN for one image of a folder: that image is named in the summary
+    and skipped, the others are written, exit status 1."""
+    import numpy as np
+    from PIL import Image
+
+    from cmr_cli.cli import main
+    from cmr_cli.predict import predictor as prm
+
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_predict import _save, _tiny_net
+
+    model = _save(_tiny_net(), tmp_path / "tiny.pt")
+    src = tmp_path / "imgs"
+    src.mkdir()
+    for i, c in enumerate([(200, 30, 30), (30, 200, 30), (30, 30, 200)]):
+        Image.new("RGB", (64, 64), c).save(src / f"im{i}.png")
+    real = prm.Predictor.predict
+
+    def poisoned(self, crops, sources, texture_mode="predicted", **kw):
+        preds = real(self, crops, sources, texture_mode, **kw)
+        for k, s in enumerate(sources):
+            if s.endswith("im1.png"):
+                preds[k] = prm.CmrError("the model gave no valid prediction for this image", s)
+        return preds
+
+    monkeypatch.setattr(prm.Predictor, "predict", poisoned)
+    out = tmp_path / "out"
+    assert main(["predict", str(src), "-o", str(out), "--model", str(model), "--format", "npz"]) == 1
+    err = capsys.readouterr().err
+    assert "im1.png" in err and "Traceback" not in err
+    assert sorted(p.name for p in out.iterdir()) == ["im0.npz", "im2.npz"]

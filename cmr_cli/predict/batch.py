@@ -111,11 +111,13 @@ def _run_batch(predictor, chunk: Sequence[tuple], res: BatchResult, stop: bool, 
                 bar.advance(task)
     t1 = time.perf_counter()
     tm["decode"] += t1 - t0
-    preds = predictor.predict(crops, [str(j[0]) for j in ok], texture_mode) if crops else []
+    preds = predictor.predict(crops, [str(j[0]) for j in ok], texture_mode, errors="keep") if crops else []
     tm["network"] += time.perf_counter() - t1
     for crop, job, pred in zip(crops, ok, preds):
         image, out, pv, tt, js = job
         try:
+            if isinstance(pred, CmrError):  # no valid prediction for this image
+                raise pred
             files = {}
             t2 = time.perf_counter()
             written = write_prediction(pred, Path(out), atlas_size, atlas=shared_atlas, markers=markers)
