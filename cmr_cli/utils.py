@@ -54,15 +54,18 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=parent)
     except OSError as e:
         raise CmrError(f"cannot write output: {e.strerror or e}", path) from e
-    os.close(fd)
     tmp = Path(tmp)
-    # mkstemp makes the file 0600; give it the mode a plain open() would (0666 & ~umask).
-    umask = os.umask(0)
-    os.umask(umask)
     try:
-        os.chmod(tmp, 0o666 & ~umask)
-    except OSError:
-        pass
+        os.close(fd)
+        # mkstemp makes the file 0600; give it the mode a plain open() would (0666 & ~umask).
+        umask = os.umask(0)
+        os.umask(umask)
+        with contextlib.suppress(OSError):
+            os.chmod(tmp, 0o666 & ~umask)
+    except BaseException:  # e.g. Ctrl-C right after mkstemp: leave no temp file behind
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
     try:
         yield tmp
         os.replace(tmp, path)

@@ -176,7 +176,7 @@ def test_ctrl_c_mid_folder_leaves_only_complete_files(tmp_path, model):
     files = sorted(out.iterdir())
     assert 3 <= len(files) < n
     assert [f.name for f in files if not f.name.endswith(".glb")] == []  # no temporary file
-    assert all(_complete_glb(f) for f in files)
+    assert all(_complete_glb(f) for f in files), [f.name for f in files if not _complete_glb(f)]
 
 
 def test_output_onto_an_input_is_refused_in_linear_time(tmp_path, monkeypatch):
