@@ -78,3 +78,16 @@ def build_collection(root: Path, n: int = 4, K: int = K_CUB, size=(64, 48), seed
 def collection(tmp_path) -> Collection:
     """Four valid 64 x 48 images with 15 keypoints, masks and a written ``train.mat``."""
     return build_collection(tmp_path)
+
+
+def synth_training_folder(d: Path, n_train: int, n_test: int, image_size: int, seed: int,
+                          subdivisions: int) -> Path:
+    """A ``cmr synth`` collection at ``d`` with its SfM cameras and initial mean mesh, laid out
+    as ``cmr train DIR`` expects (``train.mat``, ``sfm_train.mat``, ``meanshape_train.npz``)."""
+    from cmr_cli.cli import main
+
+    assert main(["synth", str(d), "--n-train", str(n_train), "--n-test", str(n_test), "--image-size",
+                 str(image_size), "--seed", str(seed), "--workers", "1"]) == 0
+    assert main(["sfm", str(d / "train.mat")]) == 0
+    assert main(["init-meanshape", str(d / "sfm_train.mat"), "--subdivisions", str(subdivisions)]) == 0
+    return d

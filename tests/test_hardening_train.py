@@ -26,6 +26,7 @@ import torch
 
 from cmr_cli.checkpoint import load_checkpoint
 from cmr_cli.cli import main
+from conftest import synth_training_folder
 
 TINY = ["--image-size", "48", "--mask-size", "48", "--tex-render-size", "48", "--uv-size", "8x16",
         "--tex-upconv", "1", "--batch-size", "4", "--epochs", "2", "--device", "cpu", "--vis-every", "100",
@@ -35,12 +36,8 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 @pytest.fixture(scope="module")
 def birds(tmp_path_factory):
-    d = tmp_path_factory.mktemp("killed") / "birds"
-    assert main(["synth", str(d), "--n-train", "8", "--n-test", "2", "--image-size", "64", "--seed", "2",
-                 "--workers", "1"]) == 0
-    assert main(["sfm", str(d / "train.mat")]) == 0
-    assert main(["init-meanshape", str(d / "sfm_train.mat"), "--subdivisions", "1"]) == 0
-    return d
+    return synth_training_folder(tmp_path_factory.mktemp("killed") / "birds", n_train=8, n_test=2, image_size=64,
+                                 seed=2, subdivisions=1)
 
 
 def _cmd(birds, out, *extra):

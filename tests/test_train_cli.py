@@ -6,6 +6,7 @@ import json
 import pytest
 
 from cmr_cli.cli import main
+from conftest import synth_training_folder
 
 SMALL = ["--image-size", "48", "--mask-size", "48", "--tex-render-size", "48", "--uv-size", "16x32",
          "--tex-upconv", "2", "--batch-size", "8", "--device", "cpu"]
@@ -13,12 +14,8 @@ SMALL = ["--image-size", "48", "--mask-size", "48", "--tex-render-size", "48", "
 
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory):
-    d = tmp_path_factory.mktemp("coll") / "birds"
-    assert main(["synth", str(d), "--n-train", "16", "--n-test", "4", "--image-size", "80", "--seed", "5",
-                 "--workers", "1"]) == 0
-    assert main(["sfm", str(d / "train.mat")]) == 0
-    assert main(["init-meanshape", str(d / "sfm_train.mat"), "--subdivisions", "2"]) == 0
-    return d
+    return synth_training_folder(tmp_path_factory.mktemp("coll") / "birds", n_train=16, n_test=4, image_size=80,
+                                 seed=5, subdivisions=2)
 
 
 def test_train_then_evaluate(folder, tmp_path, capsys):
