@@ -57,16 +57,13 @@ def predict(
     """
     from .. import ui
     from ..predict.preprocess import parse_bbox
-    from ..predict.run import OUTPUT_FORMATS, image_files, is_folder_target, unique_stems
+    from ..predict.run import OUTPUT_FORMATS, check_sizes, image_files, is_folder_target, unique_stems
 
     if texture_mode not in ("predicted", "sampled"):
         raise CmrError(f"--texture-mode must be predicted or sampled, got {texture_mode!r}")
     if batch_size < 1:
         raise CmrError(f"--batch-size must be at least 1, got {batch_size}")
-    if atlas_size != 0 and not 16 <= atlas_size <= 8192:
-        raise CmrError(f"--atlas-size must be between 16 and 8192, got {atlas_size}")
-    if not 32 <= preview_size <= 2048:
-        raise CmrError(f"--preview-size must be between 32 and 2048, got {preview_size}")
+    check_sizes(atlas_size, preview_size)
     files = image_files(images)
     many = len(files) > 1 or any(Path(p).is_dir() for p in images)
     box = parse_bbox(bbox) if bbox is not None else None

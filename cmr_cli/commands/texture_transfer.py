@@ -32,13 +32,10 @@ def texture_transfer(
 ):
     """Put A's predicted texture on B's predicted shape, seen from B's predicted camera."""
     from .. import ui
-    from ..predict.run import OUTPUT_FORMATS, check_not_inputs, output_files_for, write_prediction
+    from ..predict.run import OUTPUT_FORMATS, check_not_inputs, check_sizes, output_files_for, write_prediction
 
     # Every argument is checked here, before a model is loaded or a file written.
-    if atlas_size != 0 and not 16 <= atlas_size <= 8192:
-        raise CmrError(f"--atlas-size must be between 16 and 8192, got {atlas_size}")
-    if not 32 <= preview_size <= 2048:  # the range of cmr predict --preview-size
-        raise CmrError(f"--preview-size must be between 32 and 2048, got {preview_size}")
+    check_sizes(atlas_size, preview_size)
     stem = f"{image_a.stem}_on_{image_b.stem}"
     if output is None:
         output = Path.cwd() / f"{stem}.glb"

@@ -15,7 +15,7 @@ from ..errors import CmrError
 from .result import Prediction, prediction_mesh, save_prediction
 
 __all__ = ["IMAGE_EXTENSIONS", "OUTPUT_FORMATS", "image_files", "is_folder_target", "output_files_for",
-           "check_not_inputs", "unique_stems", "write_prediction"]
+           "check_not_inputs", "unique_stems", "write_prediction", "check_sizes"]
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff", ".gif")
 """What a folder given as input contributes (case-insensitive)."""
@@ -23,6 +23,15 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff", "
 OUTPUT_FORMATS = (".glb", ".obj", ".ply", ".npz")
 """``-o`` extensions: a mesh (:data:`cmr_cli.export.EXPORT_FORMATS`) or the prediction itself
 (``.npz``, :func:`cmr_cli.predict.save_prediction`, convertible later with ``cmr export``)."""
+
+
+def check_sizes(atlas_size: int, preview_size: int) -> None:
+    """The ``--atlas-size`` (0: automatic, else 16..8192) and ``--preview-size`` (32..2048)
+    of ``cmr predict`` and ``cmr texture-transfer``; a CmrError otherwise."""
+    if atlas_size != 0 and not 16 <= atlas_size <= 8192:
+        raise CmrError(f"--atlas-size must be between 16 and 8192, got {atlas_size}")
+    if not 32 <= preview_size <= 2048:
+        raise CmrError(f"--preview-size must be between 32 and 2048, got {preview_size}")
 
 
 def image_files(inputs: Sequence[os.PathLike | str]) -> list[Path]:
