@@ -37,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cmr_cli.mesh import symmetric_icosphere  # noqa: E402
 from cmr_cli.model import MeshTopology  # noqa: E402
-from cmr_cli.train.loop import build_model, train_step  # noqa: E402
+from cmr_cli.train.loop import build_model, make_optimizer, train_step  # noqa: E402
 from cmr_cli.train.objective import Objective, RasterRenderer  # noqa: E402
 from cmr_cli.train.options import preset_options  # noqa: E402
 
@@ -49,19 +49,19 @@ class TimedRenderer(RasterRenderer):
         super().__init__(*a, **k)
         self.seconds = 0.0
 
-    def _timed(self, fn, *a):
+    def _timed(self, fn, *a, **k):
         t = time.perf_counter()
-        r = fn(*a)
+        r = fn(*a, **k)
         if torch.is_tensor(r) and r.is_cuda:
             torch.cuda.synchronize()
         self.seconds += time.perf_counter() - t
         return r
 
-    def silhouette(self, *a):
-        return self._timed(super().silhouette, *a)
+    def silhouette(self, *a, **k):
+        return self._timed(super().silhouette, *a, **k)
 
-    def textured(self, *a):
-        return self._timed(super().textured, *a)
+    def textured(self, *a, **k):
+        return self._timed(super().textured, *a, **k)
 
 
 def make_batches(opts, n_batches: int, use_data: bool, device):
@@ -113,7 +113,7 @@ def bench(preset: str, steps: int, device, use_data: bool) -> dict:
     rend = TimedRenderer(opts.faces_per_pixel, opts.sigma)
     obj = Objective(topo, opts.loss_weights, opts.texture_loss, opts.render_camera, opts.mask_size,
                     opts.tex_render_size, rend).to(device)
-    optim = torch.optim.Adam(net.parameters(), lr=opts.lr)
+    optim = make_optimizer(net, opts)
     batches, data_s = make_batches(opts, min(steps, 4), use_data, device)
     scaler = torch.amp.GradScaler("cuda") if (opts.amp and device.type == "cuda") else None
     train_step(net, obj, optim, batches[0], opts, scaler)  # warm-up

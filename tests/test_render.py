@@ -266,3 +266,29 @@ def test_float32_matches_float64():
     assert (a64 - a32.double()).abs().max() < 1e-4
     h64, h32 = hard_silhouette(rasterize(pv, f, s)), hard_silhouette(rasterize(pv.float(), f, s))
     assert (h64 != h32.double()).float().mean() < 1e-3
+
+
+def test_textured_one_fragment_and_given_alpha_give_the_same_image():
+    """``render_textured`` reads only the front fragment, so K = 1 gives the image of
+    K = 4; a coverage tensor passed as ``alpha`` is used as it is (the training objective
+    passes its mask term's soft silhouette), with gradients to the texture alone."""
+    v, f = bumpy_sphere()
+    pv = project(v, cameras(VIEWS)).float()
+    f = torch.as_tensor(f)
+    m = symmetric_icosphere(3)
+    uvs = torch.as_tensor(m.face_uvs).float()
+    tex = torch.rand(pv.shape[0], 3, 16, 32, generator=torch.Generator().manual_seed(0))
+    s4, s1 = RasterSettings(48, faces_per_pixel=4), RasterSettings(48, faces_per_pixel=1)
+    ref = render_textured(pv, f, uvs, tex, s4)
+    one = render_textured(pv, f, uvs, tex, s1, shading="lambert")
+    torch.testing.assert_close(one.image, render_textured(pv, f, uvs, tex, s4, shading="lambert").image,
+                               rtol=0, atol=0)
+    sil = render_silhouette(pv, f, s4)
+    t = tex.clone().requires_grad_(True)
+    given = render_textured(pv, f, uvs, t, s1, alpha=sil)
+    torch.testing.assert_close(given.image, ref.image, rtol=0, atol=0)
+    assert given.alpha is not None and torch.equal(given.alpha, sil)
+    given.image.sum().backward()
+    assert t.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="alpha tensor"):
+        render_textured(pv, f, uvs, tex, s1, alpha=sil[:, :-1])

@@ -308,3 +308,39 @@ def test_evaluate_checkpoint_on_test_split(collection, base_run, tmp_path):
         evaluate_checkpoint(base_run / "latest.pt", resolve_files(collection, "test", None, None, None, None,
                                                                   "aeroplane", False, False),
                             device="cpu", renderer=SoftRaster())
+
+
+def test_render_camera_both_splits_shape_and_camera_gradients(collection):
+    """``both``: the shape gets exactly the SfM-camera gradients of the keypoint and mask
+    terms, the predicted camera exactly the gradients it gets with ``pred``."""
+    from cmr_cli.data.dataset import CropDataset, collate_crops
+    from cmr_cli.losses import LossWeights
+    from cmr_cli.train.loop import build_model, load_meanshape_topology, load_training_data
+
+    f = _files(collection)
+    data = load_training_data(f)
+    topo, _ = load_meanshape_topology(f.meanshape)
+    opts = _opts()
+    torch.manual_seed(1)
+    net = build_model(opts, topo, data.spec.num_keypoints)
+    ds = CropDataset(data.records, f.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=48)
+    b = collate_crops([ds[i] for i in range(4)])
+    w = LossWeights(kp=30.0, mask=2.0, cam=0, deform=0, smooth=0, vert2kp=0, tex=0, tex_dt=0)
+    out = net(b.image, texture=False)
+    # Perturb the camera so the predicted and SfM cameras differ clearly.
+    cam = (out.cam + torch.tensor([0.05, 0.03, -0.02, 0.0, 0.0, 0.0, 0.0])).detach().requires_grad_(True)
+    verts = out.verts.detach().requires_grad_(True)
+    kp3d = out.kp3d.detach().requires_grad_(True)
+    o = out._replace(cam=cam, verts=verts, kp3d=kp3d)
+
+    def grads(mode):
+        obj = Objective(topo, w, "l1-ssim", mode, 48, 48, SoftRaster())
+        res = obj(o, b.image, b.mask, b.keypoints, b.camera)
+        return torch.autograd.grad(res.total, (verts, kp3d, cam), allow_unused=True)
+
+    gb, gs, gp = grads("both"), grads("sfm"), grads("pred")
+    assert gs[2] is None or gs[2].abs().sum() == 0  # sfm: the camera learns nothing from kp/mask
+    torch.testing.assert_close(gb[0], gs[0], rtol=1e-5, atol=1e-8)
+    torch.testing.assert_close(gb[1], gs[1], rtol=1e-5, atol=1e-8)
+    torch.testing.assert_close(gb[2], gp[2], rtol=1e-5, atol=1e-8)
+    assert gb[2].abs().sum() > 0

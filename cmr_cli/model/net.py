@@ -36,6 +36,7 @@ from torch import Tensor, nn
 
 from ..errors import CmrError
 from ..mesh import expand_free
+from .conv import Conv2d
 from .resnet import IMAGENET_MEAN, IMAGENET_STD, ResNet18Trunk, trunk_output_size
 
 __all__ = ["MeshTopology", "ModelConfig", "ModelOutput", "Encoder", "ShapePredictor",
@@ -225,7 +226,7 @@ class ModelOutput(NamedTuple):
 # --------------------------------------------------------------------------- blocks
 
 def _conv_bn(cin: int, cout: int, k: int, stride: int = 1) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, k, stride=stride, padding=(k - 1) // 2, bias=False),
+    return nn.Sequential(Conv2d(cin, cout, k, stride=stride, padding=(k - 1) // 2, bias=False),
                          nn.BatchNorm2d(cout), nn.LeakyReLU(0.2, inplace=True))
 
 

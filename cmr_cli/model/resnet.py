@@ -20,6 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from ..errors import CmrError
+from .conv import Conv2d
 
 __all__ = ["BasicBlock", "ResNet18Trunk", "IMAGENET_MEAN", "IMAGENET_STD", "BackboneLoad",
            "load_backbone_weights", "trunk_output_size"]
@@ -29,7 +30,7 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 def _conv3x3(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
-    return nn.Conv2d(cin, cout, kernel_size=3, stride=stride, padding=1, bias=False)
+    return Conv2d(cin, cout, kernel_size=3, stride=stride, padding=1, bias=False)
 
 
 class BasicBlock(nn.Module):
@@ -46,7 +47,7 @@ class BasicBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(cout)
         self.downsample = None
         if stride != 1 or cin != cout:
-            self.downsample = nn.Sequential(nn.Conv2d(cin, cout, kernel_size=1, stride=stride, bias=False),
+            self.downsample = nn.Sequential(Conv2d(cin, cout, kernel_size=1, stride=stride, bias=False),
                                             nn.BatchNorm2d(cout))
 
     def forward(self, x: Tensor) -> Tensor:

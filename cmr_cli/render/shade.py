@@ -133,7 +133,7 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
                     background: tuple[float, ...] | Tensor = (1.0, 1.0, 1.0),
                     shading: str = "none",
                     light_dir: tuple[float, float, float] = (0.0, -1.0, -1.0),
-                    ambient: float = 0.5, alpha: str = "soft",
+                    ambient: float = 0.5, alpha: str | Tensor = "soft",
                     fragments: Fragments | None = None) -> RenderResult:
     """Render meshes textured by a UV image.
 
@@ -153,7 +153,10 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
         ambient: ambient share of the shading.
         alpha: ``"soft"`` (:func:`render_silhouette`), ``"fragments"``
             (:func:`soft_silhouette` of the ``K`` fragments), both differentiable in the
-            vertices, or ``"hard"`` (:func:`hard_silhouette`).
+            vertices, ``"hard"`` (:func:`hard_silhouette`), or a ``(B, H, W)`` tensor: a
+            coverage already rendered for these vertices (e.g. the soft silhouette of a
+            mask loss), used as it is. Only ``"fragments"`` reads more than the first
+            fragment, so ``settings.faces_per_pixel = 1`` gives the same image otherwise.
         fragments: fragments of these vertices rasterised with ``settings`` (e.g. by
             :func:`rasterize_dense`); ``None`` calls :func:`rasterize`.
 
@@ -163,8 +166,8 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
     """
     if shading not in ("none", "flat", "lambert"):
         raise ValueError(f"shading must be 'none', 'flat' or 'lambert', got {shading!r}")
-    if alpha not in ("soft", "fragments", "hard"):
-        raise ValueError(f"alpha must be 'soft', 'fragments' or 'hard', got {alpha!r}")
+    if not torch.is_tensor(alpha) and alpha not in ("soft", "fragments", "hard"):
+        raise ValueError(f"alpha must be 'soft', 'fragments', 'hard' or a tensor, got {alpha!r}")
     faces = faces.long().to(verts.device)
     B, C = texture.shape[:2]
     if texture.shape[0] != verts.shape[0]:
@@ -195,7 +198,11 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
         colour = colour * lit[:, None]
     normal = torch.where(covered[..., None], normal, 0.0)
 
-    if alpha == "soft":
+    if torch.is_tensor(alpha):
+        if alpha.shape != (B, H, W):
+            raise ValueError(f"alpha tensor must be {(B, H, W)}, got {tuple(alpha.shape)}")
+        a = alpha.to(colour.dtype)
+    elif alpha == "soft":
         a = render_silhouette(verts, faces, settings)
     elif alpha == "fragments":
         a = soft_silhouette(frags, settings.sigma)

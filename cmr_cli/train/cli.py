@@ -54,7 +54,9 @@ def train_command(
                                                help="Check that the mean shape has this icosphere level."),
     render_camera: Optional[str] = typer.Option(None, "--render-camera",
                                                 help="Camera of the keypoint, mask and texture losses: sfm "
-                                                     "(default, the release) or pred."),
+                                                     "(the release), pred, or both (sfm for the shape, and "
+                                                     "the predicted camera also fitted through the keypoint "
+                                                     "and mask terms with the shape held fixed)."),
     texture_loss: Optional[str] = typer.Option(None, "--texture-loss",
                                                help="l1-ssim (default; needs nothing) or perceptual (LPIPS, the "
                                                     "paper's; needs the lpips package and local weights)."),

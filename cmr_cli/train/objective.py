@@ -5,6 +5,12 @@ The release's rules (``shared/REFERENCE.md``, "How the losses are applied"):
 - the keypoint, mask and texture terms use the SfM camera (``render_camera="sfm"``) or,
   with ``render_camera="pred"``, the predicted one; the predicted camera always learns
   from the camera term;
+- ``render_camera="both"`` (not in the release) keeps the SfM camera for everything the
+  shape learns from and adds, to the keypoint and mask terms, the same terms through the
+  *predicted* camera with the shape detached: the camera then also learns to reproject
+  the current shape onto the annotations, which it does far faster than through the
+  camera term alone, while the shape never bends to make up for camera errors (the
+  paper's reason to prefer the SfM camera, section 3.3);
 - the texture terms reach only the texture head: shape and camera are detached before
   the textured render, and the distance-transform term only sees the flow.
 
@@ -63,35 +69,40 @@ class Renderer:
     """What the objective needs from a renderer (verts already in render NDC).
 
     ``silhouette(verts (B, V, 3), faces (F, 3), size) -> (B, size, size)`` soft mask;
-    ``textured(verts, faces, face_uvs (F, 3, 2), texture (B, C, Huv, Wuv), size, shading) ->
-    (image (B, C, size, size) composited over white, alpha (B, size, size))`` with
-    ``shading`` ``"none"`` (texture only, for the loss) or ``"lambert"`` (previews).
+    ``textured(verts, faces, face_uvs (F, 3, 2), texture (B, C, Huv, Wuv), size, shading,
+    alpha) -> (image (B, C, size, size) composited over white, alpha (B, size, size))`` with
+    ``shading`` ``"none"`` (texture only, for the loss) or ``"lambert"`` (previews) and
+    ``alpha`` None (render the soft silhouette) or a ``(B, size, size)`` silhouette of the
+    same vertices already rendered.
     """
 
     def silhouette(self, verts: Tensor, faces: Tensor, size: int) -> Tensor:  # pragma: no cover
         raise NotImplementedError
 
     def textured(self, verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Tensor,
-                 size: int, shading: str = "none") -> tuple[Tensor, Tensor]:  # pragma: no cover
+                 size: int, shading: str = "none", alpha: Tensor | None = None
+                 ) -> tuple[Tensor, Tensor]:  # pragma: no cover
         raise NotImplementedError
 
 
 class RasterRenderer(Renderer):
     """:class:`Renderer` on :mod:`cmr_cli.render` (``render_silhouette`` /
-    ``render_textured`` with :class:`~cmr_cli.render.RasterSettings`)."""
+    ``render_textured`` with :class:`~cmr_cli.render.RasterSettings`). Textured renders
+    rasterise one face per pixel: they read only the front one."""
 
     def __init__(self, faces_per_pixel: int = 8, sigma: float = 1e-4):
         self.faces_per_pixel = int(faces_per_pixel)
         self.sigma = float(sigma)
-        self._settings: dict[int, object] = {}
+        self._settings: dict[tuple[int, int], object] = {}
 
-    def settings(self, size: int):
+    def settings(self, size: int, faces_per_pixel: int | None = None):
         from ..render import RasterSettings
 
-        s = self._settings.get(size)
+        k = self.faces_per_pixel if faces_per_pixel is None else int(faces_per_pixel)
+        s = self._settings.get((size, k))
         if s is None:
-            s = self._settings[size] = RasterSettings(image_size=int(size), faces_per_pixel=self.faces_per_pixel,
-                                                      sigma=self.sigma)
+            s = self._settings[(size, k)] = RasterSettings(image_size=int(size), faces_per_pixel=k,
+                                                           sigma=self.sigma)
         return s
 
     def silhouette(self, verts, faces, size):
@@ -99,11 +110,11 @@ class RasterRenderer(Renderer):
 
         return render_silhouette(verts, faces, self.settings(size))
 
-    def textured(self, verts, faces, face_uvs, texture, size, shading="none"):
+    def textured(self, verts, faces, face_uvs, texture, size, shading="none", alpha=None):
         from ..render import render_textured
 
-        r = render_textured(verts, faces, face_uvs, texture, self.settings(size), shading=shading,
-                            ambient=0.55)
+        r = render_textured(verts, faces, face_uvs, texture, self.settings(size, 1), shading=shading,
+                            ambient=0.55, alpha="soft" if alpha is None else alpha)
         return r.image, r.alpha
 
 
@@ -131,7 +142,7 @@ class Objective(nn.Module):
             (initial mean-shape) vertices.
         weights: :class:`LossWeights`.
         texture_loss: ``l1-ssim`` or ``perceptual``.
-        render_camera: ``sfm`` or ``pred``.
+        render_camera: ``sfm``, ``pred`` or ``both`` (see the module doc).
         mask_size, tex_render_size: render sizes of the mask and texture terms.
         renderer: a :class:`Renderer` (default :class:`RasterRenderer`).
     """
@@ -165,13 +176,19 @@ class Objective(nn.Module):
         """
         S = image.shape[-1]
         w = self.weights
-        cam = sfm_cam if self.render_camera == "sfm" else out.cam
+        cam = out.cam if self.render_camera == "pred" else sfm_cam
         terms: dict[str, Tensor] = {}
         kp2d = project(out.kp3d, cam)
         terms["kp"] = keypoint_loss(kp2d, keypoints)
         verts_ndc = to_render_ndc(out.verts, cam, S)
         mask_pred = self.renderer.silhouette(verts_ndc, self.faces, self.mask_size)
-        terms["mask"] = mask_loss(mask_pred, resize_masks(mask, self.mask_size))
+        mask_true = resize_masks(mask, self.mask_size)
+        terms["mask"] = mask_loss(mask_pred, mask_true)
+        if self.render_camera == "both":  # the predicted camera against the detached shape
+            terms["kp"] = terms["kp"] + keypoint_loss(project(out.kp3d.detach(), out.cam), keypoints)
+            cam_sil = self.renderer.silhouette(to_render_ndc(out.verts.detach(), out.cam, S), self.faces,
+                                               self.mask_size)
+            terms["mask"] = terms["mask"] + mask_loss(cam_sil, mask_true)
         terms["cam"] = camera_loss(out.cam, sfm_cam)
         terms["deform"] = deform_loss(out.delta)
         terms["smooth"] = smoothness_loss(self.laplacian, out.verts)
@@ -181,7 +198,9 @@ class Objective(nn.Module):
             if self.texture_fn is not None:
                 vt = to_render_ndc(out.verts.detach(), cam.detach(), S)
                 T = self.tex_render_size
-                tex_pred, _ = self.renderer.textured(vt, self.faces, self.face_uvs, out.uv_image, T)
+                # The mask term's silhouette is these vertices' (same camera) at that size.
+                alpha = mask_pred.detach() if T == self.mask_size else None
+                tex_pred, _ = self.renderer.textured(vt, self.faces, self.face_uvs, out.uv_image, T, alpha=alpha)
                 terms["tex"] = self.texture_fn(tex_pred, resize_images(image, T), resize_masks(mask, T))
             if w.tex_dt > 0:
                 if dt is None:

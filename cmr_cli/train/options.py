@@ -97,7 +97,8 @@ class TrainOptions:
              f"--lr-schedule must be {' or '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
         need(0 <= self.warmup < 1 and 0 <= self.lr_final <= 1, "warmup must be in [0, 1) and lr_final in [0, 1]")
         need(math.isfinite(self.vert2kp_lr_mult) and self.vert2kp_lr_mult > 0, "vert2kp_lr_mult must be positive")
-        need(self.render_camera in ("sfm", "pred"), f"--render-camera must be sfm or pred, got {self.render_camera!r}")
+        need(self.render_camera in ("sfm", "pred", "both"),
+             f"--render-camera must be sfm, pred or both, got {self.render_camera!r}")
         need(self.texture_loss in TEXTURE_LOSSES,
              f"--texture-loss must be {' or '.join(TEXTURE_LOSSES)}, got {self.texture_loss!r}")
         need(self.mask_size >= 8 and self.tex_render_size >= 8, "render sizes must be at least 8 pixels")
