@@ -304,21 +304,25 @@ def dt_barrier(mask: np.ndarray, k: float = 50.0) -> np.ndarray:
 
     ``sigmoid(k * (dt_out - dt_in) / max(H, W))`` where ``dt_out`` is each background
     pixel's Euclidean distance to the foreground and ``dt_in`` each foreground pixel's
-    distance to the background (``cv2.distanceTransform``, exact L2). It is below 0.5
-    inside, 0.5 on the boundary and tends to 1 away from the object. An empty mask gives
-    all ones, a full one all zeros-ish (``sigmoid(-k * dt_in / max(H, W))``).
-    """
-    import cv2
+    distance to the background (``scipy.ndimage.distance_transform_edt``, exact L2). It is
+    below 0.5 inside, 0.5 on the boundary and tends to 1 away from the object. An empty
+    mask gives all ones, a full one all zeros-ish (``sigmoid(-k * dt_in / max(H, W))``).
 
-    m = (np.asarray(mask) > 0.5).astype(np.uint8)
+    (OpenCV's exact ``distanceTransform(..., DIST_MASK_PRECISE)`` gives the same values to
+    1e-5 but depends on uninitialised memory: its result changed with ``MALLOC_PERTURB_``,
+    which made resumed training runs differ from uninterrupted ones.)
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    m = np.asarray(mask) > 0.5
     H, W = m.shape
     if not m.any():
         return np.ones((H, W), np.float32)
-    dt_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    dt_out = distance_transform_edt(~m)
     if m.all():
-        dt_in = np.full((H, W), float(max(H, W)), np.float32)
+        dt_in = np.full((H, W), float(max(H, W)))
     else:
-        dt_in = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        dt_in = distance_transform_edt(m)
     z = k * (dt_out - dt_in) / max(H, W)
     return (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
 

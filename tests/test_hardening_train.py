@@ -3,11 +3,10 @@ random moments, resumed with ``--resume`` each time, ends with exactly the weigh
 optimiser state and the per-step losses of an uninterrupted run with the same seed.
 
 Tolerance: none. Every process runs with one thread (``OMP_NUM_THREADS=1``) and the
-comparison is bit for bit (``torch.equal``). The runs use ``--weight tex_dt=0``: the
-texture-flow barrier term's gradient depends on uninitialised memory (the first step of a
-process differs in the 5th digit, and running under ``MALLOC_PERTURB_=85`` changes it), so
-with it on, a resumed run drifts from an uninterrupted one by up to 0.16 after 4 steps,
-whether or not it was killed. With that term off, every resume here is exact.
+comparison is bit for bit (``torch.equal``), with every loss term on. (Until the
+texture-flow barrier moved from OpenCV's distance transform, which depends on
+uninitialised memory, to scipy's, a resumed run drifted from an uninterrupted one; the
+runs here then had to turn that term off.)
 """
 
 from __future__ import annotations
@@ -30,7 +29,7 @@ from conftest import synth_training_folder
 
 TINY = ["--image-size", "48", "--mask-size", "48", "--tex-render-size", "48", "--uv-size", "8x16",
         "--tex-upconv", "1", "--batch-size", "4", "--epochs", "2", "--device", "cpu", "--vis-every", "100",
-        "--save-every", "100", "--checkpoint-every-steps", "1", "--seed", "4", "--weight", "tex_dt=0"]
+        "--save-every", "100", "--checkpoint-every-steps", "1", "--seed", "4"]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 

@@ -129,6 +129,36 @@ def test_dt_barrier_known_values():
     assert torch.allclose(bt[0], torch.from_numpy(d)) and torch.all(bt[1] == 1)
 
 
+def test_dt_barrier_is_the_same_in_every_process():
+    """The barrier does not change from one process to the next (OpenCV's exact distance
+    transform, used before, gave one of two results for these masks, about half the time
+    each, under any ``MALLOC_PERTURB_``), and its distances are exact: a pixel (3, 4) away
+    from a one-pixel object is at 5."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import hashlib, numpy as np\n"
+            "from cmr_cli.losses import dt_barrier\n"
+            "rng = np.random.default_rng(0)\n"
+            "yy, xx = np.mgrid[:64, :64]\n"
+            "out = []\n"
+            "for i in range(16):\n"
+            "    cx, cy, rx, ry = rng.uniform(20, 44), rng.uniform(20, 44), rng.uniform(5, 20), rng.uniform(5, 20)\n"
+            "    out.append(dt_barrier((((xx - cx) / rx) ** 2 + ((yy - cy) / ry) ** 2 < 1).astype(np.float32)))\n"
+            "print(hashlib.md5(np.stack(out).tobytes()).hexdigest())\n")
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                              env={**os.environ, "MALLOC_PERTURB_": str(p), "OMP_NUM_THREADS": "1"})
+             for p in (0, 85, 170, 33, 0, 170)]
+    outs = {p.communicate()[0] for p in procs}
+    assert all(p.returncode == 0 for p in procs)
+    assert len(outs) == 1, outs
+    m = np.zeros((11, 11))
+    m[5, 5] = 1
+    sig = lambda z: 1 / (1 + math.exp(-z))  # noqa: E731
+    assert dt_barrier(m)[8, 9] == pytest.approx(sig(50 * 5 / 11), rel=1e-6)
+
+
 def test_texture_dt_loss_samples_pixel_centres():
     dt = torch.arange(12.0).view(1, 3, 4)
     # Pixel (row 1, col 2) has its centre at x = (2 * 2 + 1) / 4 - 1, y = (2 * 1 + 1) / 3 - 1.
