@@ -292,3 +292,49 @@ def test_textured_one_fragment_and_given_alpha_give_the_same_image():
     assert t.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="alpha tensor"):
         render_textured(pv, f, uvs, tex, s1, alpha=sil[:, :-1])
+
+
+def test_chunks_shared_between_threads_give_the_same_result():
+    """With two intra-op threads the chunks of a call are shared between two Python
+    threads (``_map_chunks``); values and gradients equal the one-thread loop's (float64:
+    the gradients are summed in another order)."""
+    from cmr_cli.render import raster
+
+    v, f = bumpy_sphere()
+    pv = project(v, cameras(VIEWS)).double()
+    f = torch.as_tensor(f)
+    s = RasterSettings(96, faces_per_pixel=3, sigma=1e-3, chunk_size=1 << 12)  # many chunks
+    calls = []
+    real = raster._map_chunks
+
+    def spy(fn, items, device):
+        calls.append(len(items))
+        return real(fn, items, device)
+
+    def run(threads):
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            x = pv.clone().requires_grad_(True)
+            sil = render_silhouette(x, f, s)
+            (sil * torch.linspace(0, 1, 96, dtype=torch.float64)).sum().backward()
+            y = pv.clone().requires_grad_(True)
+            fr = rasterize(y, f, s)
+            (fr.bary.sum() + fr.zbuf.sum() + fr.dists.sum()).backward()
+            return sil, x.grad, fr, y.grad
+        finally:
+            torch.set_num_threads(before)
+
+    one = run(1)
+    raster._map_chunks = spy
+    try:
+        two = run(2)
+    finally:
+        raster._map_chunks = real
+    assert calls and min(calls) > 4  # the calls had several chunks to share
+    assert torch.equal(one[0], two[0])  # every op of a chunk runs on one thread
+    torch.testing.assert_close(two[1], one[1], rtol=1e-10, atol=1e-12)
+    assert torch.equal(one[2].pix_to_face, two[2].pix_to_face)
+    for a, b in zip(one[2][1:], two[2][1:]):
+        assert torch.equal(a, b)
+    torch.testing.assert_close(two[3], one[3], rtol=1e-10, atol=1e-12)

@@ -497,6 +497,65 @@ def _image_grad(t: Tensor | None, g: _Grid) -> Tensor | None:
     return torch.nn.functional.pad(t, pad)
 
 
+_POOL: dict = {}  # {"pid", "size", "pool"}: single-threaded helper threads, made on first use
+MAX_SPLIT = 8
+"""Most threads one call shares its chunks between (see :func:`_map_chunks`)."""
+
+
+def _helpers(n: int):
+    """A pool of at least ``n`` helper threads that run one-threaded torch ops (made
+    again in a forked child, where the parent's threads do not exist)."""
+    import os
+
+    if _POOL.get("pid") != os.getpid() or _POOL["size"] < n:
+        from concurrent.futures import ThreadPoolExecutor
+
+        old = _POOL.get("pool") if _POOL.get("pid") == os.getpid() else None
+        if old is not None:
+            old.shutdown(wait=True)
+        _POOL.update(pid=os.getpid(), size=n, pool=ThreadPoolExecutor(
+            n, thread_name_prefix="cmr-raster", initializer=torch.set_num_threads, initargs=(1,)))
+    return _POOL["pool"]
+
+
+def _map_chunks(fn, items: list, device: torch.device) -> list:
+    """``[fn(item) for item in items]``, on the CPU shared between ``n`` threads that run
+    one-threaded ops, ``n`` = torch's intra-op threads (at most :data:`MAX_SPLIT`).
+
+    A chunk's work is dozens of small ops that OpenMP barely spreads over two cores (the
+    fused silhouette gained ~30% from a second thread); whole chunks per thread use them
+    fully. Item ``i`` goes to thread ``i % n`` (the chunks come longest lists first and
+    hold similar amounts of work), every op of a chunk runs on one thread, so results do
+    not depend on timing. ``fn`` must write only to its own items' outputs. One thread,
+    CUDA, or a single item: a plain loop.
+    """
+    n = min(torch.get_num_threads(), MAX_SPLIT, len(items))
+    if device.type != "cpu" or n < 2:
+        return [fn(it) for it in items]
+    pool = _helpers(n - 1)
+    grad = torch.is_grad_enabled()  # thread-local: carry the caller's mode to the helpers
+
+    def run(k):
+        with torch.set_grad_enabled(grad):
+            return [fn(it) for it in items[k::n]]
+
+    futures = [pool.submit(run, k) for k in range(1, n)]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        parts = [[fn(it) for it in items[0::n]]]
+    finally:
+        torch.set_num_threads(threads)
+        done = [f.exception() is None for f in futures]  # waits for every helper
+    if not all(done):
+        raise next(f.exception() for f in futures if f.exception() is not None)
+    parts += [f.result() for f in futures]
+    out = [None] * len(items)
+    for k, part in enumerate(parts):
+        out[k::n] = part
+    return out
+
+
 class _Rasterize(torch.autograd.Function):
     """Selection and values in ``forward``; the analytic gradient in ``backward``."""
 
@@ -516,8 +575,7 @@ class _Rasterize(torch.autograd.Function):
         empty = _tile_index(su.bins.empty, g)
         for buf in bufs:
             buf.index_put_(empty, buf.new_tensor(-1))
-        saved = []
-        for plan in su.bins.plans:
+        def chunk(plan: _Plan) -> _Chunk:
             C, M = plan.cand.shape
             vals = _affine(su, _affine_lhs(su, plan, slice(0, 10)))  # (10, C, M, P)
             line_min = vals[3:6].amin(0)
@@ -547,9 +605,10 @@ class _Rasterize(torch.autograd.Function):
                 buf.index_put_(where, out.reshape(C, g.T, g.T, *out.shape[2:]))
             zsrc = (zp < sz[6]).to(torch.int8) + 2 * (zp > sz[7]).to(torch.int8)
             edge = f * 3 + (onehot[1] + 2 * onehot[2]).long()
-            saved.append(_Chunk(edge.int().transpose(1, 2).contiguous(),
-                                grad.transpose(2, 3).contiguous(),
-                                zsrc.transpose(1, 2).contiguous()))
+            return _Chunk(edge.int().transpose(1, 2).contiguous(), grad.transpose(2, 3).contiguous(),
+                          zsrc.transpose(1, 2).contiguous())
+
+        saved = _map_chunks(chunk, su.bins.plans, dev)  # each chunk writes its own tiles
         ctx.g, ctx.su, ctx.chunks = g, su, saved
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(height, corner_depth, bary)
@@ -643,8 +702,7 @@ class _SoftSilhouette(torch.autograd.Function):
         r2 = g.r * g.r
         alpha = line.new_zeros(g.B, g.ty * g.T, g.tx * g.T)
         alpha_t = _tile_view(alpha, g)
-        kept = []
-        for plan in su.bins.plans:
+        def chunk(plan: _Plan):
             C, M = plan.cand.shape
             lhs = _affine_lhs(su, plan, slice(3, 9))  # line distances, positions along
             h = su.sizes[:3].index_select(1, plan.cand.flatten()).view(3, C, M, 1)
@@ -654,7 +712,9 @@ class _SoftSilhouette(torch.autograd.Function):
             d = torch.copysign(torch.addcmul(ex.mul_(ex), l, l).amin(0), -l.amin(0))
             q = _keep_probability(d, sigma, r2)  # (C, M, P)
             alpha_t.index_put_(_tile_index(plan.tiles, g), (1 - q.prod(1)).view(C, g.T, g.T))
-            kept.append((lhs, h, q.neg_().add_(1)))  # 1 - q, for the backward pass
+            return lhs, h, q.neg_().add_(1)  # 1 - q, for the backward pass
+
+        kept = _map_chunks(chunk, su.bins.plans, line.device)  # each chunk writes its own tiles
         ctx.g, ctx.sigma, ctx.su, ctx.kept = g, sigma, su, kept
         ctx.save_for_backward(alpha)
         return alpha[:, :g.H, :g.W]
@@ -667,10 +727,16 @@ class _SoftSilhouette(torch.autograd.Function):
         # d alpha / d d_m = -(1 - alpha) (1 - q_m) / sigma, and d seg / d l = 2 l etc.
         w_pix = _tile_view(_image_grad(g_alpha, g) * (alpha - 1) * (2 / sigma), g)
         n_edge = (sink + 1) * 3
-        acc = alpha.new_zeros(7 * n_edge)  # per (face, edge): line, along triples, half
         col7 = torch.arange(7, device=alpha.device)[:, None, None, None] * n_edge
         edges = torch.arange(3, device=alpha.device)[:, None, None]
-        for plan, (lhs, h, one_minus_q) in zip(su.bins.plans, ctx.kept):
+        n = min(torch.get_num_threads(), MAX_SPLIT, len(su.bins.plans)) if alpha.device.type == "cpu" else 1
+        # One accumulator per thread of _map_chunks (item i runs on thread i % n), summed
+        # in a fixed order: per (face, edge) the line and along triples and the half length.
+        accs = [alpha.new_zeros(7 * n_edge) for _ in range(max(n, 1))]
+
+        def chunk(item):
+            i, plan, (lhs, h, one_minus_q) = item
+            acc = accs[i % max(n, 1)]
             C, M = plan.cand.shape
             vals = _affine(su, lhs)
             l, c = vals[:3], vals[3:]
@@ -686,6 +752,11 @@ class _SoftSilhouette(torch.autograd.Function):
             vals = torch.cat([grads.reshape(6, 3, C, M), wh.neg_()[None]])  # (7, 3 edges, C, M)
             idx = plan.cand[None] * 3 + edges  # (3, C, M)
             acc.index_add_(0, (idx[None] + col7).flatten(), vals.flatten())
+
+        _map_chunks(chunk, [(i, p, k) for i, (p, k) in enumerate(zip(su.bins.plans, ctx.kept))], alpha.device)
+        acc = accs[0]
+        for other in accs[1:]:
+            acc += other
         acc = acc.view(7, sink + 1, 3)[:, :sink].permute(1, 2, 0)  # (B F, 3 edges, 7)
         shape = (g.B, g.F, 3)
         return (acc[..., :3].reshape(shape + (3,)), acc[..., 3:6].reshape(shape + (3,)),

@@ -16,7 +16,8 @@ thousand steps in all.
 
 The cpu preset also stops after 55 minutes of training (``max_minutes``) whatever the
 collection size; its cosine schedule is timed to end there (on the project's 2-core machine
-2,000 images x 40 epochs take about an hour, so the budget ends the run first).
+2,000 images x 60 epochs would take about 70 minutes at the ~29 images/s measured there, so the
+budget ends the run first).
 
 Every field can be overridden on the command line; the resolved options are stored in
 the checkpoint and in ``RUN_DIR/options.json``.
@@ -41,7 +42,7 @@ class TrainOptions:
     preset: str = "cpu"
     image_size: int = 64
     batch_size: int = 16
-    epochs: int = 40
+    epochs: int = 60
     lr: float = 1e-3
     lr_schedule: str = "cosine"
     warmup: float = 0.03
