@@ -271,7 +271,7 @@ def test_float32_matches_float64():
 def test_textured_one_fragment_and_given_alpha_give_the_same_image():
     """``render_textured`` reads only the front fragment, so K = 1 gives the image of
     K = 4; a coverage tensor passed as ``alpha`` is used as it is (the training objective
-    passes its mask term's soft silhouette), with gradients to the texture alone."""
+    passes its mask term's soft silhouette), and the texture still gets its gradient."""
     v, f = bumpy_sphere()
     pv = project(v, cameras(VIEWS)).float()
     f = torch.as_tensor(f)
@@ -326,6 +326,15 @@ def test_chunks_shared_between_threads_give_the_same_result():
             torch.set_num_threads(before)
 
     one = run(1)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with torch.inference_mode():  # helper threads would not be in inference mode: no split
+            torch.testing.assert_close(render_silhouette(pv, f, s), one[0], rtol=0, atol=0)
+        with torch.no_grad():
+            torch.testing.assert_close(render_silhouette(pv, f, s), one[0], rtol=0, atol=0)
+    finally:
+        torch.set_num_threads(before)
     raster._map_chunks = spy
     try:
         two = run(2)

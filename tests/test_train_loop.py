@@ -233,7 +233,8 @@ def test_nan_guard_stops_and_keeps_checkpoint(collection, base_run, tmp_path):
     assert (run / "latest.pt").read_bytes() == before
     nan_lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()
                  if json.loads(x)["type"] == "nan"]
-    assert [x["bad"] for x in nan_lines] == [["mask"], ["mask"]]
+    # The texture term composites with the mask term's silhouette, so the NaN reaches it too.
+    assert [x["bad"] for x in nan_lines] == [["mask", "tex"], ["mask", "tex"]]
 
 
 def test_bad_inputs(collection, base_run, tmp_path):
@@ -310,6 +311,33 @@ def test_evaluate_checkpoint_on_test_split(collection, base_run, tmp_path):
                             device="cpu", renderer=SoftRaster())
 
 
+def test_texture_render_reuses_the_mask_silhouette_exactly(collection):
+    """The texture term's render, which takes the mask term's silhouette as its alpha,
+    equals a textured render of the same (detached) vertices made from scratch."""
+    from cmr_cli.data.dataset import CropDataset, collate_crops
+    from cmr_cli.train.loop import build_model, load_meanshape_topology, load_training_data
+    from cmr_cli.train.objective import to_render_ndc
+
+    f = _files(collection)
+    data = load_training_data(f)
+    topo, _ = load_meanshape_topology(f.meanshape)
+    opts = _opts()
+    torch.manual_seed(2)
+    net = build_model(opts, topo, data.spec.num_keypoints)
+    ds = CropDataset(data.records, f.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=48)
+    b = collate_crops([ds[i] for i in range(4)])
+    out = net(b.image)
+    for mode in ("sfm", "pred", "both"):
+        obj = Objective(topo, opts.loss_weights, "l1-ssim", mode, 48, 48, SoftRaster())
+        res = obj(out, b.image, b.mask, b.keypoints, b.camera)
+        cam = out.cam if mode == "pred" else b.camera
+        ref, _ = obj.renderer.textured(to_render_ndc(out.verts.detach(), cam.detach(), 48), obj.faces, obj.face_uvs,
+                                       out.uv_image, 48)
+        torch.testing.assert_close(res.tex_pred, ref, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="render_camera"):
+        Objective(topo, opts.loss_weights, "l1-ssim", "camera", 48, 48, SoftRaster())
+
+
 def test_render_camera_both_splits_shape_and_camera_gradients(collection):
     """``both``: the shape gets exactly the SfM-camera gradients of the keypoint and mask
     terms, the predicted camera exactly the gradients it gets with ``pred``."""
@@ -344,3 +372,20 @@ def test_render_camera_both_splits_shape_and_camera_gradients(collection):
     torch.testing.assert_close(gb[1], gs[1], rtol=1e-5, atol=1e-8)
     torch.testing.assert_close(gb[2], gp[2], rtol=1e-5, atol=1e-8)
     assert gb[2].abs().sum() > 0
+
+
+def test_make_optimizer_follows_the_checkpoint_implementation(collection):
+    """Fused Adam by default where torch has it; a resumed run gets its checkpoint's choice
+    (a GradScaler checks the implementation, and the two round differently)."""
+    from cmr_cli.train.loop import build_model, load_meanshape_topology, make_optimizer
+
+    topo, _ = load_meanshape_topology(_files(collection).meanshape)
+    opts = _opts()
+    net = build_model(opts, topo, 15)
+    fused = make_optimizer(net, opts)
+    plain = make_optimizer(net, opts, fused=False)
+    assert fused.param_groups[0]["fused"] is True
+    assert not plain.param_groups[0]["fused"]
+    again = make_optimizer(net, opts, bool(plain.state_dict()["param_groups"][0].get("fused")))
+    assert not again.param_groups[0]["fused"]
+    assert [g["lr"] for g in fused.param_groups] == [opts.lr, opts.lr * opts.vert2kp_lr_mult]

@@ -54,7 +54,7 @@ class Conv2d(nn.Conv2d):
             return False
         ho = (x.shape[2] + 2 * self.padding[0] - self.kernel_size[0]) // self.stride[0] + 1
         wo = (x.shape[3] + 2 * self.padding[1] - self.kernel_size[1]) // self.stride[1] + 1
-        return ho * wo <= SMALL_OUTPUT
+        return 0 < ho and 0 < wo and ho * wo <= SMALL_OUTPUT
 
     def forward(self, x: Tensor) -> Tensor:
         if self._small(x):

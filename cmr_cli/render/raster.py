@@ -69,6 +69,7 @@ there are no per-pixel loops.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -502,20 +503,22 @@ MAX_SPLIT = 8
 """Most threads one call shares its chunks between (see :func:`_map_chunks`)."""
 
 
+_POOL_LOCK = threading.Lock()
+
+
 def _helpers(n: int):
     """A pool of at least ``n`` helper threads that run one-threaded torch ops (made
-    again in a forked child, where the parent's threads do not exist)."""
+    again in a forked child, where the parent's threads do not exist). A smaller pool is
+    replaced, not shut down: another thread may still be submitting to it."""
     import os
 
-    if _POOL.get("pid") != os.getpid() or _POOL["size"] < n:
-        from concurrent.futures import ThreadPoolExecutor
+    with _POOL_LOCK:
+        if _POOL.get("pid") != os.getpid() or _POOL["size"] < n:
+            from concurrent.futures import ThreadPoolExecutor
 
-        old = _POOL.get("pool") if _POOL.get("pid") == os.getpid() else None
-        if old is not None:
-            old.shutdown(wait=True)
-        _POOL.update(pid=os.getpid(), size=n, pool=ThreadPoolExecutor(
-            n, thread_name_prefix="cmr-raster", initializer=torch.set_num_threads, initargs=(1,)))
-    return _POOL["pool"]
+            _POOL.update(pid=os.getpid(), size=n, pool=ThreadPoolExecutor(
+                n, thread_name_prefix="cmr-raster", initializer=torch.set_num_threads, initargs=(1,)))
+        return _POOL["pool"]
 
 
 def _map_chunks(fn, items: list, device: torch.device) -> list:
@@ -526,11 +529,13 @@ def _map_chunks(fn, items: list, device: torch.device) -> list:
     fused silhouette gained ~30% from a second thread); whole chunks per thread use them
     fully. Item ``i`` goes to thread ``i % n`` (the chunks come longest lists first and
     hold similar amounts of work), every op of a chunk runs on one thread, so results do
-    not depend on timing. ``fn`` must write only to its own items' outputs. One thread,
-    CUDA, or a single item: a plain loop.
+    not depend on timing (but sums over chunks, as in the silhouette's backward pass, do
+    depend on ``n``: a bit-exact rerun needs the same thread count). ``fn`` must write only
+    to its own items' outputs. One thread, CUDA, a single item, or inference mode: a plain
+    loop.
     """
     n = min(torch.get_num_threads(), MAX_SPLIT, len(items))
-    if device.type != "cpu" or n < 2:
+    if device.type != "cpu" or n < 2 or torch.is_inference_mode_enabled():
         return [fn(it) for it in items]
     pool = _helpers(n - 1)
     grad = torch.is_grad_enabled()  # thread-local: carry the caller's mode to the helpers
@@ -541,12 +546,14 @@ def _map_chunks(fn, items: list, device: torch.device) -> list:
 
     futures = [pool.submit(run, k) for k in range(1, n)]
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     try:
+        torch.set_num_threads(1)
         parts = [[fn(it) for it in items[0::n]]]
     finally:
+        # Wait for every helper before restoring the thread count: a helper thread's
+        # start-up set_num_threads(1) also sets the default that new threads start from.
+        done = [f.exception() is None for f in futures]
         torch.set_num_threads(threads)
-        done = [f.exception() is None for f in futures]  # waits for every helper
     if not all(done):
         raise next(f.exception() for f in futures if f.exception() is not None)
     parts += [f.result() for f in futures]

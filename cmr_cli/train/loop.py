@@ -212,21 +212,27 @@ def train_step(net: CMRNet, objective: Objective, optimizer: torch.optim.Optimiz
     return StepOutcome(True, total, terms, ())
 
 
-def make_optimizer(net: CMRNet, opts: TrainOptions) -> torch.optim.Optimizer:
+def make_optimizer(net: CMRNet, opts: TrainOptions, fused: bool | None = None) -> torch.optim.Optimizer:
     """Adam over the network; the keypoint-assignment logits at ``lr * vert2kp_lr_mult``.
 
-    The fused implementation where the parameters allow it (CPU or CUDA floating point):
-    on the project's 2-core machine it steps the cpu preset's 13.8 M parameters in 14 ms
-    against 50 ms for the per-tensor loop. A resumed run keeps the implementation its
-    checkpoint's optimiser state names, so a resumed run equals an uninterrupted one.
+    ``fused`` None: the fused implementation where the parameters and this torch allow it
+    (CPU or CUDA floating point; torch >= 2.4 on the CPU): on the project's 2-core machine
+    it steps the cpu preset's 13.8 M parameters in 14 ms against 50 ms for the per-tensor
+    loop. A resumed run passes its checkpoint's choice, so that it equals an uninterrupted
+    run and its state (and a GradScaler) matches the implementation.
     """
     v2k = [net.vert2kp_logits]
     rest = [p for n, p in net.named_parameters() if n != "vert2kp_logits"]
-    params = rest + v2k
-    fused = all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params)
-    return torch.optim.Adam([{"params": rest}, {"params": v2k, "lr": opts.lr * opts.vert2kp_lr_mult}],
-                            lr=opts.lr, betas=(opts.beta1, 0.999), weight_decay=opts.weight_decay,
-                            fused=fused or None)
+    if fused is None:
+        fused = all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in rest + v2k)
+    groups = [{"params": rest}, {"params": v2k, "lr": opts.lr * opts.vert2kp_lr_mult}]
+    kw = dict(lr=opts.lr, betas=(opts.beta1, 0.999), weight_decay=opts.weight_decay)
+    if fused:
+        try:
+            return torch.optim.Adam(groups, fused=True, **kw)
+        except (RuntimeError, TypeError, ValueError):  # no fused kernel for this device / torch
+            pass
+    return torch.optim.Adam(groups, **kw)
 
 
 def epoch_batches(n: int, batch_size: int, seed: int, epoch: int) -> list[list[int]]:
@@ -437,7 +443,8 @@ def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.P
                                           broadcast_buffers=False)
         say(f"data parallel: {info.world} processes ({'nccl' if dev.type == 'cuda' else 'gloo'}), "
             f"{opts.batch_size // info.world} images each per step")
-    optimizer = make_optimizer(net, opts)
+    optimizer = make_optimizer(net, opts, None if ckpt is None else
+                               bool(ckpt.optimizer.get("param_groups", [{}])[0].get("fused")))
     scaler = torch.amp.GradScaler("cuda") if (opts.amp and dev.type == "cuda") else None
     rend = renderer or RasterRenderer(opts.faces_per_pixel, opts.sigma)
     objective = Objective(topo, opts.loss_weights, opts.texture_loss, opts.render_camera, opts.mask_size,

@@ -155,6 +155,8 @@ class Objective(nn.Module):
         self.laplacian = Laplacian(mesh.verts, mesh.faces)
         self.register_buffer("faces", torch.from_numpy(mesh.faces).long(), persistent=False)
         self.register_buffer("face_uvs", torch.from_numpy(mesh.face_uvs).float(), persistent=False)
+        if render_camera not in ("sfm", "pred", "both"):
+            raise ValueError(f"render_camera must be 'sfm', 'pred' or 'both', got {render_camera!r}")
         self.render_camera = render_camera
         self.mask_size = int(mask_size)
         self.tex_render_size = int(tex_render_size)

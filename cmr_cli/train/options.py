@@ -8,8 +8,9 @@ rendered at 256 px, the release's loss weights.
 hour: 64 px crops (the ResNet-18 trunk then ends at 2 x 2), batch 16, Adam lr 1e-3 with a
 short warm-up and a cosine decay (:func:`lr_factor`; the release keeps its rate constant),
 a 32 x 64 UV texture from 3 small upsampling blocks, masks and textures rendered at
-64 px with 4 faces per pixel; same loss weights and mesh (subdivision 3). Its keypoint
-assignment logits learn 30 times faster than the rest (``vert2kp_lr_mult``): Adam moves a
+64 px (silhouettes over every face within the blur radius, textures from the front face,
+so ``faces_per_pixel`` no longer changes what the built-in renderer draws); same loss
+weights and mesh (subdivision 3). Its keypoint assignment logits learn 30 times faster than the rest (``vert2kp_lr_mult``): Adam moves a
 logit by about the learning rate per step, and a row must gain ~log(V) = 6.5 on one vertex
 to become peaked, which takes the release ~10^4 steps; the cpu preset runs only a few
 thousand steps in all.
