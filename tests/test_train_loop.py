@@ -78,6 +78,23 @@ def _opts(**kw):
     return preset_options("cpu", **base)
 
 
+def _model_and_batch(collection, seed=None, **opts):
+    """``(topology, options, network, batch of 4 crops)`` on the tiny collection (48 px);
+    ``seed`` seeds the network's initialisation."""
+    from cmr_cli.data.dataset import CropDataset, collate_crops
+    from cmr_cli.train.loop import build_model, load_meanshape_topology, load_training_data
+
+    f = _files(collection)
+    data = load_training_data(f)
+    topo, _ = load_meanshape_topology(f.meanshape)
+    o = _opts(**opts)
+    if seed is not None:
+        torch.manual_seed(seed)
+    net = build_model(o, topo, data.spec.num_keypoints)
+    ds = CropDataset(data.records, f.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=48)
+    return topo, o, net, collate_crops([ds[i] for i in range(4)])
+
+
 def test_files_found_in_collection(collection):
     f = _files(collection)
     assert f.annotations.name == "train.mat" and f.sfm.name == "sfm_train.mat"
@@ -87,17 +104,7 @@ def test_files_found_in_collection(collection):
 
 def test_steps_finite_and_loss_falls(collection):
     """Four steps on one batch: every term finite, and the total loss goes down."""
-    from cmr_cli.data.dataset import CropDataset, collate_crops
-    from cmr_cli.train.loop import build_model, load_meanshape_topology, load_training_data
-
-    f = _files(collection)
-    data = load_training_data(f)
-    topo, _ = load_meanshape_topology(f.meanshape)
-    opts = _opts(lr=1e-4)
-    torch.manual_seed(0)
-    net = build_model(opts, topo, data.spec.num_keypoints)
-    ds = CropDataset(data.records, f.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=48)
-    batch = collate_crops([ds[i] for i in range(4)])
+    topo, opts, net, batch = _model_and_batch(collection, 0, lr=1e-4)
     obj = Objective(topo, opts.loss_weights, "l1-ssim", "sfm", 48, 48, SoftRaster())
     optim = torch.optim.Adam(net.parameters(), lr=1e-4)
     totals = []
@@ -111,17 +118,9 @@ def test_steps_finite_and_loss_falls(collection):
 
 
 def test_texture_terms_do_not_reach_shape_or_camera(collection):
-    from cmr_cli.data.dataset import CropDataset, collate_crops
     from cmr_cli.losses import LossWeights
-    from cmr_cli.train.loop import build_model, load_meanshape_topology, load_training_data
 
-    f = _files(collection)
-    data = load_training_data(f)
-    topo, _ = load_meanshape_topology(f.meanshape)
-    opts = _opts()
-    net = build_model(opts, topo, data.spec.num_keypoints)
-    ds = CropDataset(data.records, f.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=48)
-    b = collate_crops([ds[i] for i in range(4)])
+    topo, opts, net, b = _model_and_batch(collection)
     w = LossWeights(kp=0, mask=0, cam=0, deform=0, smooth=0, vert2kp=0, tex=1.0, tex_dt=1.0)
     obj = Objective(topo, w, "l1-ssim", "pred", 48, 48, SoftRaster())
     out = net(b.image)
@@ -314,18 +313,9 @@ def test_evaluate_checkpoint_on_test_split(collection, base_run, tmp_path):
 def test_texture_render_reuses_the_mask_silhouette_exactly(collection):
     """The texture term's render, which takes the mask term's silhouette as its alpha,
     equals a textured render of the same (detached) vertices made from scratch."""
-    from cmr_cli.data.dataset import CropDataset, collate_crops
-    from cmr_cli.train.loop import build_model, load_meanshape_topology, load_training_data
     from cmr_cli.train.objective import to_render_ndc
 
-    f = _files(collection)
-    data = load_training_data(f)
-    topo, _ = load_meanshape_topology(f.meanshape)
-    opts = _opts()
-    torch.manual_seed(2)
-    net = build_model(opts, topo, data.spec.num_keypoints)
-    ds = CropDataset(data.records, f.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=48)
-    b = collate_crops([ds[i] for i in range(4)])
+    topo, opts, net, b = _model_and_batch(collection, 2)
     out = net(b.image)
     for mode in ("sfm", "pred", "both"):
         obj = Objective(topo, opts.loss_weights, "l1-ssim", mode, 48, 48, SoftRaster())
@@ -341,18 +331,9 @@ def test_texture_render_reuses_the_mask_silhouette_exactly(collection):
 def test_render_camera_both_splits_shape_and_camera_gradients(collection):
     """``both``: the shape gets exactly the SfM-camera gradients of the keypoint and mask
     terms, the predicted camera exactly the gradients it gets with ``pred``."""
-    from cmr_cli.data.dataset import CropDataset, collate_crops
     from cmr_cli.losses import LossWeights
-    from cmr_cli.train.loop import build_model, load_meanshape_topology, load_training_data
 
-    f = _files(collection)
-    data = load_training_data(f)
-    topo, _ = load_meanshape_topology(f.meanshape)
-    opts = _opts()
-    torch.manual_seed(1)
-    net = build_model(opts, topo, data.spec.num_keypoints)
-    ds = CropDataset(data.records, f.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=48)
-    b = collate_crops([ds[i] for i in range(4)])
+    topo, opts, net, b = _model_and_batch(collection, 1)
     w = LossWeights(kp=30.0, mask=2.0, cam=0, deform=0, smooth=0, vert2kp=0, tex=0, tex_dt=0)
     out = net(b.image, texture=False)
     # Perturb the camera so the predicted and SfM cameras differ clearly.
