@@ -521,6 +521,14 @@ def _helpers(n: int):
         return _POOL["pool"]
 
 
+def _split(n_items: int, device: torch.device) -> int:
+    """How many threads :func:`_map_chunks` shares ``n_items`` items between (1: a plain
+    loop)."""
+    if device.type != "cpu" or torch.is_inference_mode_enabled():
+        return 1
+    return max(1, min(torch.get_num_threads(), MAX_SPLIT, n_items))
+
+
 def _map_chunks(fn, items: list, device: torch.device) -> list:
     """``[fn(item) for item in items]``, on the CPU shared between ``n`` threads that run
     one-threaded ops, ``n`` = torch's intra-op threads (at most :data:`MAX_SPLIT`).
@@ -534,8 +542,8 @@ def _map_chunks(fn, items: list, device: torch.device) -> list:
     to its own items' outputs. One thread, CUDA, a single item, or inference mode: a plain
     loop.
     """
-    n = min(torch.get_num_threads(), MAX_SPLIT, len(items))
-    if device.type != "cpu" or n < 2 or torch.is_inference_mode_enabled():
+    n = _split(len(items), device)
+    if n < 2:
         return [fn(it) for it in items]
     pool = _helpers(n - 1)
     grad = torch.is_grad_enabled()  # thread-local: carry the caller's mode to the helpers
@@ -736,14 +744,14 @@ class _SoftSilhouette(torch.autograd.Function):
         n_edge = (sink + 1) * 3
         col7 = torch.arange(7, device=alpha.device)[:, None, None, None] * n_edge
         edges = torch.arange(3, device=alpha.device)[:, None, None]
-        n = min(torch.get_num_threads(), MAX_SPLIT, len(su.bins.plans)) if alpha.device.type == "cpu" else 1
+        n = _split(len(su.bins.plans), alpha.device)
         # One accumulator per thread of _map_chunks (item i runs on thread i % n), summed
         # in a fixed order: per (face, edge) the line and along triples and the half length.
-        accs = [alpha.new_zeros(7 * n_edge) for _ in range(max(n, 1))]
+        accs = [alpha.new_zeros(7 * n_edge) for _ in range(n)]
 
         def chunk(item):
             i, plan, (lhs, h, one_minus_q) = item
-            acc = accs[i % max(n, 1)]
+            acc = accs[i % n]
             C, M = plan.cand.shape
             vals = _affine(su, lhs)
             l, c = vals[:3], vals[3:]
