@@ -15,7 +15,7 @@ from ..errors import CmrError
 
 __all__ = ["train_command", "evaluate_command", "register_train", "register_evaluate", "print_scores"]
 
-_PRESET_HELP = ("cpu: 64 px crops, batch 16, Adam 1e-3 with a cosine decay, 40 epochs or 55 minutes, 32 x 64 UV "
+_PRESET_HELP = ("cpu: 64 px crops, batch 16, Adam 1e-3 with a cosine decay, 60 epochs or 55 minutes, 32 x 64 UV "
                 "texture, 64 px renders - sized for a 2-core machine; paper: the release's 256 px, batch 16, Adam 1e-4, 500 epochs, 128 x 256 UV.")
 
 
@@ -39,7 +39,7 @@ def train_command(
     meanshape: Optional[Path] = typer.Option(None, "--meanshape", help="Mean shape from `cmr init-meanshape`."),
     category: Optional[str] = typer.Option(None, "--category", help="cub | aeroplane | car | SPEC.json."),
     preset: str = typer.Option("cpu", "--preset", help=_PRESET_HELP),
-    epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs (preset: cpu 40, paper 500)."),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs (preset: cpu 60, paper 500)."),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Batch size (16)."),
     image_size: Optional[int] = typer.Option(None, "--image-size", help="Crop size in pixels (cpu 64, paper 256)."),
     lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (cpu 1e-3, paper 1e-4)."),
