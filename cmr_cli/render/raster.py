@@ -56,8 +56,9 @@ Algorithm
 4. *Backward* (analytic, in the same chunks): the gradient of a value with respect to
    its face's affine coefficients is ``dvalue * [x, y, 1]``, summed per face with one
    flat ``index_add_`` per chunk; autograd carries it from the tables to the vertices.
-   The fused silhouette recomputes the distances from the candidates' coefficients
-   (kept from the forward pass) rather than storing them.
+   The fused silhouette keeps, per (pixel, candidate), ``1 - q`` and which edge is
+   nearest (two bools), and recomputes the line distances and positions along the edges
+   from the candidates' coefficients rather than storing them.
 
 Face selection is not differentiable; ``bary``, ``zbuf`` and ``dists`` of the kept
 faces are, with respect to the vertices. Each call synchronises with the device three
@@ -350,7 +351,6 @@ def _padded(t: Tensor, fill: float) -> Tensor:
     return torch.cat([flat, flat.new_full((1,) + flat.shape[1:], fill)])
 
 
-_SIG_CLAMP = 40.0  # |d / sigma| beyond this changes sigmoid by under exp(-40)
 _INDEX_BITS = 20  # candidate (and, in the dense reference, face) indices are below this
 _OUTSIDE = 1 << 53  # key offset of candidates that do not cover the pixel centre
 _INVALID = 1 << 62  # key offset of faces whose blur region misses the pixel centre
@@ -698,11 +698,26 @@ class _Rasterize(torch.autograd.Function):
         return g_line, g_along, g_half, g_height, g_depth, g_corner, None, None
 
 
-def _keep_probability(d: Tensor, sigma: float, r2: float) -> Tensor:
-    """``sigmoid(d / sigma)`` where ``d <= r2``, else exactly 1 (the argument is pushed
-    past the clamp, where sigmoid rounds to 1)."""
-    x = (d * (1 / sigma)).add_(d > r2, alpha=2 * _SIG_CLAMP)
-    return torch.sigmoid(x.clamp_(-_SIG_CLAMP, _SIG_CLAMP))
+def _fill_probability(dmin: Tensor, inside: Tensor, sigma: float, r2: float) -> Tensor:
+    """``1 - q = sigmoid(-d / sigma)`` where ``d < r2``, else exactly 0, from the unsigned
+    ``dmin = |d|`` and any ``inside`` that is positive inside the face (``d = -dmin``)
+    and negative outside (``d = dmin``)."""
+    x = torch.copysign(dmin, inside).mul_(1 / sigma)  # -d / sigma
+    return torch.sigmoid(torch.nn.functional.threshold_(x, -r2 / sigma, -math.inf))
+
+
+class _Kept(NamedTuple):
+    """What the fused silhouette's backward pass keeps of one chunk ``(C, M, T * T)``:
+    the candidates' coefficients ``lhs (6, C, M, 3)`` (line distances, positions along
+    the edges) and half lengths ``h (3, C, M, 1)``; ``signed_fill``: ``1 - q`` with the
+    sign of ``-d``; the nearest edge as two bools, ``first`` (edge 0 before edge 1) and
+    ``third`` (edge 2 nearest), so it need not compute the distances again."""
+
+    lhs: Tensor
+    h: Tensor
+    signed_fill: Tensor
+    first: Tensor
+    third: Tensor
 
 
 class _SoftSilhouette(torch.autograd.Function):
@@ -724,10 +739,14 @@ class _SoftSilhouette(torch.autograd.Function):
             vals = _affine(su, lhs)  # (6, C, M, P)
             l, c = vals[:3], vals[3:]
             ex = c.abs_().sub_(h).clamp_min_(0)
-            d = torch.copysign(torch.addcmul(ex.mul_(ex), l, l).amin(0), -l.amin(0))
-            q = _keep_probability(d, sigma, r2)  # (C, M, P)
-            alpha_t.index_put_(_tile_index(plan.tiles, g), (1 - q.prod(1)).view(C, g.T, g.T))
-            return lhs, h, q.neg_().add_(1)  # 1 - q, for the backward pass
+            s0, s1, s2 = ex.mul_(ex).addcmul_(l, l).unbind(0)  # squared distances to the edges
+            low = torch.minimum(s0, s1)
+            first, third = s0 <= s1, s2 < low  # the nearest edge, as _argmin3 picks it
+            inside = l.amin(0)  # its sign is the sign of -d
+            one_minus_q = _fill_probability(torch.minimum(low, s2), inside, sigma, r2)
+            alpha_t.index_put_(_tile_index(plan.tiles, g),
+                               (1 - torch.sub(1, one_minus_q).prod(1)).view(C, g.T, g.T))
+            return _Kept(lhs, h, one_minus_q.copysign_(inside), first, third)
 
         kept = _map_chunks(chunk, su.bins.plans, line.device)  # each chunk writes its own tiles
         ctx.g, ctx.sigma, ctx.su, ctx.kept = g, sigma, su, kept
@@ -739,8 +758,9 @@ class _SoftSilhouette(torch.autograd.Function):
         (alpha,) = ctx.saved_tensors
         g, sigma, su = ctx.g, ctx.sigma, ctx.su
         sink, P = g.B * g.F, g.T * g.T
-        # d alpha / d d_m = -(1 - alpha) (1 - q_m) / sigma, and d seg / d l = 2 l etc.
-        w_pix = _tile_view(_image_grad(g_alpha, g) * (alpha - 1) * (2 / sigma), g)
+        # d alpha / d d_m = -(1 - alpha) (1 - q_m) / sigma with d_m = sign(d_m) seg_m, and
+        # d seg / d l = 2 l etc.; signed_fill is (1 - q_m) sign(-d_m).
+        w_pix = _tile_view(_image_grad(g_alpha, g) * (1 - alpha) * (2 / sigma), g)
         n_edge = (sink + 1) * 3
         col7 = torch.arange(7, device=alpha.device)[:, None, None, None] * n_edge
         edges = torch.arange(3, device=alpha.device)[:, None, None]
@@ -750,14 +770,18 @@ class _SoftSilhouette(torch.autograd.Function):
         accs = [alpha.new_zeros(7 * n_edge) for _ in range(n)]
 
         def chunk(item):
-            i, plan, (lhs, h, one_minus_q) = item
+            i, plan, k = item
             acc = accs[i % n]
             C, M = plan.cand.shape
-            vals = _affine(su, lhs)
+            vals = _affine(su, k.lhs)
             l, c = vals[:3], vals[3:]
-            _, s, ex, onehot = _segments(l, c, h)
-            w = w_pix[_tile_index(plan.tiles, g)].view(C, 1, P) * one_minus_q
-            e = onehot.mul_(w.mul_(s))  # 2 d loss / d seg_k, (3, C, M, P)
+            ex = c.abs().sub_(k.h).clamp_min_(0)
+            w = w_pix[_tile_index(plan.tiles, g)].view(C, 1, P) * k.signed_fill
+            e = torch.empty((3, C, M, P), dtype=l.dtype, device=l.device)  # 2 d loss / d seg_k
+            w12 = w.masked_fill(k.third, 0)
+            torch.mul(w12, k.first, out=e[0])
+            torch.sub(w12, e[0], out=e[1])
+            torch.sub(w, w12, out=e[2])
             wts = torch.empty((6, C, M, P), dtype=l.dtype, device=l.device)
             torch.mul(l, e, out=wts[:3])  # d loss / d l_k = 2 l_k d loss / d seg_k
             torch.mul(ex, e, out=wts[3:])  # d loss / d |c_k| = -d loss / d h_k
