@@ -597,7 +597,10 @@ class _Rasterize(torch.autograd.Function):
             key = _order_key(line_min, torch.minimum(vals[0:3].amin(0), line_min), vals[9],
                              torch.arange(M, device=dev)[:, None], g.r)
             kk = min(K, M)
-            kz, ki = key.topk(kk, dim=1, largest=False, sorted=True)  # (C, kk, P)
+            if kk == 1:  # keys are unique (they end in the candidate's index); min is faster
+                kz, ki = key.min(1, keepdim=True)  # (C, 1, P)
+            else:
+                kz, ki = key.topk(kk, dim=1, largest=False, sorted=True)  # (C, kk, P)
             hit = kz < _INVALID // 2
             f = torch.where(hit, plan.cand.gather(1, ki.view(C, kk * P)).view(C, kk, P), sink)
             got = vals[3:10].gather(2, ki[None].expand(7, C, kk, P))  # (7, C, kk, P)
