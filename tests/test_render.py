@@ -141,6 +141,7 @@ def _random_weights(frags: Fragments, seed=0):
     RasterSettings((37, 45), faces_per_pixel=5, sigma=3e-4),
     RasterSettings((32, 32), faces_per_pixel=2, blur_radius=0.0, tile_size=8),
     RasterSettings((29, 40), faces_per_pixel=12, sigma=1e-4, cull_backfaces=True, tile_size=3),
+    RasterSettings((33, 31), faces_per_pixel=1, sigma=2e-4),  # one slot: chosen with min, not topk
 ])
 def test_dense_reference_agrees(settings):
     verts, faces = bumpy_sphere(level=2)
