@@ -117,6 +117,47 @@ def test_steps_finite_and_loss_falls(collection):
     assert totals[-1] < 0.9 * totals[0], totals
 
 
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_gradient_with_finite_loss_is_not_applied(collection, bad):
+    """A NaN or Inf in one parameter's gradient (the loss itself finite) skips the step:
+    nothing moves and the outcome names the gradient; the next clean step applies."""
+    topo, opts, net, batch = _model_and_batch(collection, 0, lr=1e-4)
+    obj = Objective(topo, opts.loss_weights, "l1-ssim", "sfm", 48, 48, SoftRaster())
+    optim = torch.optim.Adam(net.parameters(), lr=1e-4)
+    p = net.cam_predictor.quat.weight
+    hook = p.register_hook(lambda g: g.index_fill(0, torch.tensor([1]), bad))
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    r = train_step(net, obj, optim, batch, opts)
+    assert not r.applied and r.bad_terms == ("gradient",) and math.isfinite(r.total)
+    assert all(torch.equal(before[k], v) for k, v in net.state_dict().items() if "running" not in k
+               and "num_batches" not in k)
+    assert all(q.grad is None for q in net.parameters())
+    hook.remove()
+    assert train_step(net, obj, optim, batch, opts).applied
+    assert not torch.equal(before["cam_predictor.quat.weight"], net.cam_predictor.quat.weight)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_all_finite_check(monkeypatch, fused):
+    """The gradient check, with torch's fused kernel and with the fallback norms: NaN and
+    +-Inf anywhere are found, huge finite values are not, and nothing is changed."""
+    from cmr_cli.train import loop
+
+    if not fused:
+        def missing(*a):
+            raise NotImplementedError
+        monkeypatch.setattr(torch, "_amp_foreach_non_finite_check_and_unscale_", missing)
+    good = [torch.randn(50), torch.randn(3, 4, dtype=torch.float64), torch.full((2,), 3e38)]
+    copies = [t.clone() for t in good]
+    assert loop._all_finite(good) and loop._all_finite([])
+    assert all(torch.equal(a, b) for a, b in zip(good, copies))
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        for k in range(len(good)):
+            ts = [t.clone() for t in good]
+            ts[k].view(-1)[-1] = bad
+            assert not loop._all_finite(ts), (bad, k)
+
+
 def test_texture_terms_do_not_reach_shape_or_camera(collection):
     from cmr_cli.losses import LossWeights
 
