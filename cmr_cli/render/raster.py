@@ -331,17 +331,27 @@ def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
     local_tile = tile_order % (g.ty * g.tx)
     x0 = ((local_tile % g.tx * T).to(dt) + 0.5) * (2.0 / W) - 1
     y0 = ((local_tile // g.tx * T).to(dt) + 0.5) * (2.0 / H) - 1
-    plans, i, P = [], 0, T * T
+    # Chunks: runs of tiles (longest lists first), each padded to its first tile's list.
+    chunks, i, P = [], 0, T * T  # (tiles, list length M) per chunk
     while i < len(counts) and counts[i] > 0:
         M = counts[i]
         if M >= 1 << _INDEX_BITS:
             raise ValueError(f"{M} faces reach one tile; use a smaller tile_size")
-        j = i + max(1, g.chunk // (P * M))
-        col = torch.arange(M, device=dev)
-        slot = (start[i:j, None] + col).clamp_max_(total - 1)
-        cand = torch.where(col < count[i:j, None], face[slot], B * F)
-        plans.append(_Plan(tile_order[i:j], cand, x0[i:j, None], y0[i:j, None]))
-        i = j
+        C = min(max(1, g.chunk // (P * M)), len(counts) - i)
+        chunks.append((C, M))
+        i += C
+    if not chunks:
+        return _Bins([], tile_order)
+    # Every chunk's candidate table at once, flat (tile by tile, M slots each), then split.
+    sizes = [C * M for C, M in chunks]
+    width = torch.tensor([M for C, M in chunks for _ in range(C)], device=dev)  # (i,) slots per tile
+    tile = torch.repeat_interleave(torch.arange(i, device=dev), width, output_size=sum(sizes))
+    col = torch.arange(tile.shape[0], device=dev) - (torch.cumsum(width, 0) - width).index_select(0, tile)
+    slot = (start.index_select(0, tile) + col).clamp_max_(total - 1)
+    cand = torch.where(col < count.index_select(0, tile), face.index_select(0, slot), B * F)
+    plans = [_Plan(t, c.view(C, M), x, y) for t, c, x, y, (C, M) in zip(
+        tile_order[:i].split([C for C, _ in chunks]), cand.split(sizes),
+        x0[:i, None].split([C for C, _ in chunks]), y0[:i, None].split([C for C, _ in chunks]), chunks)]
     return _Bins(plans, tile_order[i:])
 
 
