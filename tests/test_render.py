@@ -348,3 +348,29 @@ def test_chunks_shared_between_threads_give_the_same_result():
     for a, b in zip(one[2][1:], two[2][1:]):
         assert torch.equal(a, b)
     torch.testing.assert_close(two[3], one[3], rtol=1e-10, atol=1e-12)
+
+
+def test_chunk_plan_covers_the_lists_and_shares_them_evenly():
+    """The chunk planner: runs of tiles in order up to the first empty one, each within
+    the pair budget (or a single tile), padded to its first (longest) list; with two
+    threads an even number of chunks wherever a slightly smaller size allows it."""
+    from cmr_cli.render.raster import _plan_chunks
+
+    g = torch.Generator().manual_seed(3)
+    for trial in range(20):
+        n = int(torch.randint(5, 400, (1,), generator=g))
+        counts = sorted(torch.randint(1, 40, (n,), generator=g).tolist(), reverse=True) + [0] * 7
+        budget = int(torch.randint(200, 20000, (1,), generator=g))
+        for threads in (1, 2, 3):
+            plan = _plan_chunks(counts, 16, budget, threads)
+            assert sum(C for C, _ in plan) == n  # every non-empty tile, no empty one
+            i = 0
+            for C, M in plan:
+                assert M == counts[i] and C >= 1 and (C == 1 or C * M * 16 <= budget)
+                i += C
+            if threads == 1:
+                assert plan == _plan_chunks(counts, 16, budget, 2) or len(plan) % 2
+    assert _plan_chunks([0, 0], 16, 1000, 2) == []
+    # 23 equal chunks at the full size become 24 slightly smaller ones for two threads
+    counts = [10] * 230
+    assert len(_plan_chunks(counts, 16, 1600, 1)) == 23 and len(_plan_chunks(counts, 16, 1600, 2)) % 2 == 0

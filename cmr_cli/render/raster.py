@@ -332,14 +332,10 @@ def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
     x0 = ((local_tile % g.tx * T).to(dt) + 0.5) * (2.0 / W) - 1
     y0 = ((local_tile // g.tx * T).to(dt) + 0.5) * (2.0 / H) - 1
     # Chunks: runs of tiles (longest lists first), each padded to its first tile's list.
-    chunks, i, P = [], 0, T * T  # (tiles, list length M) per chunk
-    while i < len(counts) and counts[i] > 0:
-        M = counts[i]
-        if M >= 1 << _INDEX_BITS:
-            raise ValueError(f"{M} faces reach one tile; use a smaller tile_size")
-        C = min(max(1, g.chunk // (P * M)), len(counts) - i)
-        chunks.append((C, M))
-        i += C
+    if counts and counts[0] >= 1 << _INDEX_BITS:
+        raise ValueError(f"{counts[0]} faces reach one tile; use a smaller tile_size")
+    chunks = _plan_chunks(counts, T * T, g.chunk, _split(1 << 30, dev))  # (tiles C, list length M)
+    i = sum(C for C, _ in chunks)
     if not chunks:
         return _Bins([], tile_order)
     # Every chunk's candidate table at once, flat (tile by tile, M slots each), then split.
@@ -353,6 +349,33 @@ def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
         tile_order[:i].split([C for C, _ in chunks]), cand.split(sizes),
         x0[:i, None].split([C for C, _ in chunks]), y0[:i, None].split([C for C, _ in chunks]), chunks)]
     return _Bins(plans, tile_order[i:])
+
+
+def _plan_chunks(counts: list, P: int, chunk: int, threads: int) -> list:
+    """``[(C, M), ...]``: runs of ``C`` tiles from the start of ``counts`` (list lengths,
+    longest first), each padded to its first tile's ``M`` and holding at most about
+    ``chunk`` (pixel, face) pairs, up to the first empty tile. With several threads the
+    chunk size shrinks a little (at most 10 tries, 4% each) until the number of chunks is
+    a multiple of ``threads``, so that the threads of :func:`_map_chunks` get equal
+    shares."""
+    filled = next((k for k, c in enumerate(counts) if c <= 0), len(counts))
+
+    def plan(per_chunk):
+        out, i = [], 0
+        while i < filled:
+            C = min(max(1, per_chunk // (P * counts[i])), filled - i)
+            out.append((C, counts[i]))
+            i += C
+        return out
+
+    best = plan(chunk)
+    size = chunk
+    for _ in range(10 if threads > 1 and len(best) % threads else 0):
+        size = int(size * 0.96)
+        got = plan(size)
+        if len(got) % threads == 0:
+            return got
+    return best
 
 
 def _padded(t: Tensor, fill: float) -> Tensor:
