@@ -63,8 +63,9 @@ Algorithm
 Face selection is not differentiable; ``bary``, ``zbuf`` and ``dists`` of the kept
 faces are, with respect to the vertices. Each call synchronises with the device three
 times, to size buffers: for the number of (face, tile row) and of (tile, face) pairs and
-for the per-tile counts (one small transfer each). Nothing else leaves the device and
-there are no per-pixel loops.
+for the per-tile counts (one small transfer each); the chunk plan made from those counts
+goes back as one small list. Nothing else crosses between host and device, and there are
+no per-pixel loops.
 """
 
 from __future__ import annotations
@@ -334,7 +335,7 @@ def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
     # Chunks: runs of tiles (longest lists first), each padded to its first tile's list.
     if counts and counts[0] >= 1 << _INDEX_BITS:
         raise ValueError(f"{counts[0]} faces reach one tile; use a smaller tile_size")
-    chunks = _plan_chunks(counts, T * T, g.chunk, _split(1 << 30, dev))  # (tiles C, list length M)
+    chunks = _plan_chunks(counts, T * T, g.chunk, _split(len(counts), dev))  # (tiles C, list length M)
     i = sum(C for C, _ in chunks)
     if not chunks:
         return _Bins([], tile_order)
@@ -759,8 +760,10 @@ class _Kept(NamedTuple):
 class _SoftSilhouette(torch.autograd.Function):
     """The soft silhouette over every face within the blur radius, fused with selection:
     the faces with ``d <= r ** 2`` each leave a pixel empty with probability
-    ``q = sigmoid(d / sigma)``, and ``alpha = 1 - prod q``. The forward pass keeps the
-    candidates' coefficients and ``1 - q``; the backward pass recomputes the distances."""
+    ``q = sigmoid(d / sigma)``, and ``alpha = 1 - prod q``. The forward pass keeps
+    :class:`_Kept` (the candidates' coefficients, ``1 - q`` with the sign of ``-d``, the
+    nearest edge); the backward pass recomputes the line distances and positions along the
+    edges from the coefficients."""
 
     @staticmethod
     def forward(ctx, line, along, half, tables: FaceTables, g: _Grid, sigma: float):
