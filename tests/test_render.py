@@ -371,6 +371,20 @@ def test_chunk_plan_covers_the_lists_and_shares_them_evenly():
             if threads == 1:
                 assert plan == _plan_chunks(counts, 16, budget, 2) or len(plan) % 2
     assert _plan_chunks([0, 0], 16, 1000, 2) == []
-    # 23 equal chunks at the full size become 24 slightly smaller ones for two threads
+    # 23 equal chunks at the full size become an even number of smaller ones for two threads
     counts = [10] * 230
     assert len(_plan_chunks(counts, 16, 1600, 1)) == 23 and len(_plan_chunks(counts, 16, 1600, 2)) % 2 == 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_silhouette_counts_faces_at_exactly_the_blur_radius(dtype):
+    """A face counts where ``d <= r ** 2``, the boundary included: with ``r = 0`` a pixel
+    centre exactly on the edge two triangles share gets ``q = 1/2`` from each face, so
+    alpha 3/4 (the fragments' silhouette agrees there)."""
+    v = torch.tensor([[[0., -0.8, 1.], [0.8, 0.8, 1.], [0., 0.8, 1.], [-0.8, 0.8, 1.]]], dtype=dtype)
+    f = torch.tensor([[0, 1, 2], [0, 2, 3]])
+    s = RasterSettings(5, faces_per_pixel=4, sigma=1e-2, blur_radius=0.0)
+    col = render_silhouette(v, f, s)[0, 1:4, 2]  # centres at x = 0, between the end corners
+    assert torch.equal(col, torch.full_like(col, 0.75)), col
+    frags = soft_silhouette(rasterize(v, f, s), s.sigma)[0, 1:4, 2]
+    torch.testing.assert_close(col, frags, rtol=0, atol=1e-6)

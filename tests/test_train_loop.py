@@ -143,19 +143,34 @@ def test_all_finite_check(monkeypatch, fused):
     +-Inf anywhere are found, huge finite values are not, and nothing is changed."""
     from cmr_cli.train import loop
 
+    norms = []
+    real_norm = torch._foreach_norm
+    monkeypatch.setattr(torch, "_foreach_norm", lambda *a: norms.append(1) or real_norm(*a))
     if not fused:
         def missing(*a):
             raise NotImplementedError
         monkeypatch.setattr(torch, "_amp_foreach_non_finite_check_and_unscale_", missing)
-    good = [torch.randn(50), torch.randn(3, 4, dtype=torch.float64), torch.full((2,), 3e38)]
+    before = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)  # not the dtype the fused kernel takes
+    try:
+        _check_all_finite(loop, fused, norms)
+    finally:
+        torch.set_default_dtype(before)
+
+
+def _check_all_finite(loop, fused, norms):
+    good = [torch.randn(50, dtype=torch.float32), torch.randn(3, 4), torch.full((2,), 3e38),
+            torch.empty(0)]
     copies = [t.clone() for t in good]
     assert loop._all_finite(good) and loop._all_finite([])
     assert all(torch.equal(a, b) for a, b in zip(good, copies))
     for bad in (float("nan"), float("inf"), -float("inf")):
         for k in range(len(good)):
             ts = [t.clone() for t in good]
-            ts[k].view(-1)[-1] = bad
-            assert not loop._all_finite(ts), (bad, k)
+            if ts[k].numel():
+                ts[k].view(-1)[-1] = bad
+                assert not loop._all_finite(ts), (bad, k)
+    assert bool(norms) != fused  # the fused kernel ran, or else the fallback
 
 
 def test_texture_terms_do_not_reach_shape_or_camera(collection):

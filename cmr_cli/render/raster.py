@@ -735,12 +735,21 @@ class _Rasterize(torch.autograd.Function):
         return g_line, g_along, g_half, g_height, g_depth, g_corner, None, None
 
 
-def _fill_probability(dmin: Tensor, inside: Tensor, sigma: float, r2: float) -> Tensor:
-    """``1 - q = sigmoid(-d / sigma)`` where ``d < r2``, else exactly 0, from the unsigned
+def _below(value: float, dtype: torch.dtype) -> float:
+    """The largest number of ``dtype`` below ``value`` (as ``dtype`` rounds it)."""
+    t = torch.tensor(value, dtype=dtype)
+    return float(torch.nextafter(t, torch.tensor(-math.inf, dtype=dtype)))
+
+
+def _fill_probability(dmin: Tensor, inside: Tensor, sigma: float, below_neg_r2: float) -> Tensor:
+    """``1 - q = sigmoid(-d / sigma)`` where ``d <= r2``, else exactly 0, from the unsigned
     ``dmin = |d|`` and any ``inside`` that is positive inside the face (``d = -dmin``)
-    and negative outside (``d = dmin``)."""
-    x = torch.copysign(dmin, inside).mul_(1 / sigma)  # -d / sigma
-    return torch.sigmoid(torch.nn.functional.threshold_(x, -r2 / sigma, -math.inf))
+    and negative outside (``d = dmin``); ``below_neg_r2 = _below(-r2, dtype)``, so that
+    ``-d > below_neg_r2`` is ``d <= r2`` exactly (also for ``r = 0``: a pixel centre on an
+    edge counts)."""
+    neg_d = torch.copysign(dmin, inside)
+    x = torch.nn.functional.threshold_(neg_d, below_neg_r2, -math.inf).mul_(1 / sigma)
+    return torch.sigmoid(x)
 
 
 class _Kept(NamedTuple):
@@ -768,7 +777,7 @@ class _SoftSilhouette(torch.autograd.Function):
     @staticmethod
     def forward(ctx, line, along, half, tables: FaceTables, g: _Grid, sigma: float):
         su = _setup(tables, g)
-        r2 = g.r * g.r
+        cut = _below(-(g.r * g.r), line.dtype)  # -d > cut is d <= r ** 2
         alpha = line.new_zeros(g.B, g.ty * g.T, g.tx * g.T)
         alpha_t = _tile_view(alpha, g)
         def chunk(plan: _Plan):
@@ -782,7 +791,7 @@ class _SoftSilhouette(torch.autograd.Function):
             low = torch.minimum(s0, s1)
             first, third = s0 <= s1, s2 < low  # the nearest edge, as _argmin3 picks it
             inside = l.amin(0)  # its sign is the sign of -d
-            one_minus_q = _fill_probability(torch.minimum(low, s2), inside, sigma, r2)
+            one_minus_q = _fill_probability(torch.minimum(low, s2), inside, sigma, cut)
             alpha_t.index_put_(_tile_index(plan.tiles, g),
                                (1 - torch.sub(1, one_minus_q).prod(1)).view(C, g.T, g.T))
             return _Kept(lhs, h, one_minus_q.copysign_(inside), first, third)

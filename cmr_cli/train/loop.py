@@ -222,11 +222,13 @@ def _all_finite(tensors: list) -> bool:
     """
     groups: dict = {}
     for t in tensors:
-        groups.setdefault((t.device, t.dtype), []).append(t)
+        if t.numel():
+            groups.setdefault((t.device, t.dtype), []).append(t)
     for (device, _), ts in groups.items():
-        found = torch.zeros(1, device=device)
+        found = torch.zeros(1, device=device, dtype=torch.float32)  # the dtypes the kernel takes
         try:
-            torch._amp_foreach_non_finite_check_and_unscale_(ts, found, torch.ones(1, device=device))
+            torch._amp_foreach_non_finite_check_and_unscale_(
+                ts, found, torch.ones(1, device=device, dtype=torch.float32))
         except (AttributeError, NotImplementedError, RuntimeError):
             found = (~torch.isfinite(torch.stack(torch._foreach_norm(ts, math.inf)))).any().float()
         if bool(found.item()):
