@@ -336,7 +336,8 @@ def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
     if counts and counts[0] >= 1 << _INDEX_BITS:
         raise ValueError(f"{counts[0]} faces reach one tile; use a smaller tile_size")
     chunks = _plan_chunks(counts, T * T, g.chunk, _split(len(counts), dev))  # (tiles C, list length M)
-    i = sum(C for C, _ in chunks)
+    tiles = [C for C, _ in chunks]
+    i = sum(tiles)
     if not chunks:
         return _Bins([], tile_order)
     # Every chunk's candidate table at once, flat (tile by tile, M slots each), then split.
@@ -347,8 +348,8 @@ def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
     slot = (start.index_select(0, tile) + col).clamp_max_(total - 1)
     cand = torch.where(col < count.index_select(0, tile), face.index_select(0, slot), B * F)
     plans = [_Plan(t, c.view(C, M), x, y) for t, c, x, y, (C, M) in zip(
-        tile_order[:i].split([C for C, _ in chunks]), cand.split(sizes),
-        x0[:i, None].split([C for C, _ in chunks]), y0[:i, None].split([C for C, _ in chunks]), chunks)]
+        tile_order[:i].split(tiles), cand.split(sizes), x0[:i, None].split(tiles),
+        y0[:i, None].split(tiles), chunks)]
     return _Bins(plans, tile_order[i:])
 
 
@@ -410,15 +411,30 @@ def _order_key(line_min: Tensor, region_min: Tensor, z: Tensor, index: Tensor, r
     return key.add_(region_min < -r, alpha=_INVALID)
 
 
+def _nearest3(v: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Minimum over dim 0 (size 3) of ``v`` and which entry attains it first, as two
+    bools: ``first`` (entry 0 is not above entry 1) and ``third`` (entry 2 is below both)."""
+    v0, v1, v2 = v.unbind(0)
+    low = torch.minimum(v0, v1)
+    third = v2 < low
+    return torch.minimum(low, v2), v0 <= v1, third
+
+
+def _on_nearest(w: Tensor, first: Tensor, third: Tensor) -> Tensor:
+    """``(3, ...)``: ``w`` on the entry :func:`_nearest3` picked, 0 on the other two."""
+    out = torch.empty((3,) + w.shape, dtype=w.dtype, device=w.device)
+    rest = w.masked_fill(third, 0)
+    torch.mul(rest, first, out=out[0])
+    torch.sub(rest, out[0], out=out[1])
+    torch.sub(w, rest, out=out[2])
+    return out
+
+
 def _argmin3(v: Tensor) -> tuple[Tensor, Tensor]:
     """Minimum over dim 0 (size 3) of ``v`` and a float one-hot mask ``(3, ...)`` of the
     first entry attaining it."""
-    v0, v1, v2 = v.unbind(0)
-    low = torch.minimum(v0, v1)
-    first = (v0 <= v1).to(v.dtype)  # between the first two
-    third = (v2 < low).to(v.dtype)
-    rest = 1 - third
-    return torch.minimum(low, v2), torch.stack([first * rest, rest - first * rest, third])
+    vmin, first, third = _nearest3(v)
+    return vmin, _on_nearest(torch.ones_like(vmin), first, third)
 
 
 def _segments(l: Tensor, c: Tensor, h: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -787,11 +803,9 @@ class _SoftSilhouette(torch.autograd.Function):
             vals = _affine(su, lhs)  # (6, C, M, P)
             l, c = vals[:3], vals[3:]
             ex = c.abs_().sub_(h).clamp_min_(0)
-            s0, s1, s2 = ex.mul_(ex).addcmul_(l, l).unbind(0)  # squared distances to the edges
-            low = torch.minimum(s0, s1)
-            first, third = s0 <= s1, s2 < low  # the nearest edge, as _argmin3 picks it
+            dmin, first, third = _nearest3(ex.mul_(ex).addcmul_(l, l))  # to the nearest edge
             inside = l.amin(0)  # its sign is the sign of -d
-            one_minus_q = _fill_probability(torch.minimum(low, s2), inside, sigma, cut)
+            one_minus_q = _fill_probability(dmin, inside, sigma, cut)
             alpha_t.index_put_(_tile_index(plan.tiles, g),
                                (1 - torch.sub(1, one_minus_q).prod(1)).view(C, g.T, g.T))
             return _Kept(lhs, h, one_minus_q.copysign_(inside), first, third)
@@ -825,11 +839,7 @@ class _SoftSilhouette(torch.autograd.Function):
             l, c = vals[:3], vals[3:]
             ex = c.abs().sub_(k.h).clamp_min_(0)
             w = w_pix[_tile_index(plan.tiles, g)].view(C, 1, P) * k.signed_fill
-            e = torch.empty((3, C, M, P), dtype=l.dtype, device=l.device)  # 2 d loss / d seg_k
-            w12 = w.masked_fill(k.third, 0)
-            torch.mul(w12, k.first, out=e[0])
-            torch.sub(w12, e[0], out=e[1])
-            torch.sub(w, w12, out=e[2])
+            e = _on_nearest(w, k.first, k.third)  # 2 d loss / d seg_k, (3, C, M, P)
             wts = torch.empty((6, C, M, P), dtype=l.dtype, device=l.device)
             torch.mul(l, e, out=wts[:3])  # d loss / d l_k = 2 l_k d loss / d seg_k
             torch.mul(ex, e, out=wts[3:])  # d loss / d |c_k| = -d loss / d h_k
