@@ -38,7 +38,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cmr_cli.mesh import symmetric_icosphere  # noqa: E402
 from cmr_cli.model import MeshTopology  # noqa: E402
 from cmr_cli.train.loop import build_model, make_optimizer, train_step  # noqa: E402
-from cmr_cli.train.objective import Objective, RasterRenderer  # noqa: E402
+from cmr_cli.render import RasterRenderer  # noqa: E402
+from cmr_cli.train.objective import Objective  # noqa: E402
 from cmr_cli.train.options import preset_options  # noqa: E402
 
 

@@ -68,7 +68,7 @@ def smoothness_energy(laplacian: Laplacian, verts: Tensor) -> Tensor:
 
 def face_normals(verts: Tensor, faces: Tensor) -> Tensor:
     """Unit face normals ``(B, F, 3)`` of ``verts (B, V, 3)`` and outward ``faces (F, 3)``."""
-    v0, v1, v2 = (verts[:, faces[:, k]] for k in range(3))
+    v0, v1, v2 = verts[:, faces].unbind(2)  # one gather: one scatter-add in the backward pass
     return F.normalize(torch.cross(v1 - v0, v2 - v0, dim=-1), dim=-1)
 
 

@@ -9,9 +9,9 @@ import trimesh
 
 from cmr_cli.camera import euler_to_rotmat, project_with_depth, rotmat_to_quat
 from cmr_cli.mesh import symmetric_icosphere
-from cmr_cli.render import (Fragments, RasterSettings, hard_silhouette, pixel_centres,
-                            rasterize, rasterize_dense, render_silhouette, render_textured,
-                            soft_silhouette)
+from cmr_cli.render import (Fragments, RasterSettings, ShadingSettings, hard_silhouette,
+                            pixel_centres, rasterize, rasterize_dense, render_silhouette,
+                            render_textured, soft_silhouette)
 
 
 @pytest.fixture(autouse=True)
@@ -210,7 +210,7 @@ def test_textured_image_gradcheck():
     s = RasterSettings((8, 9), faces_per_pixel=3, sigma=2e-2)
 
     def image(x, t):
-        return render_textured(x, f, uvs, t, s, background=(0.3, 0.6), shading="flat").image
+        return render_textured(x, f, uvs, t, s, ShadingSettings("flat", background=(0.3, 0.6))).image
 
     assert torch.autograd.gradcheck(image, (v.requires_grad_(), tex))
 
@@ -227,8 +227,8 @@ def test_textured_colour_and_layout():
     torch.testing.assert_close(r.normals[0, :, 5, 5], torch.tensor([0.0, 0.0, -1.0]))
     # Off the mesh: background.
     small = v * torch.tensor([0.5, 0.5, 1.0])
-    r = render_textured(small, f, uvs, tex, RasterSettings(16, blur_radius=0.0), alpha="hard",
-                        background=(0.25, 0.5, 0.75))
+    r = render_textured(small, f, uvs, tex, RasterSettings(16, blur_radius=0.0),
+                        ShadingSettings(background=(0.25, 0.5, 0.75)), alpha="hard")
     torch.testing.assert_close(r.image[0, :, 0, 0], torch.tensor([0.25, 0.5, 0.75]))
     assert (r.alpha[0, 4:12, 4:12] == 1).all() and (r.alpha[0, :4] == 0).all()
 
@@ -252,7 +252,7 @@ def test_pixel_convention_and_empty_views():
     # No faces at all: the background.
     none = torch.zeros(0, 3, dtype=torch.long)
     r = render_textured(v, none, torch.zeros(0, 3, 2), torch.rand(1, 3, 4, 4),
-                        RasterSettings((4, 8)), background=(0.1, 0.2, 0.3), shading="lambert")
+                        RasterSettings((4, 8)), ShadingSettings("lambert", background=(0.1, 0.2, 0.3)))
     assert (r.alpha == 0).all() and (r.fragments.pix_to_face == -1).all()
     background = torch.tensor([0.1, 0.2, 0.3]).view(1, 3, 1, 1).expand(1, 3, 4, 8)
     torch.testing.assert_close(r.image, background)
@@ -281,8 +281,8 @@ def test_textured_one_fragment_and_given_alpha_give_the_same_image():
     tex = torch.rand(pv.shape[0], 3, 16, 32, generator=torch.Generator().manual_seed(0))
     s4, s1 = RasterSettings(48, faces_per_pixel=4), RasterSettings(48, faces_per_pixel=1)
     ref = render_textured(pv, f, uvs, tex, s4)
-    one = render_textured(pv, f, uvs, tex, s1, shading="lambert")
-    torch.testing.assert_close(one.image, render_textured(pv, f, uvs, tex, s4, shading="lambert").image,
+    one = render_textured(pv, f, uvs, tex, s1, ShadingSettings("lambert"))
+    torch.testing.assert_close(one.image, render_textured(pv, f, uvs, tex, s4, ShadingSettings("lambert")).image,
                                rtol=0, atol=0)
     sil = render_silhouette(pv, f, s4)
     t = tex.clone().requires_grad_(True)
@@ -299,7 +299,7 @@ def test_chunks_shared_between_threads_give_the_same_result():
     """With two intra-op threads the chunks of a call are shared between two Python
     threads (``_map_chunks``); values and gradients equal the one-thread loop's (float64:
     the gradients are summed in another order)."""
-    from cmr_cli.render import raster
+    from cmr_cli.render import threads as raster
 
     v, f = bumpy_sphere()
     pv = project(v, cameras(VIEWS)).double()
@@ -354,7 +354,7 @@ def test_chunk_plan_covers_the_lists_and_shares_them_evenly():
     """The chunk planner: runs of tiles in order up to the first empty one, each within
     the pair budget (or a single tile), padded to its first (longest) list; with two
     threads an even number of chunks wherever a slightly smaller size allows it."""
-    from cmr_cli.render.raster import _plan_chunks
+    from cmr_cli.render.bins import _plan_chunks
 
     g = torch.Generator().manual_seed(3)
     for trial in range(20):

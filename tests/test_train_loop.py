@@ -18,9 +18,10 @@ import torch
 from cmr_cli.data import SfmAnnotations, write_sfm
 from cmr_cli.errors import CmrError
 from cmr_cli.mesh import symmetric_icosphere
+from cmr_cli.render import RasterRenderer
 from cmr_cli.train.files import resolve_files
 from cmr_cli.train.loop import epoch_batches, run_training, train_step
-from cmr_cli.train.objective import Objective, RasterRenderer
+from cmr_cli.train.objective import Objective
 from cmr_cli.train.options import preset_options
 
 
@@ -369,7 +370,7 @@ def test_evaluate_checkpoint_on_test_split(collection, base_run, tmp_path):
 def test_texture_render_reuses_the_mask_silhouette_exactly(collection):
     """The texture term's render, which takes the mask term's silhouette as its alpha,
     equals a textured render of the same (detached) vertices made from scratch."""
-    from cmr_cli.train.objective import to_render_ndc
+    from cmr_cli.render import to_render_ndc
 
     topo, opts, net, b = _model_and_batch(collection, 2)
     out = net(b.image)

@@ -218,7 +218,7 @@ def render_shapes(verts: np.ndarray, faces: np.ndarray, size: int = 160, rotatio
     (default :func:`shape_view_rotation`)."""
     import torch
 
-    from ..train.objective import RasterRenderer
+    from ..render import RasterRenderer
 
     R = shape_view_rotation() if rotation is None else np.asarray(rotation, np.float64)
     P = np.asarray(verts, np.float64) @ R.T  # (N, V, 3): x right, y down, depth

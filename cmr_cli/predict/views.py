@@ -4,11 +4,11 @@
 Renders use :mod:`cmr_cli.render` on the CPU or the GPU (whatever ``device`` says). A view
 is a camera: the predicted one, or the predicted one turned by an angle about the image's
 vertical axis (applied after the predicted rotation; as
-:func:`cmr_cli.train.vis.novel_view_cameras`, the training visualisation's), with a scale
+:func:`cmr_cli.render.novel_view_cameras`, the training visualisation's), with a scale
 and translation that fit the mesh's bounding sphere in the frame.
 
 Pixel alignment: a view of ``P`` pixels cut from the same crop box puts crop coordinate
-``x_n`` at view pixel centre ``x_n + 1 / P`` (see :func:`cmr_cli.train.objective.to_render_ndc`),
+``x_n`` at view pixel centre ``x_n + 1 / P`` (see :func:`cmr_cli.render.to_render_ndc`),
 so renders from the predicted camera line up with the input panel.
 """
 
@@ -34,7 +34,7 @@ _SHAPE_GREY = 0.72
 
 
 def _renderer():
-    from ..train.objective import RasterRenderer
+    from ..render import RasterRenderer
 
     return RasterRenderer(faces_per_pixel=4, sigma=2e-5)
 
@@ -64,8 +64,7 @@ def render_views(pred: Prediction, views: Sequence[tuple[float | None, str, bool
     Returns:
         ``(size, size, 3)`` uint8 images over white.
     """
-    from ..train.objective import to_render_ndc
-    from ..train.vis import novel_view_cameras
+    from ..render import novel_view_cameras, to_render_ndc
 
     dev = torch.device(device)
     verts = torch.from_numpy(pred.verts).to(dev)[None]

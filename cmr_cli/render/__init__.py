@@ -14,17 +14,28 @@ shares one ``faces (F, 3)`` list. Pixel ``(i, j)`` of an ``H x W`` image is cent
 - :func:`soft_silhouette` / :func:`hard_silhouette` of fragments;
   :func:`render_silhouette`, the fused soft silhouette over every face within the blur
   radius (the fast path for mask losses).
-- :func:`render_textured` -> :class:`RenderResult`: UV-textured, optionally shaded images
-  with alpha, depth and normal maps.
+- :func:`render_textured` -> :class:`RenderResult`: UV-textured, optionally shaded
+  (:class:`ShadingSettings`) images with alpha, depth and normal maps.
+- :class:`Renderer` / :class:`RasterRenderer`: the renderer of the objective, evaluation,
+  previews and shape export; :func:`to_render_ndc`, :func:`novel_view_cameras`,
+  :func:`resize_masks`, :func:`resize_images` (:mod:`cmr_cli.render.renderer`).
 
-See :mod:`cmr_cli.render.raster` for the exact rules and the algorithm.
+See :mod:`cmr_cli.render.raster` for the exact rules, the algorithm and the modules that
+implement it.
 """
 
-from .raster import (FaceTables, Fragments, RasterSettings, face_tables, pixel_centres,
-                     rasterize, rasterize_dense, rasterize_silhouette)
-from .shade import (RenderResult, hard_silhouette, render_silhouette, render_textured,
-                    soft_silhouette)
+from .dense import rasterize_dense
+from .raster import rasterize
+from .renderer import (RasterRenderer, Renderer, novel_view_cameras, resize_images, resize_masks,
+                       to_render_ndc)
+from .settings import FaceTables, Fragments, RasterSettings
+from .shade import (RenderResult, ShadingSettings, hard_silhouette, render_silhouette,
+                    render_textured, soft_silhouette)
+from .silhouette import rasterize_silhouette
+from .tables import face_tables, pixel_centres
 
 __all__ = ["RasterSettings", "Fragments", "rasterize", "rasterize_dense", "soft_silhouette",
            "hard_silhouette", "render_silhouette", "render_textured", "RenderResult",
-           "rasterize_silhouette", "FaceTables", "face_tables", "pixel_centres"]
+           "ShadingSettings", "rasterize_silhouette", "FaceTables", "face_tables", "pixel_centres",
+           "Renderer", "RasterRenderer", "to_render_ndc", "novel_view_cameras", "resize_masks",
+           "resize_images"]

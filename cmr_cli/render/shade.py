@@ -17,17 +17,20 @@ renders textured images fastest.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..mesh import sample_uv_texture, vertex_normals
-from .raster import Fragments, RasterSettings, rasterize, rasterize_silhouette
+from ..mesh import face_normals, sample_uv_texture, vertex_normals
+from .raster import rasterize
+from .settings import Fragments, RasterSettings
+from .silhouette import rasterize_silhouette
 
 __all__ = ["soft_silhouette", "hard_silhouette", "render_silhouette", "RenderResult",
-           "render_textured"]
+           "ShadingSettings", "render_textured"]
 
 _SIG_CLAMP = 40.0  # |d / sigma| beyond this changes sigmoid by under exp(-40)
 
@@ -117,6 +120,33 @@ class RenderResult(NamedTuple):
     fragments: Fragments
 
 
+@dataclass(frozen=True)
+class ShadingSettings:
+    """How :func:`render_textured` lights the texture and composites it (the lights,
+    materials and blending that PyTorch3D keeps apart, in one object: previews need
+    little of each).
+
+    Attributes:
+        mode: ``"none"`` (texture only), ``"flat"`` (face normals) or ``"lambert"``
+            (interpolated vertex normals, which need outward winding); both shadings are
+            ``ambient + (1 - ambient) * max(0, n . l)``, two-sided, for previews.
+        light_dir: direction towards the light in the projected frame (x right, y down,
+            z away from the camera); the default lights from above the camera.
+        ambient: ambient share of the shading.
+        background: ``C`` floats or a ``(C,)`` / ``(B, C, H, W)`` tensor, the colour
+            the image is composited over.
+    """
+
+    mode: str = "none"
+    light_dir: tuple[float, float, float] = (0.0, -1.0, -1.0)
+    ambient: float = 0.5
+    background: tuple[float, ...] | Tensor = (1.0, 1.0, 1.0)
+
+    def __post_init__(self):
+        if self.mode not in ("none", "flat", "lambert"):
+            raise ValueError(f"shading must be 'none', 'flat' or 'lambert', got {self.mode!r}")
+
+
 def _gather_faces(values: Tensor, face: Tensor) -> Tensor:
     """Per-face data ``values (B, F, ...)`` at ``face (B, H, W)``: ``(B, H, W, ...)``, zeros
     where ``face`` is ``-1``."""
@@ -130,10 +160,7 @@ def _gather_faces(values: Tensor, face: Tensor) -> Tensor:
 
 def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Tensor,
                     settings: RasterSettings = RasterSettings(),
-                    background: tuple[float, ...] | Tensor = (1.0, 1.0, 1.0),
-                    shading: str = "none",
-                    light_dir: tuple[float, float, float] = (0.0, -1.0, -1.0),
-                    ambient: float = 0.5, alpha: str | Tensor = "soft",
+                    shading: ShadingSettings = ShadingSettings(), alpha: str | Tensor = "soft",
                     fragments: Fragments | None = None) -> RenderResult:
     """Render meshes textured by a UV image.
 
@@ -144,13 +171,8 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
             width, may pass 1 at the seam: it wraps), e.g. ``SymmetricMesh.face_uvs``.
         texture: ``(B, C, Huv, Wuv)`` UV images.
         settings: a :class:`RasterSettings`.
-        background: ``C`` floats or a ``(C,)`` / ``(B, C, H, W)`` tensor.
-        shading: ``"none"`` (texture only), ``"flat"`` (face normals) or ``"lambert"``
-            (interpolated vertex normals, which need outward winding); both shadings are
-            ``ambient + (1 - ambient) * max(0, n . l)``, two-sided, for previews.
-        light_dir: direction towards the light in the projected frame (x right, y down,
-            z away from the camera); the default lights from above the camera.
-        ambient: ambient share of the shading.
+        shading: a :class:`ShadingSettings` (shading mode, light, ambient share,
+            background); the default is the texture alone over white.
         alpha: ``"soft"`` (:func:`render_silhouette`), ``"fragments"``
             (:func:`soft_silhouette` of the ``K`` fragments), both differentiable in the
             vertices, ``"hard"`` (:func:`hard_silhouette`), or a ``(B, H, W)`` tensor: a
@@ -164,8 +186,6 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
         A :class:`RenderResult`; ``image`` is differentiable with respect to ``texture``
         and ``verts``.
     """
-    if shading not in ("none", "flat", "lambert"):
-        raise ValueError(f"shading must be 'none', 'flat' or 'lambert', got {shading!r}")
     if not torch.is_tensor(alpha) and alpha not in ("soft", "fragments", "hard"):
         raise ValueError(f"alpha must be 'soft', 'fragments', 'hard' or a tensor, got {alpha!r}")
     faces = faces.long().to(verts.device)
@@ -182,19 +202,16 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
     uv = (bary[..., None] * uvs).sum(-2)
     colour = sample_uv_texture(texture, uv.reshape(B, H * W, 2)).view(B, C, H, W)
 
-    tri = verts[:, faces]  # (B, F, 3, 3)
-    n_face = F.normalize(torch.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0],
-                                     dim=-1), dim=-1)
-    if shading == "lambert":
+    if shading.mode == "lambert":
         n_corner = vertex_normals(verts, faces)[:, faces]  # (B, F, 3, 3)
         normal = (bary[..., None] * _gather_faces(n_corner, face)).sum(-2)
     else:
-        normal = _gather_faces(n_face, face)
+        normal = _gather_faces(face_normals(verts, faces), face)
     normal = F.normalize(normal, dim=-1)
     normal = normal * torch.where(normal[..., 2:] > 0, -1.0, 1.0)  # two-sided: face the camera
-    if shading != "none":  # also where only the blur reaches: the outline's soft edge
-        light = F.normalize(verts.new_tensor(light_dir), dim=0)
-        lit = ambient + (1 - ambient) * (normal * light).sum(-1).clamp_min(0)
+    if shading.mode != "none":  # also where only the blur reaches: the outline's soft edge
+        light = F.normalize(verts.new_tensor(shading.light_dir), dim=0)
+        lit = shading.ambient + (1 - shading.ambient) * (normal * light).sum(-1).clamp_min(0)
         colour = colour * lit[:, None]
     normal = torch.where(covered[..., None], normal, 0.0)
 
@@ -208,7 +225,7 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
         a = soft_silhouette(frags, settings.sigma)
     else:
         a = hard_silhouette(frags)
-    bg = torch.as_tensor(background, dtype=colour.dtype, device=colour.device)
+    bg = torch.as_tensor(shading.background, dtype=colour.dtype, device=colour.device)
     if bg.dim() == 1:
         bg = bg.view(1, -1, 1, 1)
     image = colour * a[:, None] + bg * (1 - a[:, None])

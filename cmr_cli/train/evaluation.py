@@ -31,7 +31,7 @@ from ..errors import CmrError
 from ..evaluate import (PCK_THRESHOLDS, apply_similarity, fit_similarity, mask_iou, mesh_chamfer, pck,
                         rotation_errors, summarise_masks, voxel_grid, voxelize)
 from ..model import CMRNet
-from .objective import Renderer, to_render_ndc
+from ..render import Renderer, to_render_ndc
 
 __all__ = ["Predictions", "predict", "GroundTruth", "load_ground_truth", "score", "SHAPES", "CAMERAS", "load_model",
            "evaluate_checkpoint"]
@@ -299,7 +299,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, files, device: str = "aut
     from ..data.dataset import CropDataset
     from ..utils import resolve_device
     from .loop import load_training_data
-    from .objective import RasterRenderer
+    from ..render import RasterRenderer
 
     dev = resolve_device(device)
     net, ck = load_model(checkpoint, dev)

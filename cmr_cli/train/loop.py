@@ -41,7 +41,8 @@ from ..model import CMRNet, MeshTopology, ModelConfig, ModelOutput, load_backbon
 from ..ui import styled
 from ..utils import atomic_write_text, resolve_device
 from .files import RunFiles
-from .objective import Objective, RasterRenderer, Renderer
+from ..render import RasterRenderer, Renderer
+from .objective import Objective
 from .options import TrainOptions, lr_factor
 
 __all__ = ["TrainData", "load_training_data", "load_meanshape_topology", "build_model", "make_optimizer",

@@ -1,6 +1,6 @@
 """The training objective: renders the prediction and evaluates the eight loss terms.
 
-The release's rules (``shared/REFERENCE.md``, "How the losses are applied"):
+How the release applies the losses (its training code), and this project's addition:
 
 - the keypoint, mask and texture terms use the SfM camera (``render_camera="sfm"``) or,
   with ``render_camera="pred"``, the predicted one; the predicted camera always learns
@@ -14,11 +14,9 @@ The release's rules (``shared/REFERENCE.md``, "How the losses are applied"):
 - the texture terms reach only the texture head: shape and camera are detached before
   the textured render, and the distance-transform term only sees the flow.
 
-Pixel conventions: keypoints and SfM cameras follow the release's ``x_n = 2 x / S - 1``
-for a pixel *index* ``x`` of the ``S`` px crop, while the rasteriser (and ``grid_sample``
-with ``align_corners=False``) puts pixel ``j``'s centre at ``(2 j + 1) / S - 1``. Projected
-vertices are therefore shifted by ``+1 / S`` in x and y before rendering
-(:func:`to_render_ndc`), so that renders line up with the crop's pixels at any render size.
+The renders go through a :class:`cmr_cli.render.Renderer` on vertices that
+:func:`cmr_cli.render.to_render_ndc` shifts by half a pixel onto the rasteriser's pixel
+centres (see :mod:`cmr_cli.render.renderer`).
 """
 
 from __future__ import annotations
@@ -26,96 +24,17 @@ from __future__ import annotations
 from typing import Callable, NamedTuple
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..camera import project, project_with_depth
+from ..camera import project
 from ..losses import (LossWeights, camera_loss, deform_loss, dt_barrier_batch, keypoint_loss,
                       make_texture_loss, mask_loss, smoothness_loss, texture_dt_loss, vert2kp_entropy,
                       weighted_total)
 from ..mesh import Laplacian
 from ..model import MeshTopology, ModelOutput
+from ..render.renderer import RasterRenderer, Renderer, resize_images, resize_masks, to_render_ndc
 
-__all__ = ["Renderer", "RasterRenderer", "Objective", "LossResult", "to_render_ndc", "resize_masks",
-           "resize_images"]
-
-
-def to_render_ndc(verts: Tensor, cam: Tensor, crop_size: int) -> Tensor:
-    """``(B, V, 3)`` projected vertices in the rasteriser's NDC: :func:`project_with_depth`
-    plus the half-pixel shift ``1 / crop_size`` in x and y (see the module doc)."""
-    p = project_with_depth(verts, cam)
-    return torch.cat([p[..., :2] + 1.0 / crop_size, p[..., 2:]], dim=-1)
-
-
-def resize_masks(mask: Tensor, size: int) -> Tensor:
-    """``(B, H, W)`` -> ``(B, size, size)`` by area averaging (or bilinear upsampling)."""
-    if mask.shape[-1] == size and mask.shape[-2] == size:
-        return mask
-    mode = "area" if size < mask.shape[-1] else "bilinear"
-    kw = {} if mode == "area" else {"align_corners": False}
-    return F.interpolate(mask[:, None], size=(size, size), mode=mode, **kw)[:, 0]
-
-
-def resize_images(img: Tensor, size: int) -> Tensor:
-    """``(B, C, H, W)`` -> ``(B, C, size, size)`` (area averaging or bilinear)."""
-    if img.shape[-1] == size and img.shape[-2] == size:
-        return img
-    mode = "area" if size < img.shape[-1] else "bilinear"
-    kw = {} if mode == "area" else {"align_corners": False}
-    return F.interpolate(img, size=(size, size), mode=mode, **kw)
-
-
-class Renderer:
-    """What the objective needs from a renderer (verts already in render NDC).
-
-    ``silhouette(verts (B, V, 3), faces (F, 3), size) -> (B, size, size)`` soft mask;
-    ``textured(verts, faces, face_uvs (F, 3, 2), texture (B, C, Huv, Wuv), size, shading,
-    alpha) -> (image (B, C, size, size) composited over white, alpha (B, size, size))`` with
-    ``shading`` ``"none"`` (texture only, for the loss) or ``"lambert"`` (previews) and
-    ``alpha`` None (render the soft silhouette) or a ``(B, size, size)`` silhouette of the
-    same vertices already rendered.
-    """
-
-    def silhouette(self, verts: Tensor, faces: Tensor, size: int) -> Tensor:  # pragma: no cover
-        raise NotImplementedError
-
-    def textured(self, verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Tensor,
-                 size: int, shading: str = "none", alpha: Tensor | None = None
-                 ) -> tuple[Tensor, Tensor]:  # pragma: no cover
-        raise NotImplementedError
-
-
-class RasterRenderer(Renderer):
-    """:class:`Renderer` on :mod:`cmr_cli.render` (``render_silhouette`` /
-    ``render_textured`` with :class:`~cmr_cli.render.RasterSettings`). Textured renders
-    rasterise one face per pixel: they read only the front one."""
-
-    def __init__(self, faces_per_pixel: int = 8, sigma: float = 1e-4):
-        self.faces_per_pixel = int(faces_per_pixel)
-        self.sigma = float(sigma)
-        self._settings: dict[tuple[int, int], object] = {}
-
-    def settings(self, size: int, faces_per_pixel: int | None = None):
-        from ..render import RasterSettings
-
-        k = self.faces_per_pixel if faces_per_pixel is None else int(faces_per_pixel)
-        s = self._settings.get((size, k))
-        if s is None:
-            s = self._settings[(size, k)] = RasterSettings(image_size=int(size), faces_per_pixel=k,
-                                                           sigma=self.sigma)
-        return s
-
-    def silhouette(self, verts, faces, size):
-        from ..render import render_silhouette
-
-        return render_silhouette(verts, faces, self.settings(size))
-
-    def textured(self, verts, faces, face_uvs, texture, size, shading="none", alpha=None):
-        from ..render import render_textured
-
-        r = render_textured(verts, faces, face_uvs, texture, self.settings(size, 1), shading=shading,
-                            ambient=0.55, alpha="soft" if alpha is None else alpha)
-        return r.image, r.alpha
+__all__ = ["Objective", "LossResult"]
 
 
 class LossResult(NamedTuple):

@@ -11,32 +11,16 @@ Each row is one image; the columns are
 
 from __future__ import annotations
 
-import math
 import os
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from ..camera import quat_mul
+from ..render import Renderer, novel_view_cameras, resize_images, to_render_ndc
 from ..utils import atomic_path
-from .objective import Renderer, resize_images, to_render_ndc
 
-__all__ = ["novel_view_cameras", "render_grid", "save_grid"]
-
-
-def novel_view_cameras(cam: Tensor, verts: Tensor, angle_deg: float) -> Tensor:
-    """``(B, 7)`` cameras turned by ``angle_deg`` about the image's y axis (applied after
-    the predicted rotation), with the translation re-centring the mesh."""
-    a = math.radians(angle_deg) / 2
-    q = cam.new_tensor([math.cos(a), 0.0, math.sin(a), 0.0]).expand(cam.shape[0], 4)
-    q_new = quat_mul(q, cam[:, 3:7])
-    out = torch.cat([cam[:, :1], torch.zeros_like(cam[:, 1:3]), q_new], dim=-1)
-    from ..camera import project
-
-    centre = project(verts, out).mean(1)
-    out[:, 1:3] = -centre
-    return out
+__all__ = ["render_grid", "save_grid"]
 
 
 @torch.no_grad()

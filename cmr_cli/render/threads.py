@@ -1,0 +1,83 @@
+"""The CPU thread helpers of the rasterisers: a call's chunks shared between Python threads
+that each run one-threaded torch ops (:func:`_map_chunks`), and the pool they run on.
+
+The rasterisers call ``threads._map_chunks`` through this module, so that a test can wrap it.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import torch
+
+
+_POOL: dict = {}  # {"pid", "size", "pool"}: single-threaded helper threads, made on first use
+MAX_SPLIT = 8
+"""Most threads one call shares its chunks between (see :func:`_map_chunks`)."""
+
+
+_POOL_LOCK = threading.Lock()
+
+
+def _helpers(n: int):
+    """A pool of at least ``n`` helper threads that run one-threaded torch ops (made
+    again in a forked child, where the parent's threads do not exist). A smaller pool is
+    replaced, not shut down: another thread may still be submitting to it."""
+    import os
+
+    with _POOL_LOCK:
+        if _POOL.get("pid") != os.getpid() or _POOL["size"] < n:
+            from concurrent.futures import ThreadPoolExecutor
+
+            _POOL.update(pid=os.getpid(), size=n, pool=ThreadPoolExecutor(
+                n, thread_name_prefix="cmr-raster", initializer=torch.set_num_threads, initargs=(1,)))
+        return _POOL["pool"]
+
+
+def _split(n_items: int, device: torch.device) -> int:
+    """How many threads :func:`_map_chunks` shares ``n_items`` items between (1: a plain
+    loop)."""
+    if device.type != "cpu" or torch.is_inference_mode_enabled():
+        return 1
+    return max(1, min(torch.get_num_threads(), MAX_SPLIT, n_items))
+
+
+def _map_chunks(fn, items: list, device: torch.device) -> list:
+    """``[fn(item) for item in items]``, on the CPU shared between ``n`` threads that run
+    one-threaded ops, ``n`` = torch's intra-op threads (at most :data:`MAX_SPLIT`).
+
+    A chunk's work is dozens of small ops that OpenMP barely spreads over two cores; whole
+    chunks per thread use them fully (benchmarks/README.md has the gain). Item ``i`` goes to thread ``i % n`` (the chunks come longest lists first and
+    hold similar amounts of work), every op of a chunk runs on one thread, so results do
+    not depend on timing (but sums over chunks, as in the silhouette's backward pass, do
+    depend on ``n``: a bit-exact rerun needs the same thread count). ``fn`` must write only
+    to its own items' outputs. One thread, CUDA, a single item, or inference mode: a plain
+    loop.
+    """
+    n = _split(len(items), device)
+    if n < 2:
+        return [fn(it) for it in items]
+    pool = _helpers(n - 1)
+    grad = torch.is_grad_enabled()  # thread-local: carry the caller's mode to the helpers
+
+    def run(k):
+        with torch.set_grad_enabled(grad):
+            return [fn(it) for it in items[k::n]]
+
+    futures = [pool.submit(run, k) for k in range(1, n)]
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        parts = [[fn(it) for it in items[0::n]]]
+    finally:
+        # Wait for every helper before restoring the thread count: a helper thread's
+        # start-up set_num_threads(1) also sets the default that new threads start from.
+        done = [f.exception() is None for f in futures]
+        torch.set_num_threads(threads)
+    if not all(done):
+        raise next(f.exception() for f in futures if f.exception() is not None)
+    parts += [f.result() for f in futures]
+    out = [None] * len(items)
+    for k, part in enumerate(parts):
+        out[k::n] = part
+    return out
