@@ -42,7 +42,7 @@ class _Bins(NamedTuple):
 
 
 def _bin_faces(t: FaceTables, g: _Grid) -> _Bins:
-    """List every kept face in the tiles its blur region may reach (module doc, step 2).
+    """List every kept face in the tiles its blur region may reach (:mod:`cmr_cli.render.raster`, step 2).
 
     For each face and each tile row of its grown bounding box, the separating-axis test
     of a tile's pixel centres against the region's six lines is linear in the tile

@@ -76,7 +76,7 @@ class RasterSettings:
 
 class Fragments(NamedTuple):
     """The ``K`` first candidate faces of every pixel (covering faces front to back, then
-    the others closest first; see the module doc).
+    the others closest first; see :mod:`cmr_cli.render.raster`).
 
     Attributes:
         pix_to_face: ``(B, H, W, K)`` long index into the shared ``(F, 3)`` face list
