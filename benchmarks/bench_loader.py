@@ -68,14 +68,15 @@ def main(argv=None) -> int:
 
     import torch
 
-    from cmr_cli.data.dataset import CropDataset, collate_crops
+    from cmr_cli.data.dataset import CropDataset, CropSettings, collate_crops
 
     torch.set_num_threads(min(2, os.cpu_count() or 1))
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         images, recs, sfm = make_collection(Path(tmp), args.n)
         print(f"generated {args.n} JPEGs in {time.perf_counter() - t:.1f} s")
-        ds = CropDataset(recs, images, "cub", sfm=sfm, crop_size=args.crop, train=True, seed=0)
+        crop = CropSettings(args.crop, train=True, seed=0)
+        ds = CropDataset(recs, images, "cub", sfm=sfm, crop=crop)
         t = time.perf_counter()
         ds.build_cache()
         dt = time.perf_counter() - t
@@ -108,7 +109,7 @@ def main(argv=None) -> int:
         print(f"DataLoader(batch {args.batch}, collate_crops, 0 workers): median {med_dl:.0f} crops/s")
 
         if not args.no_cache_check:
-            nc = CropDataset(recs, images, "cub", sfm=sfm, crop_size=args.crop, train=True, seed=0, cache=False)
+            nc = CropDataset(recs, images, "cub", sfm=sfm, crop=crop, cache=False)
             m = min(len(nc), 100)
             t = time.perf_counter()
             for i in range(m):

@@ -37,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cmr_cli.mesh import symmetric_icosphere  # noqa: E402
 from cmr_cli.model import MeshTopology  # noqa: E402
-from cmr_cli.train.loop import build_model, make_optimizer, train_step  # noqa: E402
+from cmr_cli.train.step import build_model, make_optimizer, train_step  # noqa: E402
 from cmr_cli.train.objective import Objective, RasterRenderer  # noqa: E402
 from cmr_cli.train.options import preset_options  # noqa: E402
 
@@ -82,7 +82,7 @@ def make_batches(opts, n_batches: int, use_data: bool, device):
                                  torch.arange(B), torch.zeros(B, dtype=torch.bool), torch.zeros(B, 3)).to(device))
         return out, 0.0
     from cmr_cli.data import read_annotations, read_sfm
-    from cmr_cli.data.dataset import CropDataset, collate_crops
+    from cmr_cli.data.dataset import CropDataset, CropSettings, collate_crops
     from cmr_cli.synth import generate
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_train_"))
@@ -93,8 +93,8 @@ def make_batches(opts, n_batches: int, use_data: bool, device):
     z = np.load(tmp / "gt" / "train.npz")
     write_sfm(tmp / "sfm_train.mat", SfmAnnotations(z["rot"], z["scale"], z["trans"]))
     recs = read_annotations(tmp / "train.mat")
-    ds = CropDataset(recs, tmp / "images", "cub", sfm=read_sfm(tmp / "sfm_train.mat"), crop_size=S, train=True,
-                     seed=0)
+    ds = CropDataset(recs, tmp / "images", "cub", sfm=read_sfm(tmp / "sfm_train.mat"),
+                     crop=CropSettings(S, train=True, seed=0))
     ds.build_cache()
     out, times = [], []
     for k in range(n_batches):
@@ -107,7 +107,7 @@ def make_batches(opts, n_batches: int, use_data: bool, device):
 def bench(preset: str, steps: int, device, use_data: bool) -> dict:
     opts = preset_options(preset)
     m = symmetric_icosphere(3)
-    topo = MeshTopology.from_any(m, 3)
+    topo = MeshTopology.from_symmetric_mesh(m, 3)
     torch.manual_seed(0)
     net = build_model(opts, topo, 15).to(device)
     rend = TimedRenderer(opts.faces_per_pixel, opts.sigma)

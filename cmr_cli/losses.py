@@ -2,8 +2,8 @@
 
 Every term is a plain function of tensors and returns a scalar (mean over the batch).
 :class:`LossWeights` holds the release's weights; :func:`weighted_total` combines the
-terms. The rendering that feeds the mask and texture terms lives in the training step
-(:mod:`cmr_cli.train.step`), which also applies the release's rules: the keypoint, mask
+terms. The rendering that feeds the mask and texture terms lives in the training objective
+(:class:`cmr_cli.train.objective.Objective`), which also applies the release's rules: the keypoint, mask
 and texture terms see the SfM camera by default, and the texture terms see shape and
 camera detached.
 

@@ -1,4 +1,4 @@
-"""Small shared helpers: device selection, atomic file writes, seeding."""
+"""Small shared helpers: device selection and atomic file writes."""
 
 from __future__ import annotations
 

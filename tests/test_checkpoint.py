@@ -16,7 +16,7 @@ from cmr_cli.model import CMRNet, MeshTopology, ModelConfig
 @pytest.fixture(scope="module")
 def trained():
     torch.manual_seed(0)
-    topo = MeshTopology.from_any(symmetric_icosphere(1), 1)
+    topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(1), 1)
     cfg = ModelConfig(image_size=48, uv_height=8, uv_width=16, num_keypoints=15, tex_upconv=1, tex_channels=8,
                       tex_fc_layers=1, tex_convs=1)
     net = CMRNet(cfg, topo)

@@ -36,7 +36,7 @@ LEVEL = 2  # 162 vertices, 320 faces
 
 def make_net(seed: int = 0) -> CMRNet:
     torch.manual_seed(seed)
-    topo = MeshTopology.from_any(symmetric_icosphere(LEVEL), LEVEL)
+    topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(LEVEL), LEVEL)
     cfg = ModelConfig(image_size=48, uv_height=8, uv_width=16, num_keypoints=15, tex_upconv=1, tex_channels=8,
                       tex_fc_layers=1, tex_convs=1)
     net = CMRNet(cfg, topo)

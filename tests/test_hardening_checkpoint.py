@@ -90,7 +90,7 @@ def test_cmr_evaluate_on_a_malicious_checkpoint(tmp_path, capsys):
 def _model_checkpoint(category: str = "cub") -> Checkpoint:
     torch.manual_seed(0)
     spec = load_category(category)
-    topo = MeshTopology.from_any(symmetric_icosphere(1), 1)
+    topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(1), 1)
     cfg = ModelConfig(image_size=48, uv_height=8, uv_width=16, num_keypoints=spec.num_keypoints, tex_upconv=1,
                       tex_channels=8, tex_fc_layers=1, tex_convs=1)
     net = CMRNet(cfg, topo)

@@ -90,7 +90,7 @@ def test_backbone_weights_bad(tmp_path):
 @pytest.fixture(scope="module")
 def small_net():
     torch.manual_seed(0)
-    topo = MeshTopology.from_any(symmetric_icosphere(2), 2)
+    topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(2), 2)
     cfg = ModelConfig(image_size=64, uv_height=16, uv_width=32, num_keypoints=5, tex_upconv=2,
                       tex_channels=32, tex_fc_layers=1, tex_convs=1)
     return CMRNet(cfg, topo).eval()
@@ -123,7 +123,7 @@ def test_forward_shapes_and_heads(small_net):
 
 
 def test_gradients_reach_everything():
-    topo = MeshTopology.from_any(symmetric_icosphere(1), 1)
+    topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(1), 1)
     cfg = ModelConfig(image_size=48, uv_height=8, uv_width=16, num_keypoints=3, tex_upconv=1,
                       tex_channels=8, tex_fc_layers=1, tex_convs=1)
     net = CMRNet(cfg, topo).train()
@@ -180,11 +180,11 @@ def test_config_and_topology_validation():
     with pytest.raises(CmrError, match="at least 48"):
         ModelConfig(image_size=40).validate()
     m = symmetric_icosphere(1)
-    topo = MeshTopology.from_any(m)
+    topo = MeshTopology.from_symmetric_mesh(m)
     assert topo.subdivisions == 1 and topo.num_free == m.num_free
     back = MeshTopology.from_dict(topo.to_dict())
     assert np.array_equal(back.faces, topo.faces) and back.num_sym == topo.num_sym
-    with pytest.raises(CmrError, match="lacks"):
-        MeshTopology.from_any({"verts": m.verts})
+    with pytest.raises(TypeError, match="SymmetricMesh"):
+        MeshTopology.from_symmetric_mesh({"verts": m.verts})
     with pytest.raises(CmrError, match="num_indep"):
         MeshTopology(m.verts, m.faces, m.num_indep + 1, m.num_sym, m.face_uvs, m.mirror)

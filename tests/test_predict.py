@@ -36,7 +36,7 @@ def _tiny_net(seed: int = 0) -> CMRNet:
     torch.manual_seed(seed)
     cfg = ModelConfig(image_size=S, uv_height=16, uv_width=32, tex_upconv=2, tex_channels=16, tex_fc_layers=1,
                       tex_convs=1)
-    net = CMRNet(cfg, MeshTopology.from_any(symmetric_icosphere(2)))
+    net = CMRNet(cfg, MeshTopology.from_symmetric_mesh(symmetric_icosphere(2)))
     with torch.no_grad():  # a non-trivial shape and camera (the heads start near zero)
         net.shape_predictor.pred_layer.weight.normal_(0, 0.02)
         net.cam_predictor.quat.bias.copy_(torch.tensor([1.0, 0.3, 0.2, 0.1]))
@@ -175,7 +175,7 @@ def test_bbox_crop_is_the_release_crop(tmp_path):
 
     # An independent implementation: the training dataset's crop of the same annotation.
     from cmr_cli.data.annotations import ImageAnnotation
-    from cmr_cli.data.dataset import CropDataset
+    from cmr_cli.data.dataset import CropDataset, CropSettings
 
     rng = np.random.default_rng(1)
     photo = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
@@ -184,7 +184,7 @@ def test_bbox_crop_is_the_release_crop(tmp_path):
     parts = np.zeros((3, 15))
     parts[:, 0] = [41.0, 31.0, 1]  # 1-indexed -> pixel (40, 30)
     rec = ImageAnnotation("p.png", np.array([x1, y1, x2, y2], float) + 1, parts, mask=None, width=W, height=H)
-    ds = CropDataset([rec], tmp_path / "im", "cub", crop_size=64, train=False, cache=False, require_masks=False)
+    ds = CropDataset([rec], tmp_path / "im", "cub", crop=CropSettings(64), cache=False, require_masks=False)
     s = ds.sample(0)
     mine = prepare_image(tmp_path / "im" / "p.png", 64, bbox=np.array([x1, y1, x2, y2], float))
     assert np.allclose(s.box.numpy(), mine.box.as_array(), atol=1e-4)

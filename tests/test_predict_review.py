@@ -28,7 +28,7 @@ def _net(category: str = "cub") -> CMRNet:
     torch.manual_seed(0)
     cfg = ModelConfig(image_size=48, uv_height=16, uv_width=32, tex_upconv=2, tex_channels=16, tex_fc_layers=1,
                       tex_convs=1, num_keypoints=load_category(category).num_keypoints)
-    net = CMRNet(cfg, MeshTopology.from_any(symmetric_icosphere(2)))
+    net = CMRNet(cfg, MeshTopology.from_symmetric_mesh(symmetric_icosphere(2)))
     with torch.no_grad():
         net.shape_predictor.pred_layer.weight.normal_(0, 0.02)
     return net.eval()

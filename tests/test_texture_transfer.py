@@ -29,7 +29,7 @@ def _ckpt(path: Path, category: str = "cub", level: int = 2, seed: int = 0) -> P
     spec = load_category(category)
     cfg = ModelConfig(image_size=48, uv_height=16, uv_width=32, tex_upconv=2, tex_channels=16, tex_fc_layers=1,
                       tex_convs=1, num_keypoints=spec.num_keypoints)
-    net = CMRNet(cfg, MeshTopology.from_any(symmetric_icosphere(level)))
+    net = CMRNet(cfg, MeshTopology.from_symmetric_mesh(symmetric_icosphere(level)))
     with torch.no_grad():
         net.shape_predictor.pred_layer.weight.normal_(0, 0.02)
     save_checkpoint(path, Checkpoint(cfg.to_dict(), net.mesh.to_dict(), spec.to_json(), {}, net.state_dict()))

@@ -81,8 +81,9 @@ def _opts(**kw):
 def _model_and_batch(collection, seed=None, **opts):
     """``(topology, options, network, batch of 4 crops)`` on the tiny collection (48 px);
     ``seed`` seeds the network's initialisation."""
-    from cmr_cli.data.dataset import CropDataset, collate_crops
-    from cmr_cli.train.loop import build_model, load_meanshape_topology, load_training_data
+    from cmr_cli.data.dataset import CropSettings, collate_crops
+    from cmr_cli.train.data import load_meanshape_topology, load_training_data
+    from cmr_cli.train.loop import build_model
 
     f = _files(collection)
     data = load_training_data(f)
@@ -91,7 +92,7 @@ def _model_and_batch(collection, seed=None, **opts):
     if seed is not None:
         torch.manual_seed(seed)
     net = build_model(o, topo, data.spec.num_keypoints)
-    ds = CropDataset(data.records, f.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=48)
+    ds = data.crops(f.images, CropSettings(48))
     return topo, o, net, collate_crops([ds[i] for i in range(4)])
 
 
@@ -141,7 +142,7 @@ def test_non_finite_gradient_with_finite_loss_is_not_applied(collection, bad):
 def test_all_finite_check(monkeypatch, fused):
     """The gradient check, with torch's fused kernel and with the fallback norms: NaN and
     +-Inf anywhere are found, huge finite values are not, and nothing is changed."""
-    from cmr_cli.train import loop
+    from cmr_cli.train import step as loop
 
     norms = []
     real_norm = torch._foreach_norm
@@ -227,9 +228,9 @@ def test_resume_after_kill(collection, base_run, tmp_path):
     remaining batches are the uninterrupted run's, and the first resumed step starts from
     exactly the saved weights and optimiser state."""
     from cmr_cli.checkpoint import load_checkpoint
-    from cmr_cli.data.dataset import CropDataset, collate_crops
+    from cmr_cli.data.dataset import CropSettings, collate_crops
     from cmr_cli.model import CMRNet, MeshTopology, ModelConfig
-    from cmr_cli.train.loop import load_training_data
+    from cmr_cli.train.data import load_training_data
 
     f = _files(collection)
     killed = tmp_path / "killed"
@@ -247,8 +248,7 @@ def test_resume_after_kill(collection, base_run, tmp_path):
     net = CMRNet(ModelConfig.from_dict(ck.model_config), MeshTopology.from_dict(ck.mesh))
     net.load_state_dict(ck.model)
     opts = _opts()
-    ds = CropDataset(data.records, f.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=48,
-                     train=True, seed=opts.seed)
+    ds = data.crops(f.images, CropSettings(48, train=True, seed=opts.seed))
     ds.set_epoch(1)
     pos = epoch_batches(len(ds), 8, opts.seed, 1)[1]
     b = collate_crops([ds[i] for i in pos])
@@ -332,7 +332,7 @@ def test_bad_inputs(collection, base_run, tmp_path):
 
 
 def test_evaluate_checkpoint_on_test_split(collection, base_run, tmp_path):
-    from cmr_cli.train.cli import print_scores
+    from cmr_cli.commands.evaluate import print_scores
     from cmr_cli.train.evaluation import evaluate_checkpoint
     from cmr_cli.train.plot import plot_curves
 
@@ -414,7 +414,8 @@ def test_render_camera_both_splits_shape_and_camera_gradients(collection):
 def test_make_optimizer_follows_the_checkpoint_implementation(collection):
     """Fused Adam by default where torch has it; a resumed run gets its checkpoint's choice
     (a GradScaler checks the implementation, and the two round differently)."""
-    from cmr_cli.train.loop import build_model, load_meanshape_topology, make_optimizer
+    from cmr_cli.train.data import load_meanshape_topology
+    from cmr_cli.train.loop import build_model, make_optimizer
 
     topo, _ = load_meanshape_topology(_files(collection).meanshape)
     opts = _opts()

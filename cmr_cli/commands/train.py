@@ -2,8 +2,170 @@
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+from typing import Optional
 
-def register(app) -> None:
-    from ..train.cli import register_train
+import typer
 
-    register_train(app)
+from ..errors import CmrError
+
+__all__ = ["train_command", "register"]
+
+_PRESET_HELP = ("cpu: 64 px crops, batch 16, Adam 1e-3 with a cosine decay, 60 epochs or 55 minutes, 32 x 64 UV "
+                "texture, 64 px renders - sized for a 2-core machine; paper: the release's 256 px, batch 16, Adam 1e-4, 500 epochs, 128 x 256 UV.")
+
+
+def _uv(value: Optional[str]) -> tuple[int, int] | None:
+    if value is None:
+        return None
+    m = re.fullmatch(r"\s*(\d+)\s*[xX,]\s*(\d+)\s*", value)
+    if not m:
+        raise CmrError(f"--uv-size must be HEIGHTxWIDTH (e.g. 128x256), got {value!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def _weights(weight: list[str]) -> dict:
+    """``--weight TERM=VALUE`` flags as ``{term: value}``."""
+    from ..losses import TERMS
+
+    weights = {}
+    for w in weight:
+        if "=" not in w:
+            raise CmrError(f"--weight must be TERM=VALUE, got {w!r}")
+        k, v = w.split("=", 1)
+        if k.strip() not in TERMS:
+            raise CmrError(f"--weight: unknown term {k!r} (terms: {', '.join(TERMS)})")
+        try:
+            weights[k.strip()] = float(v)
+        except ValueError as e:
+            raise CmrError(f"--weight {k}: {v!r} is not a number") from e
+    return weights
+
+
+def _given_options(params: dict) -> dict:
+    """The :class:`~cmr_cli.train.options.TrainOptions` fields that the command's
+    parameters ``params`` set (None: not given). A parameter named like a field sets it;
+    the flags that are not one value of one field are converted here."""
+    from dataclasses import fields
+
+    from ..train.options import TrainOptions
+
+    p = dict(params)
+    weights = _weights(p.pop("weight"))
+    uv = _uv(p.pop("uv_size"))
+    if p["checkpoint_every_steps"] is not None and p["checkpoint_every_steps"] < 1:
+        raise CmrError(f"--checkpoint-every-steps must be at least 1, got {p['checkpoint_every_steps']}")
+    p.update(weights=weights or None, uv_height=uv[0] if uv else None, uv_width=uv[1] if uv else None,
+             texture=False if p.pop("no_texture") else None, amp=True if p["amp"] else None,
+             backbone_weights=str(p["backbone_weights"]) if p["backbone_weights"] else None)
+    not_options = {"preset"}  # a field, given to preset_options by name
+    names = [f.name for f in fields(TrainOptions) if f.name not in not_options]
+    return {k: p[k] for k in names if k in p}
+
+
+def train_command(
+    collection: Optional[Path] = typer.Argument(None, metavar="[DIR]",
+                                                help="Collection folder (as `cmr synth` writes it, with the "
+                                                     "outputs of `cmr sfm` and `cmr init-meanshape`)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run folder (checkpoints, metrics.jsonl, vis/)."),
+    annotations: Optional[Path] = typer.Option(None, "--annotations", help="Training annotations (.mat)."),
+    images: Optional[Path] = typer.Option(None, "--images", help="Images folder."),
+    sfm: Optional[Path] = typer.Option(None, "--sfm", help="SfM cameras of the training images (.mat)."),
+    meanshape: Optional[Path] = typer.Option(None, "--meanshape", help="Mean shape from `cmr init-meanshape`."),
+    category: Optional[str] = typer.Option(None, "--category", help="cub | aeroplane | car | SPEC.json."),
+    preset: str = typer.Option("cpu", "--preset", help=_PRESET_HELP),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs (preset: cpu 60, paper 500)."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Batch size (16)."),
+    image_size: Optional[int] = typer.Option(None, "--image-size", help="Crop size in pixels (cpu 64, paper 256)."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (cpu 1e-3, paper 1e-4)."),
+    lr_schedule: Optional[str] = typer.Option(None, "--lr-schedule",
+                                              help="constant (paper, the release) or cosine (cpu: warm-up, then "
+                                                   "a cosine decay to 2% that ends with the run or its time budget)."),
+    uv_size: Optional[str] = typer.Option(None, "--uv-size", help="UV texture HxW (cpu 32x64, paper 128x256)."),
+    tex_upconv: Optional[int] = typer.Option(None, "--tex-upconv", help="Upsampling blocks of the texture head."),
+    mask_size: Optional[int] = typer.Option(None, "--mask-size", help="Silhouette render size of the mask loss."),
+    tex_render_size: Optional[int] = typer.Option(None, "--tex-render-size", help="Render size of the texture loss."),
+    subdivisions: Optional[int] = typer.Option(None, "--subdivisions",
+                                               help="Check that the mean shape has this icosphere level."),
+    render_camera: Optional[str] = typer.Option(None, "--render-camera",
+                                                help="Camera of the keypoint, mask and texture losses: sfm "
+                                                     "(the release), pred, or both (sfm for the shape, and "
+                                                     "the predicted camera also fitted through the keypoint "
+                                                     "and mask terms with the shape held fixed)."),
+    texture_loss: Optional[str] = typer.Option(None, "--texture-loss",
+                                               help="l1-ssim (default; needs nothing) or perceptual (LPIPS, the "
+                                                    "paper's; needs the lpips package and local weights)."),
+    no_texture: bool = typer.Option(False, "--no-texture", help="Train shape and camera only."),
+    weight: list[str] = typer.Option([], "--weight", help="Loss weight TERM=VALUE (kp, mask, cam, deform, smooth, "
+                                                          "vert2kp, tex, tex_dt); repeatable."),
+    backbone_weights: Optional[Path] = typer.Option(None, "--backbone-weights",
+                                                    help="torchvision resnet18 state_dict file to start the "
+                                                         "encoder from (nothing is downloaded)."),
+    val_annotations: Optional[Path] = typer.Option(None, "--val-annotations",
+                                                   help="Validation annotations: mask IoU and PCK every few "
+                                                        "epochs (with DIR: --val uses DIR/test.mat)."),
+    val: bool = typer.Option(False, "--val", help="Validate on the collection folder's test split."),
+    val_sfm: Optional[Path] = typer.Option(None, "--val-sfm", help="SfM cameras of the validation images."),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from latest.pt."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a run in --out."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of initialisation, data order, augmentation (0)."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop after this many steps in all."),
+    max_minutes: Optional[float] = typer.Option(None, "--max-minutes",
+                                                help="Stop after this many minutes of training in all (a "
+                                                     "checkpoint is written; --resume continues; cpu preset: 55)."),
+    num_workers: Optional[int] = typer.Option(None, "--num-workers", help="DataLoader worker processes (0)."),
+    amp: bool = typer.Option(False, "--amp", help="Mixed precision for the network (CUDA only)."),
+    val_every: Optional[int] = typer.Option(None, "--val-every", help="Validate every N epochs (5)."),
+    val_max_images: Optional[int] = typer.Option(None, "--val-max-images", help="Validation images (200)."),
+    vis_every: Optional[int] = typer.Option(None, "--vis-every", help="Write a vis/ grid every N epochs (5)."),
+    save_every: Optional[int] = typer.Option(None, "--save-every", help="Keep epoch_NNNN.pt every N epochs (10)."),
+    checkpoint_minutes: Optional[float] = typer.Option(None, "--checkpoint-minutes",
+                                                       help="Also refresh latest.pt every N minutes (10)."),
+    checkpoint_every_steps: Optional[int] = typer.Option(None, "--checkpoint-every-steps",
+                                                         help="Also refresh latest.pt every N steps (off)."),
+):
+    """Train the CMR model on an annotated image collection."""
+    given = _given_options(locals())
+    from ..train.files import resolve_files
+    from ..train.loop import RESUME_OVERRIDABLE, run_training
+    from ..train.options import preset_options
+
+    files = resolve_files(collection, "train", annotations, images, sfm, meanshape, category, True, True)
+    if subdivisions is not None:
+        from ..train.data import load_meanshape_topology
+
+        topo, _ = load_meanshape_topology(files.meanshape)
+        if topo.subdivisions != subdivisions:
+            raise CmrError(f"the mean shape has subdivision {topo.subdivisions}, not {subdivisions} "
+                           "(make one with `cmr init-meanshape --subdivisions N`)", files.meanshape)
+    val_files = None
+    if val_annotations is not None or val:
+        va = val_annotations
+        if va is None and collection is None:
+            raise CmrError("--val needs a collection folder; otherwise give --val-annotations")
+        val_files = resolve_files(collection if va is None else None, "test", va,
+                                  images if va is not None else None, val_sfm, None, category, False, False)
+    if resume:
+        over = {k: v for k, v in given.items() if v is not None}
+        not_ok = [k for k in over if k not in RESUME_OVERRIDABLE]
+        if not_ok:
+            raise CmrError(f"--resume continues the run with its own options; drop --{not_ok[0].replace('_', '-')}"
+                           f" (changeable: {', '.join(RESUME_OVERRIDABLE)})")
+        if preset != "cpu":
+            raise CmrError("--resume continues the run with its own preset; drop --preset")
+        result = run_training(files, None, out, resume=True, resume_overrides=over, device=device,
+                              val_files=val_files)
+    else:
+        opts = preset_options(preset, **{k: v for k, v in given.items() if v is not None})
+        result = run_training(files, opts, out, overwrite=overwrite, device=device, val_files=val_files)
+    from ..ui import console
+
+    console.print(f"done: {result.steps} steps, {result.epochs} epochs in {result.seconds / 60:.1f} min "
+                  f"({result.images_per_s:.1f} images/s); checkpoint {Path(out) / 'latest.pt'}"
+                  + (f"; {result.nan_skipped} steps skipped (NaN)" if result.nan_skipped else ""), highlight=False)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train_command)

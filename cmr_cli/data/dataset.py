@@ -1,6 +1,6 @@
 """The release's crop pipeline as a ``torch.utils.data.Dataset``, with a decoded-crop cache.
 
-Per image (``shared/REFERENCE.md``, "Crop pipeline"), at any crop size ``S``:
+Per image (the release's crop pipeline, step by step), at any crop size ``S``:
 
 1. the bbox is made 0-indexed;
 2. each side grows by ``padding`` (5%) of the box size, and when training moves by a
@@ -56,6 +56,7 @@ import math
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
 
@@ -70,7 +71,7 @@ from .annotations import ImageAnnotation, SfmAnnotations
 from .category import CategorySpec, load_category
 from .images import MAX_PIXELS, load_image, resolve_image_path
 
-__all__ = ["CropSample", "CropBatch", "CropDataset", "collate_crops", "crop_geometry"]
+__all__ = ["CropSettings", "CropSample", "CropBatch", "CropDataset", "collate_crops", "crop_geometry"]
 
 cv2.setNumThreads(1)  # per-sample warps are small; threads only add overhead
 
@@ -197,6 +198,29 @@ class _Entry(NamedTuple):
 _D = np.diag([-1.0, 1.0, 1.0])
 
 
+@dataclass(frozen=True)
+class CropSettings:
+    """How :class:`CropDataset` cuts its crops (steps 2, 5 and 7 of the module doc).
+
+    Attributes:
+        crop_size: the crop side S in pixels.
+        train: jitter and random mirror on (the release's training mode).
+        padding, jitter, flip_prob: the pipeline's parameters (0.05, 0.05, 0.5).
+        seed: base seed for jitter and flip (None: drawn from torch's generator when the
+            dataset is built).
+    """
+
+    crop_size: int = 256
+    train: bool = False
+    padding: float = 0.05
+    jitter: float = 0.05
+    flip_prob: float = 0.5
+    seed: int | None = None
+
+
+_CROP_FIELDS = tuple(f.name for f in fields(CropSettings))
+
+
 class CropDataset(torch.utils.data.Dataset):
     """Square crops of annotated images, with keypoints and SfM cameras to match.
 
@@ -209,10 +233,9 @@ class CropDataset(torch.utils.data.Dataset):
         indices: which images to serve (0-based file indices, e.g. a validation result's
             ``good``); default all. ``dataset[pos]`` serves image ``indices[pos]``.
         sfm: SfM cameras for *all* records (same length and order), or None.
-        crop_size: the crop side S in pixels.
-        train: jitter and random mirror on (the release's training mode).
-        padding, jitter, flip_prob: the pipeline's parameters (0.05, 0.05, 0.5).
-        seed: base seed for jitter and flip (None: drawn from torch's generator).
+        crop: the :class:`CropSettings` (default ``CropSettings()``).
+        **crop_fields: instead of ``crop``, its fields as keywords (``crop_size=64,
+            train=True, ...``).
         cache: keep decoded regions in memory.
         cache_bytes: memory bound of the cache (None: unbounded).
         require_masks: an image without a mask is an error (else zeros, ``has_mask=False``).
@@ -228,11 +251,18 @@ class CropDataset(torch.utils.data.Dataset):
 
     def __init__(self, records: Sequence[ImageAnnotation | None], images_dir: str | os.PathLike,
                  category: CategorySpec | str | os.PathLike, *, indices: Sequence[int] | None = None,
-                 sfm: SfmAnnotations | None = None, crop_size: int = 256, train: bool = False,
-                 padding: float = 0.05, jitter: float = 0.05, flip_prob: float = 0.5,
-                 seed: int | None = None, cache: bool = True, cache_bytes: int | None = 4 << 30,
-                 require_masks: bool = True, max_pixels: int = MAX_PIXELS, cache_oversample: float = 1.0,
-                 annotation_path: str | os.PathLike | None = None):
+                 sfm: SfmAnnotations | None = None, crop: CropSettings | None = None, cache: bool = True,
+                 cache_bytes: int | None = 4 << 30, require_masks: bool = True, max_pixels: int = MAX_PIXELS,
+                 cache_oversample: float = 1.0, annotation_path: str | os.PathLike | None = None, **crop_fields):
+        if crop_fields:
+            unknown = [k for k in crop_fields if k not in _CROP_FIELDS]
+            if unknown:
+                raise TypeError(f"CropDataset() got an unexpected keyword argument {unknown[0]!r}")
+            if crop is not None:
+                raise TypeError("CropDataset() takes crop or its fields as keywords, not both")
+            crop = CropSettings(**crop_fields)
+        self.crop = crop = crop or CropSettings()
+        crop_size, train, padding, jitter, flip_prob, seed = (getattr(crop, k) for k in _CROP_FIELDS)
         self.records = records
         src = annotation_path
         self.images_dir = Path(images_dir)

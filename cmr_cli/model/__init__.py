@@ -2,10 +2,11 @@
 
 from .net import (CameraPredictor, CMRNet, Encoder, MeshTopology, ModelConfig, ModelOutput,
                   ShapePredictor, TextureFlowPredictor, mirror_uv_half, sample_texture_from_flow)
+from .load import LoadedModel, load_model
 from .resnet import (IMAGENET_MEAN, IMAGENET_STD, BackboneLoad, ResNet18Trunk, load_backbone_weights,
                      trunk_output_size)
 
 __all__ = ["CameraPredictor", "CMRNet", "Encoder", "MeshTopology", "ModelConfig", "ModelOutput",
            "ShapePredictor", "TextureFlowPredictor", "mirror_uv_half", "sample_texture_from_flow",
            "IMAGENET_MEAN", "IMAGENET_STD", "BackboneLoad", "ResNet18Trunk", "load_backbone_weights",
-           "trunk_output_size"]
+           "trunk_output_size", "LoadedModel", "load_model"]

@@ -1,10 +1,9 @@
 """A ``Conv2d`` that is faster on CPU for tiny output maps.
 
 oneDNN (PyTorch's CPU convolution) is slow on outputs of a few pixels: at the cpu
-preset's 64 px crops ResNet-18's ``layer4`` works on 2 x 2 maps and its 512 x 512 x 3 x 3
-convolutions took ~39 ms forward + backward for a batch of 16 on the project's 2-core
-machine, where the same product as ``unfold`` + one matrix multiply takes ~20 ms (the
-encoder's 4 x 4 conv to a 1 x 1 map: 26 -> 12 ms). :class:`Conv2d` takes that route for
+preset's 64 px crops ResNet-18's ``layer4`` works on 2 x 2 maps, and there its
+512 x 512 x 3 x 3 convolutions take about twice as long as the same product written as
+``unfold`` + one matrix multiply (figures in benchmarks/README.md). :class:`Conv2d` takes that route for
 CPU tensors whose output has at most :data:`SMALL_OUTPUT` positions and keeps
 ``torch.nn.functional.conv2d`` everywhere else (CUDA included). It is a plain
 ``nn.Conv2d`` otherwise: same parameters, names and state dict.

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Mapping, NamedTuple
+from typing import Mapping, NamedTuple
 
 import numpy as np
 import torch
@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..errors import CmrError
-from ..mesh import expand_free
+from ..mesh import SymmetricMesh, expand_free
 from .conv import Conv2d
 from .resnet import IMAGENET_MEAN, IMAGENET_STD, ResNet18Trunk, trunk_output_size
 
@@ -49,6 +49,10 @@ __all__ = ["MeshTopology", "ModelConfig", "ModelOutput", "Encoder", "ShapePredic
 @dataclass(frozen=True)
 class MeshTopology:
     """The fixed mesh of a model: template vertices, faces, symmetry and UVs.
+
+    The model's float32 copy of a :class:`cmr_cli.mesh.SymmetricMesh` (built with
+    :meth:`from_symmetric_mesh`) plus its icosphere level; checkpoints store it with
+    :meth:`to_dict` / :meth:`from_dict`.
 
     Attributes:
         verts: ``(V, 3)`` float32 vertices the mean shape starts from (the mean-shape npz).
@@ -96,30 +100,26 @@ class MeshTopology:
         return self.num_indep + self.num_sym
 
     @staticmethod
-    def from_any(obj: Any, subdivisions: int | None = None) -> "MeshTopology":
-        """From a mapping (an ``np.load`` npz, a checkpoint dict) or an object with the
-        attributes ``verts, faces, num_indep, num_sym, face_uvs, mirror`` and optionally
-        ``subdivisions`` (a :class:`cmr_cli.mesh.SymmetricMesh`, the mean-shape record)."""
-        def get(name, default=None):
-            if isinstance(obj, Mapping) or hasattr(obj, "files"):
-                return obj[name] if name in obj else default
-            return getattr(obj, name, default)
+    def from_symmetric_mesh(mesh: SymmetricMesh, subdivisions: int | None = None) -> "MeshTopology":
+        """The topology of ``mesh`` (the template; a mean-shape file holds one as
+        :attr:`cmr_cli.sfm.meanshape.MeanShape.mesh`, with its ``subdivisions``).
 
-        missing = [n for n in ("verts", "faces", "num_indep", "num_sym", "face_uvs", "mirror") if get(n) is None]
-        if missing:
-            raise CmrError(f"mean shape lacks {', '.join(missing)}")
-        sub = subdivisions if subdivisions is not None else get("subdivisions", None)
-        if sub is None:
-            V = int(np.asarray(get("verts")).shape[0])
-            sub = int(round(math.log((V - 2) / 10, 4))) if V > 2 else 0
+        ``subdivisions`` None: the icosphere level of ``mesh``'s vertex count
+        (``V = 10 * 4**level + 2``).
+        """
+        if not isinstance(mesh, SymmetricMesh):
+            raise TypeError(f"expected a SymmetricMesh, got {type(mesh).__name__}")
+        if subdivisions is None:
+            V = mesh.num_verts
+            subdivisions = int(round(math.log((V - 2) / 10, 4))) if V > 2 else 0
         return MeshTopology(
-            verts=np.asarray(get("verts"), dtype=np.float32).copy(),
-            faces=np.asarray(get("faces"), dtype=np.int64).copy(),
-            num_indep=int(np.asarray(get("num_indep"))),
-            num_sym=int(np.asarray(get("num_sym"))),
-            face_uvs=np.asarray(get("face_uvs"), dtype=np.float32).copy(),
-            mirror=np.asarray(get("mirror"), dtype=np.int64).copy(),
-            subdivisions=int(np.asarray(sub)),
+            verts=np.asarray(mesh.verts, dtype=np.float32).copy(),
+            faces=np.asarray(mesh.faces, dtype=np.int64).copy(),
+            num_indep=int(mesh.num_indep),
+            num_sym=int(mesh.num_sym),
+            face_uvs=np.asarray(mesh.face_uvs, dtype=np.float32).copy(),
+            mirror=np.asarray(mesh.mirror, dtype=np.int64).copy(),
+            subdivisions=int(subdivisions),
         )
 
     def to_dict(self) -> dict:
@@ -379,11 +379,13 @@ class CMRNet(nn.Module):
         self.texture_predictor = TextureFlowPredictor(cfg) if cfg.texture else None
         self.mean_free = nn.Parameter(torch.from_numpy(np.asarray(mesh.verts[:mesh.num_free], np.float32)).clone())
         self.vert2kp_logits = nn.Parameter(torch.zeros(cfg.num_keypoints, mesh.num_verts))
+        # Not in the state dict: made on the CPU even when the module is built on the
+        # ``meta`` device (see :func:`cmr_cli.model.load.load_model`).
         self.register_buffer("faces", torch.from_numpy(np.asarray(mesh.faces, np.int64)).clone(), persistent=False)
         self.register_buffer("face_uvs", torch.from_numpy(np.asarray(mesh.face_uvs, np.float32)).clone(),
                              persistent=False)
-        self.register_buffer("pix_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("pix_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pix_mean", torch.tensor(IMAGENET_MEAN, device="cpu").view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pix_std", torch.tensor(IMAGENET_STD, device="cpu").view(1, 3, 1, 1), persistent=False)
 
     @property
     def num_indep(self) -> int:

@@ -28,7 +28,6 @@ weights are cast to float32.
 
 from __future__ import annotations
 
-import contextlib
 import os
 from pathlib import Path
 from typing import NamedTuple, Sequence
@@ -193,49 +192,6 @@ def sampled_uv_image(image: Tensor, verts: Tensor, cam: Tensor, faces: Tensor, t
 
 # --------------------------------------------------------------------------- the predictor
 
-@contextlib.contextmanager
-def _no_weight_init():
-    """Skip the random initialisation of new layers (``torch.nn.init`` and the layers'
-    ``reset_parameters``), a tenth of a second of start-up, when a checkpoint's weights
-    replace them anyway."""
-    from torch import nn
-
-    names = ("uniform_", "normal_", "kaiming_uniform_", "kaiming_normal_", "xavier_uniform_", "xavier_normal_",
-             "trunc_normal_", "zeros_", "ones_", "constant_")
-    saved = {n: getattr(nn.init, n) for n in names if hasattr(nn.init, n)}
-    layers = (nn.Linear, nn.Conv2d, nn.BatchNorm1d, nn.BatchNorm2d)
-    resets = {c: c.reset_parameters for c in layers}
-
-    def skip(tensor, *args, **kwargs):
-        return tensor
-
-    try:
-        for n in saved:
-            setattr(nn.init, n, skip)
-        for c in layers:
-            c.reset_parameters = lambda self: None
-        yield
-    finally:
-        for n, f in saved.items():
-            setattr(nn.init, n, f)
-        for c, f in resets.items():
-            c.reset_parameters = f
-
-
-def _first_non_finite(tensors: dict) -> str | None:
-    """The name of the first floating-point tensor of ``tensors`` holding a NaN or an
-    infinity (None when all are finite).
-
-    A tensor's sum is finite when all its values are (a NaN or an infinity makes it NaN or
-    infinite), and summing allocates nothing, unlike ``isfinite(v).all()``; a non-finite
-    sum of finite values (an overflow) is told apart by the exact check."""
-    for k, v in tensors.items():
-        if (isinstance(v, Tensor) and v.is_floating_point() and v.numel()
-                and not bool(torch.isfinite(v.sum())) and not bool(torch.isfinite(v).all())):
-            return str(k)
-    return None
-
-
 class Predictor:
     """A CMR model ready for inference.
 
@@ -273,36 +229,15 @@ class Predictor:
             CmrError: missing / corrupt / foreign checkpoint, one this cmr cannot build, or one
                 holding a NaN or infinite weight (named).
         """
-        from ..checkpoint import load_checkpoint
-        from ..model import CMRNet, MeshTopology, ModelConfig
+        from ..model.load import load_model
         from ..utils import resolve_device
 
         path = resolve_model_path(checkpoint)
         dev = resolve_device(device)
-        ck = load_checkpoint(path)
-        state = {k: (v.float() if v.is_floating_point() else v) for k, v in ck.model.items()}
-        # After the cast: a float64 weight past float32's range is infinite too.
-        bad = _first_non_finite(state)
-        if bad is not None:
-            raise CmrError(f"checkpoint holds NaN/inf weights: {bad}", path)
-        try:
-            cfg = ModelConfig.from_dict(ck.model_config)
-            mesh = {k: (v.float() if isinstance(v, Tensor) and v.is_floating_point() else v)
-                    for k, v in ck.mesh.items()}
-            bad = _first_non_finite(mesh)
-            if bad is not None:
-                raise CmrError(f"checkpoint's mesh holds NaN/inf values: {bad}", path)
-            with _no_weight_init():  # every weight is overwritten by the strict load below
-                net = CMRNet(cfg, MeshTopology.from_dict(mesh))
-            net.load_state_dict(state, strict=True)
-        except (KeyError, RuntimeError, TypeError, ValueError) as e:
-            raise CmrError(f"checkpoint does not describe a model this cmr can build ({type(e).__name__}: "
-                           f"{str(e).splitlines()[0][:160]})", path) from e
-        if not cfg.texture:
+        net, ck = load_model(path, dev)
+        if not net.cfg.texture:
             raise CmrError("checkpoint's model has no texture head (trained with --no-texture); "
                            "cmr predict needs one", path)
-        ck.model, ck.optimizer = {}, None  # keep the metadata only
-        net = net.to(dev).float().eval()
         for p_ in net.parameters():
             p_.requires_grad_(False)
         return cls(net, ck, path, dev)

@@ -60,6 +60,11 @@ _REQUIRED = ("verts", "faces", "num_indep", "num_sym", "face_uvs", "mirror", "kp
 class MeanShape:
     """An initial (or learned) symmetric mean mesh and the keypoint shape it came from.
 
+    The mesh types relate in one direction: a ``MeanShape`` holds a
+    :class:`~cmr_cli.mesh.SymmetricMesh`, and the model's
+    :class:`~cmr_cli.model.MeshTopology` is built from that mesh with
+    ``MeshTopology.from_symmetric_mesh(ms.mesh, ms.subdivisions)``.
+
     Attributes:
         mesh: the :class:`~cmr_cli.mesh.SymmetricMesh` (vertices moved onto the hull).
         kp_shape: ``(K, 3)`` keypoint shape (canonical frame).

@@ -1,5 +1,6 @@
-"""Training and evaluation runs: options and presets, the objective, the loop, scoring,
-visualisations. The ``cmr train`` / ``cmr evaluate`` commands are thin wrappers."""
+"""Training and evaluation runs: options and presets, the run's inputs (:mod:`.data`),
+the objective, the loop (:class:`.loop.Trainer`), scoring, visualisations. The ``cmr
+train`` / ``cmr evaluate`` commands (:mod:`cmr_cli.commands`) parse flags and call these."""
 
 __all__ = ["PRESETS", "TrainOptions", "preset_options"]
 

@@ -18,19 +18,20 @@ error is reported too (``rot_err_raw``).
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
-from torch import Tensor
 
 from ..camera import project, quat_to_rotmat
 from ..errors import CmrError
-from ..evaluate import (PCK_THRESHOLDS, apply_similarity, fit_similarity, mask_iou, mesh_chamfer, pck,
+from ..evaluate import (apply_similarity, fit_similarity, mask_iou, mesh_chamfer, pck,
                         rotation_errors, summarise_masks, voxel_grid, voxelize)
 from ..model import CMRNet
+from ..model.load import load_model  # noqa: F401 (importable from here for cmr export)
+from .data import load_training_data
 from .objective import Renderer, to_render_ndc
 
 __all__ = ["Predictions", "predict", "GroundTruth", "load_ground_truth", "score", "SHAPES", "CAMERAS", "load_model",
@@ -102,11 +103,11 @@ def predict(net: CMRNet, dataset, renderer: Renderer, device: torch.device, batc
     M = int(mask_size or S)
     mask_ds = dataset
     if M != S:
-        from ..data.dataset import CropDataset
+        from ..data.dataset import CropDataset, CropSettings
 
         # Same records, indices and boxes; one pass, so no cache of the large crops.
         mask_ds = CropDataset(dataset.records, dataset.images_dir, dataset.spec, indices=dataset.indices,
-                              sfm=dataset.sfm, crop_size=M, train=False, padding=dataset.padding, cache=False)
+                              sfm=dataset.sfm, crop=CropSettings(M, padding=dataset.padding), cache=False)
     for start in range(0, n, batch_size):
         idx = range(start, min(n, start + batch_size))
         b = collate_crops([dataset[i] for i in idx]).to(device)
@@ -207,9 +208,10 @@ def _nanmean(x) -> float:
 def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None = 100,
           voxel_res: int = 32, chamfer_points: int = 5000,
           on_item: Callable[[int], None] | None = None) -> dict:
-    """The release's numbers (plain dict, JSON-ready).
+    """The release's numbers (plain dict, JSON-ready); ``grid`` has one entry per
+    ``"shape/camera"`` pair of :data:`SHAPES` x :data:`CAMERAS` that has images.
 
-    ``{"num_images", "mask": {"full/pred": {"mean_iou", "curve": [...], "pck@0.1", "pck@0.15",
+    ``{"num_images", "grid": {"full/pred": {"mean_iou", "curve": [...], "pck@0.1", "pck@0.15",
     "num_images"}, ...}, "iou_thresholds": [...], "rotation": {...}, "shape3d": {...}}``;
     the 3D parts only with ground truth, over at most ``max_3d`` images (evenly spread).
     """
@@ -267,21 +269,6 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
     return res
 
 
-def load_model(checkpoint: str | os.PathLike, device: torch.device):
-    """``(net, checkpoint)``: the model of a checkpoint on ``device``, in eval mode."""
-    from ..checkpoint import load_checkpoint
-    from ..model import MeshTopology, ModelConfig
-
-    ck = load_checkpoint(checkpoint)
-    try:
-        net = CMRNet(ModelConfig.from_dict(ck.model_config), MeshTopology.from_dict(ck.mesh))
-        net.load_state_dict(ck.model)
-    except (KeyError, RuntimeError, TypeError, ValueError) as e:
-        raise CmrError(f"checkpoint does not describe a model this cmr can build ({type(e).__name__}: "
-                       f"{str(e).splitlines()[0][:160]})", checkpoint) from e
-    return net.to(device).eval(), ck
-
-
 def evaluate_checkpoint(checkpoint: str | os.PathLike, files, device: str = "auto", batch_size: int = 16,
                         mask_size: int | None = EVAL_MASK_SIZE, max_images: int | None = None, max_3d: int | None = 100,
                         renderer: Renderer | None = None, on_progress: Callable[[str, int, int], None] | None = None
@@ -296,9 +283,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, files, device: str = "aut
             model's crop size).
         on_progress: ``(stage, done, total)`` callback.
     """
-    from ..data.dataset import CropDataset
+    from ..data.dataset import CropSettings
     from ..utils import resolve_device
-    from .loop import load_training_data
     from .objective import RasterRenderer
 
     dev = resolve_device(device)
@@ -310,8 +296,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, files, device: str = "aut
                        f"the model's ({ck.category.get('name')}, {len(want)} keypoints)", files.annotations)
     opts = ck.options.get("train", {})
     S = int(ck.model_config["image_size"])
-    ds = CropDataset(data.records, files.images, data.spec, indices=data.indices, sfm=data.sfm, crop_size=S,
-                     train=False, padding=float(opts.get("padding", 0.05)))
+    ds = data.crops(files.images, CropSettings(S, padding=float(opts.get("padding", 0.05))))
     rend = renderer or RasterRenderer(int(opts.get("faces_per_pixel", 8)), float(opts.get("sigma", 1e-4)))
     n = len(ds) if max_images is None else min(len(ds), max_images)
     done = [0]

@@ -16,9 +16,9 @@ to become peaked, which takes the release ~10^4 steps; the cpu preset runs only 
 thousand steps in all.
 
 The cpu preset also stops after 55 minutes of training (``max_minutes``) whatever the
-collection size; its cosine schedule is timed to end there (on the project's 2-core machine
-2,000 images x 60 epochs would take about 70 minutes at the ~29 images/s measured there, so the
-budget ends the run first).
+collection size; its cosine schedule is timed to end there. On a collection of a few
+thousand images the budget, not the 60 epochs, usually ends the run on the project's
+machine (the training pace is in benchmarks/README.md).
 
 Every field can be overridden on the command line; the resolved options are stored in
 the checkpoint and in ``RUN_DIR/options.json``.

@@ -1,0 +1,151 @@
+"""One optimisation step of ``cmr train`` and what it needs: the network, the optimiser,
+the data order of an epoch.
+
+NaN guard: a step whose loss or gradients are not finite is not applied (and reported
+in its :class:`StepOutcome`); the loop (:mod:`cmr_cli.train.loop`) counts them.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import NamedTuple
+
+import torch
+
+from ..model import CMRNet, MeshTopology, ModelOutput
+from .objective import Objective
+from .options import TrainOptions
+
+__all__ = ["build_model", "StepOutcome", "train_step", "make_optimizer", "epoch_batches"]
+
+
+def build_model(opts: TrainOptions, topo: MeshTopology, num_keypoints: int) -> CMRNet:
+    return CMRNet(opts.model_config(num_keypoints), topo)
+
+
+class StepOutcome(NamedTuple):
+    """One optimisation step: ``applied`` False when the loss or a gradient was not finite."""
+
+    applied: bool
+    total: float
+    terms: dict
+    bad_terms: tuple
+
+
+def _float_output(out: ModelOutput) -> ModelOutput:
+    return ModelOutput(*(t.float() if torch.is_tensor(t) and t.is_floating_point() else t for t in out))
+
+
+def train_step(net: CMRNet, objective: Objective, optimizer: torch.optim.Optimizer, batch, opts: TrainOptions,
+               scaler=None, dt=None, timings: dict | None = None, forward=None) -> StepOutcome:
+    """Forward, loss, backward and (if everything is finite on every rank) the optimiser
+    step. ``forward`` is the module to call (a DistributedDataParallel wrapper of ``net``);
+    ``terms`` and ``total`` are averaged over ranks."""
+    from .distributed import all_mean, all_true
+
+    fwd = forward or net
+    def tick(name, t0):
+        if timings is not None:
+            if batch.image.is_cuda:
+                torch.cuda.synchronize()
+            timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+        return time.perf_counter()
+
+    t = time.perf_counter()
+    net.train()
+    optimizer.zero_grad(set_to_none=True)
+    if scaler is not None:
+        with torch.autocast(device_type="cuda", dtype=torch.float16):
+            out = fwd(batch.image, texture=opts.texture)
+        out = _float_output(out)
+    else:
+        out = fwd(batch.image, texture=opts.texture)
+    t = tick("encoder", t)
+    res = objective(out, batch.image, batch.mask, batch.keypoints, batch.camera, dt)
+    t = tick("losses", t)
+    names = list(res.terms)
+    vals = all_mean(torch.stack([res.terms[k].detach() for k in names] + [res.total.detach()]).float()).tolist()
+    terms = dict(zip(names, vals[:-1]))
+    total = vals[-1]
+    bad = tuple(k for k, v in terms.items() if not math.isfinite(v))
+    if not all_true(math.isfinite(float(res.total.detach())), res.total.device) or not math.isfinite(total):
+        optimizer.zero_grad(set_to_none=True)
+        return StepOutcome(False, total, terms, bad or ("total",))
+    if scaler is not None:
+        scaler.scale(res.total).backward()
+        scaler.unscale_(optimizer)
+    else:
+        res.total.backward()
+    t = tick("backward", t)
+    grads = [p.grad for p in net.parameters() if p.grad is not None]
+    finite = _all_finite(grads)
+    if not finite:
+        optimizer.zero_grad(set_to_none=True)
+        if scaler is not None:
+            scaler.update()
+        return StepOutcome(False, total, terms, ("gradient",))
+    if opts.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(net.parameters(), opts.grad_clip)
+    if scaler is not None:
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        optimizer.step()
+    tick("optimiser", t)
+    return StepOutcome(True, total, terms, ())
+
+
+def _all_finite(tensors: list) -> bool:
+    """True when no tensor holds a NaN or an Inf.
+
+    Uses the fused check GradScaler uses (one pass per device and dtype; it multiplies by
+    an unscale factor of exactly 1, which changes nothing), much faster than
+    ``isfinite(t).all()`` per tensor for the model's ~90 gradients (benchmarks/README.md);
+    where this torch lacks it, the tensors' max-abs norms (which keep NaN and Inf and
+    cannot overflow).
+    """
+    groups: dict = {}
+    for t in tensors:
+        if t.numel():
+            groups.setdefault((t.device, t.dtype), []).append(t)
+    for (device, _), ts in groups.items():
+        found = torch.zeros(1, device=device, dtype=torch.float32)  # the dtypes the kernel takes
+        try:
+            torch._amp_foreach_non_finite_check_and_unscale_(
+                ts, found, torch.ones(1, device=device, dtype=torch.float32))
+        except (AttributeError, NotImplementedError, RuntimeError):
+            found = (~torch.isfinite(torch.stack(torch._foreach_norm(ts, math.inf)))).any().float()
+        if bool(found.item()):
+            return False
+    return True
+
+
+def make_optimizer(net: CMRNet, opts: TrainOptions, fused: bool | None = None) -> torch.optim.Optimizer:
+    """Adam over the network; the keypoint-assignment logits at ``lr * vert2kp_lr_mult``.
+
+    ``fused`` None: the fused implementation where the parameters and this torch allow it
+    (CPU or CUDA floating point; torch >= 2.4 on the CPU), several times faster than the
+    per-tensor loop (benchmarks/README.md). A resumed run passes its checkpoint's choice, so that it equals an uninterrupted
+    run and its state (and a GradScaler) matches the implementation.
+    """
+    v2k = [net.vert2kp_logits]
+    rest = [p for n, p in net.named_parameters() if n != "vert2kp_logits"]
+    if fused is None:
+        fused = all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in rest + v2k)
+    groups = [{"params": rest}, {"params": v2k, "lr": opts.lr * opts.vert2kp_lr_mult}]
+    kw = dict(lr=opts.lr, betas=(opts.beta1, 0.999), weight_decay=opts.weight_decay)
+    if fused:
+        try:
+            return torch.optim.Adam(groups, fused=True, **kw)
+        except (RuntimeError, TypeError, ValueError):  # no fused kernel for this device / torch
+            pass
+    return torch.optim.Adam(groups, **kw)
+
+
+def epoch_batches(n: int, batch_size: int, seed: int, epoch: int) -> list[list[int]]:
+    """The positions of each batch of epoch ``epoch`` (full batches only)."""
+    g = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch))
+    perm = torch.randperm(n, generator=g).tolist()
+    nb = n // batch_size
+    return [perm[i * batch_size:(i + 1) * batch_size] for i in range(nb)]
