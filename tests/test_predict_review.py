@@ -90,7 +90,7 @@ def test_checkpoint_with_non_finite_weights_is_refused_at_load(tmp_path, assets,
 
 
 def test_finite_weights_whose_sum_overflows_are_not_refused():
-    from cmr_cli.predict.predictor import _first_non_finite
+    from cmr_cli.model.load import first_non_finite as _first_non_finite
 
     big = torch.full((8,), 3e38)  # finite; their float32 sum is inf
     assert _first_non_finite({"w": big, "i": torch.arange(3)}) is None
