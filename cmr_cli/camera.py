@@ -1,6 +1,6 @@
 """Camera core: unit quaternions, rotations and the weak-perspective camera.
 
-Conventions (those of the authors' release, see ``shared/REFERENCE.md``):
+Conventions (the release's, which the paper's camera ``pi = (s, t, q)`` follows):
 
 - A quaternion is ``[w, x, y, z]``, unit norm, with ``w >= 0`` after canonicalisation;
   it is an *active* rotation: ``X_cam = R(q) @ X``.
@@ -12,22 +12,45 @@ Conventions (those of the authors' release, see ``shared/REFERENCE.md``):
   ``R -> D R D`` with ``D = diag(-1, 1, 1)`` and ``tx -> -tx``; for the quaternion this
   is ``[w, x, y, z] -> [w, x, -y, -z]``.
 
-Every function is batched over leading dimensions, differentiable, and device agnostic.
+Every torch function is batched over leading dimensions, differentiable (but
+:func:`rotation_error_deg`, a report) and device agnostic. Two numpy functions serve the
+torch-free code (the SfM previews and scores, the evaluation figures):
+:func:`axis_rotation_np` and :func:`rotation_angle_deg`; torch itself is imported on
+first use, so importing this module for them does not import it.
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
-import torch
-from torch import Tensor
+import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    import torch
+    from torch import Tensor
 
 __all__ = [
     "Camera", "quat_normalize", "quat_canonical", "quat_mul", "quat_conj", "quat_to_rotmat",
     "rotmat_to_quat", "quat_flip", "project", "project_with_depth", "flip_camera",
-    "rotation_error_deg", "euler_to_rotmat", "axis_angle_to_rotmat", "random_rotations",
+    "rotation_error_deg", "rotation_angle_deg", "euler_to_rotmat", "axis_rotation", "axis_rotation_np",
+    "axis_angle_to_rotmat", "random_rotations",
 ]
+
+
+class _LazyTorch:
+    """Stands for the ``torch`` module until its first use, then puts the module in its
+    place (so later calls look it up directly)."""
+
+    def __getattr__(self, name: str):
+        import torch as module
+
+        globals()["torch"] = module
+        return getattr(module, name)
+
+
+if not TYPE_CHECKING:
+    torch = _LazyTorch()
 
 
 class Camera(NamedTuple):
@@ -171,12 +194,20 @@ def flip_camera(cam: Tensor) -> Tensor:
     return Camera(s, t, quat_flip(q)).to_tensor()
 
 
+def rotation_angle_deg(Ra, Rb) -> np.ndarray:
+    """Geodesic angle in degrees ``(...)`` between rotation matrices ``(..., 3, 3)``
+    (numpy): ``arccos((trace(Ra^T Rb) - 1) / 2)``, the cosine clipped to [-1, 1]."""
+    rel = np.einsum("...ji,...jk->...ik", Ra, Rb)
+    cos = np.clip((np.trace(rel, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    return np.degrees(np.arccos(cos))
+
+
 def rotation_error_deg(Ra: Tensor, Rb: Tensor) -> Tensor:
-    """Geodesic angle in degrees between rotation matrices ``(..., 3, 3)``."""
-    rel = Ra.transpose(-1, -2) @ Rb
-    tr = rel.diagonal(dim1=-2, dim2=-1).sum(-1)
-    cos = ((tr - 1) / 2).clamp(-1.0, 1.0)
-    return torch.rad2deg(torch.acos(cos))
+    """:func:`rotation_angle_deg` of tensors ``(..., 3, 3)``: ``(...)`` degrees, with
+    ``Ra``'s dtype and device. A report, not differentiable (computed in float64 numpy)."""
+    a = Ra.detach().cpu().double().numpy()
+    b = Rb.detach().cpu().double().numpy()
+    return torch.from_numpy(np.asarray(rotation_angle_deg(a, b))).to(device=Ra.device, dtype=Ra.dtype)
 
 
 def axis_angle_to_rotmat(axis_angle: Tensor) -> Tensor:
@@ -189,6 +220,35 @@ def axis_angle_to_rotmat(axis_angle: Tensor) -> Tensor:
     return quat_to_rotmat(q)
 
 
+def _axis_entries(axis: str, c, s, one, zero) -> list:
+    """The nine entries, row by row, of the rotation about ``axis`` by the angle whose
+    cosine and sine are ``c`` and ``s``: the right-hand rule, ``Rz = [[c, -s, 0], [s, c, 0],
+    [0, 0, 1]]``, ``Rx = [[1, 0, 0], [0, c, -s], [0, s, c]]``, ``Ry = [[c, 0, s], [0, 1, 0],
+    [-s, 0, c]]``."""
+    if axis == "x":
+        return [one, zero, zero, zero, c, -s, zero, s, c]
+    if axis == "y":
+        return [c, zero, s, zero, one, zero, -s, zero, c]
+    if axis == "z":
+        return [c, -s, zero, s, c, zero, zero, zero, one]
+    raise ValueError(f"axis must be 'x', 'y' or 'z', got {axis!r}")
+
+
+def axis_rotation(axis: str, angle: Tensor) -> Tensor:
+    """Rotations ``(..., 3, 3)`` about ``axis`` (``"x"``, ``"y"`` or ``"z"``) by ``angle
+    (...)`` radians (right-hand rule: active, counter-clockwise looking down the axis)."""
+    entries = _axis_entries(axis, torch.cos(angle), torch.sin(angle), torch.ones_like(angle), torch.zeros_like(angle))
+    return torch.stack(entries, -1).reshape(angle.shape + (3, 3))
+
+
+def axis_rotation_np(axis: str, angle) -> np.ndarray:
+    """:func:`axis_rotation` in numpy: ``(..., 3, 3)`` float64 from ``angle (...)`` radians
+    (a number gives one ``(3, 3)`` matrix)."""
+    a = np.asarray(angle, dtype=np.float64)
+    entries = _axis_entries(axis, np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a))
+    return np.stack(entries, -1).reshape(a.shape + (3, 3))
+
+
 def euler_to_rotmat(azimuth: Tensor, elevation: Tensor, roll: Tensor) -> Tensor:
     """Object-to-camera rotations ``(..., 3, 3)`` from viewing angles in radians.
 
@@ -196,27 +256,12 @@ def euler_to_rotmat(azimuth: Tensor, elevation: Tensor, roll: Tensor) -> Tensor:
     own y axis (azimuth), then tilted about the camera's x axis (elevation), then rolled
     in the image plane. With all three zero the camera looks along +z of the object.
     """
-    def rx(a):
-        c, s = torch.cos(a), torch.sin(a)
-        o, z = torch.ones_like(a), torch.zeros_like(a)
-        return torch.stack([o, z, z, z, c, -s, z, s, c], -1).reshape(a.shape + (3, 3))
-
-    def ry(a):
-        c, s = torch.cos(a), torch.sin(a)
-        o, z = torch.ones_like(a), torch.zeros_like(a)
-        return torch.stack([c, z, s, z, o, z, -s, z, c], -1).reshape(a.shape + (3, 3))
-
-    def rz(a):
-        c, s = torch.cos(a), torch.sin(a)
-        o, z = torch.ones_like(a), torch.zeros_like(a)
-        return torch.stack([c, -s, z, s, c, z, z, z, o], -1).reshape(a.shape + (3, 3))
-
-    return rz(roll) @ rx(elevation) @ ry(azimuth)
+    return axis_rotation("z", roll) @ axis_rotation("x", elevation) @ axis_rotation("y", azimuth)
 
 
-def random_rotations(n: int, generator: torch.Generator | None = None, dtype=torch.float64) -> Tensor:
-    """``(n, 3, 3)`` rotations drawn uniformly from SO(3)."""
-    q = torch.randn(n, 4, generator=generator, dtype=dtype)
+def random_rotations(n: int, generator: torch.Generator | None = None, dtype: torch.dtype | None = None) -> Tensor:
+    """``(n, 3, 3)`` rotations drawn uniformly from SO(3) (``dtype`` default float64)."""
+    q = torch.randn(n, 4, generator=generator, dtype=torch.float64 if dtype is None else dtype)
     return quat_to_rotmat(q)
 
 

@@ -1,4 +1,4 @@
-"""Evaluation metrics, computed the way the release computes them (``shared/REFERENCE.md``).
+"""Evaluation metrics, computed the way the release's evaluation code computes them.
 
 2D (every collection):
 
@@ -29,6 +29,8 @@ from __future__ import annotations
 from typing import NamedTuple, Sequence
 
 import numpy as np
+
+from .camera import rotation_angle_deg
 
 __all__ = ["IOU_THRESHOLDS", "PCK_THRESHOLDS", "PCK_SCALE", "mask_iou", "iou_curve", "PCKResult", "pck",
            "keypoint_errors", "rotation_errors", "Similarity", "fit_similarity", "apply_similarity",
@@ -136,11 +138,9 @@ def pck(kp_pred, kp_gt, thresholds: Sequence[float] = PCK_THRESHOLDS) -> PCKResu
 # --------------------------------------------------------------------------- cameras
 
 def rotation_errors(R_pred, R_gt) -> np.ndarray:
-    """Geodesic angles ``(N,)`` in degrees between rotation matrices ``(N, 3, 3)``."""
-    a, b = _np(R_pred), _np(R_gt)
-    rel = np.einsum("nji,njk->nik", a, b)
-    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
-    return np.degrees(np.arccos(cos))
+    """Geodesic angles ``(N,)`` in degrees between rotation matrices ``(N, 3, 3)`` (numpy
+    or torch): :func:`cmr_cli.camera.rotation_angle_deg`."""
+    return rotation_angle_deg(_np(R_pred), _np(R_gt))
 
 
 # --------------------------------------------------------------------------- 3D alignment

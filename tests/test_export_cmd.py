@@ -609,3 +609,12 @@ def test_export_of_a_saved_prediction_is_what_predict_writes(ckpt, tmp_path, cap
                  "--atlas-size", "128"]) == 0
     dc, bc = read_glb(tmp_path / "c.glb")
     assert len(dc["meshes"]) > 1 and glb_texture_size(dc, bc) == (128, 128)
+
+
+def test_grid_size_limit_in_the_help_is_the_librarys():
+    """``cmr export`` repeats ``MAX_GRID_SIZE`` for its help text (registering it imports
+    nothing heavy); it must stay the shape-space library's."""
+    from cmr_cli.commands import export as cmd
+    from cmr_cli.export import shape_space
+
+    assert cmd.MAX_GRID_SIZE == shape_space.MAX_GRID_SIZE

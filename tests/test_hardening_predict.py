@@ -194,10 +194,12 @@ def test_output_onto_an_input_is_refused_in_linear_time(tmp_path, monkeypatch):
     for bad in (ins[5], tmp_path / "sub" / ".." / "i3.jpg", tmp_path / "sym.glb", tmp_path / "hard.glb"):
         with pytest.raises(CmrError, match="overwrite an input"):
             run.check_not_inputs([tmp_path / "ok.glb", bad], ins)
+    from cmr_cli.export import writers  # where the check's file lookups live
+
     lookups = []
     for name in ("_file_id", "_resolved"):
-        real = getattr(run, name)
-        monkeypatch.setattr(run, name, lambda p, real=real: lookups.append(p) or real(p))
+        real = getattr(writers, name)
+        monkeypatch.setattr(writers, name, lambda p, real=real: lookups.append(p) or real(p))
     run.check_not_inputs([tmp_path / "out" / f"i{i}.glb" for i in range(300)], ins)  # none is an input
     assert len(lookups) <= 4 * 300
 

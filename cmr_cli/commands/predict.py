@@ -93,31 +93,30 @@ def predict(
         if flag is not None and many and flag.exists() and not flag.is_dir():
             raise CmrError(f"with several images {name} must be a folder, and this is a file", flag)
 
+    from ..predict.batch import PredictJob, run_predictions
     from ..predict.predictor import Predictor
     from ..predict.run import check_not_inputs, output_files_for
 
     stems = unique_stems(files)
-    jobs = []
-    for f, s, o in zip(files, stems, many_out):
-        extra = [_targets(preview, s, ".png", many), _targets(turntable, s, ".gif", many),
-                 _targets(json_out, s, ".json", many)]
-        jobs.append((f, o, *extra))
+    jobs = [PredictJob(f, o, _targets(preview, s, ".png", many), _targets(turntable, s, ".gif", many),
+                       _targets(json_out, s, ".json", many)) for f, s, o in zip(files, stems, many_out)]
     inputs = list(files) + ([mask] if mask else []) + ([model] if model else [])
     seen: dict = {}
     all_outs = []
-    for f, o, pv, tt, js in jobs:
-        outs = output_files_for(o) + [p for p in (pv, tt, js) if p is not None]
+    for job in jobs:
+        outs = output_files_for(job.output) + [p for p in (job.preview, job.turntable, job.json) if p is not None]
         for p in outs:
             key = str(p.resolve())
             if key in seen:
-                raise CmrError(f"two outputs would be the same file (for {seen[key]} and {f.name}): give "
+                raise CmrError(f"two outputs would be the same file (for {seen[key]} and {job.image.name}): give "
                                "--preview / --json / --turntable other names or folders", p)
-            seen[key] = f.name
+            seen[key] = job.image.name
         all_outs.extend(outs)
     check_not_inputs(all_outs, inputs)  # once: linear in the number of images
     from ..export.writers import foreign_companions
 
-    for _, o, *_rest in jobs:
+    for job in jobs:
+        o = job.output
         foreign = foreign_companions(o) if o.suffix.lower() == ".obj" else []
         if foreign:
             raise CmrError(f"writing {o.name} would replace {foreign[0].name}, which cmr did not write; "
@@ -125,8 +124,6 @@ def predict(
 
     pr = Predictor.load(model, device)
     atlas_size = atlas_size or pr.auto_atlas_size
-    from ..predict.batch import run_predictions
-
     res = run_predictions(pr, jobs, box=box, mask=mask, texture_mode=texture_mode, batch_size=batch_size,
                           atlas_size=atlas_size, markers=markers, preview_size=preview_size, show_progress=many,
                           stop_on_error=not many)

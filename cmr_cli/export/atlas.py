@@ -28,10 +28,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import CmrError
 from .textured import TexturedMesh
 
 __all__ = ["Atlas", "compute_atlas", "rasterize_atlas", "sample_spherical_image", "bake_texture",
-           "bake_atlas", "uv_image_to_hwc"]
+           "bake_atlas", "uv_image_to_hwc", "MIN_ATLAS_SIZE", "MAX_ATLAS_SIZE", "check_atlas_size", "auto_atlas_size"]
+
+#: The atlas sides ``--atlas-size`` accepts (besides 0, automatic).
+MIN_ATLAS_SIZE, MAX_ATLAS_SIZE = 16, 8192
+
+
+def check_atlas_size(atlas_size: int, zero: str = "") -> None:
+    """Refuse (one-line CmrError) an ``--atlas-size`` other than 0 (automatic) or
+    :data:`MIN_ATLAS_SIZE` .. :data:`MAX_ATLAS_SIZE`; ``zero`` (e.g. ``" (0: ...)"``) follows
+    the range in the message, to say what 0 means."""
+    if atlas_size != 0 and not MIN_ATLAS_SIZE <= atlas_size <= MAX_ATLAS_SIZE:
+        raise CmrError(f"--atlas-size must be between {MIN_ATLAS_SIZE} and {MAX_ATLAS_SIZE}{zero}, got {atlas_size}")
+
+
+def auto_atlas_size(uv_width: int) -> int:
+    """The atlas side ``--atlas-size 0`` picks for a model whose UV image is ``uv_width``
+    texels wide: four atlas texels per UV texel along the width, between 256 and 1024
+    (256 for the CPU preset's 32 x 64 texture, 1024 for the release's 128 x 256): the bake
+    and the PNG cost grow with its area."""
+    return int(min(1024, max(256, 4 * int(uv_width))))
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,10 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["CANONICAL_TO_GLTF", "canonical_to_gltf", "gltf_to_canonical"]
+__all__ = ["CANONICAL_TO_GLTF", "FRAMES", "canonical_to_gltf", "gltf_to_canonical", "to_frame"]
+
+#: The frames a writer can write: ``gltf`` (:func:`canonical_to_gltf`) or ``canonical`` (as held).
+FRAMES = ("gltf", "canonical")
 
 #: ``(3, 3)`` rotation ``R`` with ``p_gltf = R @ p_canonical`` (rows: glTF X, Y, Z axes
 #: written in canonical coordinates).
@@ -50,3 +53,13 @@ def gltf_to_canonical(points: np.ndarray) -> np.ndarray:
     if p.shape[-1] != 3:
         raise ValueError(f"points must be (..., 3), got {p.shape}")
     return p @ CANONICAL_TO_GLTF
+
+
+def to_frame(points: np.ndarray, frame: str) -> np.ndarray:
+    """Canonical-frame points or directions ``(..., 3)`` in the output ``frame`` (float64):
+    ``"gltf"`` through :func:`canonical_to_gltf`, ``"canonical"`` as they are."""
+    if frame == "gltf":
+        return canonical_to_gltf(points)
+    if frame == "canonical":
+        return np.asarray(points, dtype=np.float64)
+    raise ValueError(f"frame must be 'gltf' or 'canonical', got {frame!r}")

@@ -20,7 +20,7 @@ import struct
 
 import numpy as np
 
-from .frame import canonical_to_gltf
+from .frame import to_frame
 from .textured import TexturedMesh
 
 __all__ = ["glb_bytes", "write_glb", "encode_png"]
@@ -47,14 +47,6 @@ def encode_png(image: np.ndarray, compression: int = 3) -> bytes:
     if not ok:  # pragma: no cover
         raise RuntimeError("PNG encoding failed")
     return buf.tobytes()
-
-
-def _frame(points: np.ndarray, frame: str) -> np.ndarray:
-    if frame == "gltf":
-        return canonical_to_gltf(points)
-    if frame == "canonical":
-        return np.asarray(points, dtype=np.float64)
-    raise ValueError(f"frame must be 'gltf' or 'canonical', got {frame!r}")
 
 
 class _Builder:
@@ -148,8 +140,8 @@ def glb_bytes(mesh: TexturedMesh, *, frame: str = "gltf", markers: bool = False,
         png_compression: PNG compression level 0-9.
     """
     b = _Builder()
-    pos = _frame(mesh.verts, frame)
-    nrm = _frame(mesh.vertex_normals(), frame)
+    pos = to_frame(mesh.verts, frame)
+    nrm = to_frame(mesh.vertex_normals(), frame)
     materials = []
     doc: dict = {"asset": {"version": "2.0", "generator": generator}}
     mat: dict = {"name": mesh.name,
@@ -174,7 +166,7 @@ def glb_bytes(mesh: TexturedMesh, *, frame: str = "gltf", markers: bool = False,
     nodes: list[dict] = [{"name": mesh.name, "mesh": 0}]
     scene_nodes = [0]
     if mesh.keypoints is not None and len(mesh.keypoints):
-        kp = _frame(mesh.keypoints, frame)
+        kp = to_frame(mesh.keypoints, frame)
         marker_mesh = None
         if markers:
             if marker_radius is None:

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .gltf import _frame, encode_png
+from .frame import to_frame
+from .gltf import encode_png
 from .textured import TexturedMesh
 
 __all__ = ["obj_text", "mtl_text", "write_obj"]
@@ -52,11 +53,11 @@ def obj_text(mesh: TexturedMesh, mtl_file: str | None, material: str, frame: str
     nw = np.zeros_like(vw)
     nw[idx] = nrm_split  # copies of a welded vertex share the normal (computed on the welded mesh)
     nw /= np.maximum(np.linalg.norm(nw, axis=1, keepdims=True), 1e-12)
-    pos = _frame(vw, frame)
-    nw = _frame(nw, frame)
+    pos = to_frame(vw, frame)
+    nw = to_frame(nw, frame)
     out = [f"# cmr: {len(vw)} vertices, {len(fw)} faces, frame {frame}\n"]
     if mesh.keypoints is not None:
-        for name, p in zip(mesh.keypoint_names, _frame(mesh.keypoints, frame)):
+        for name, p in zip(mesh.keypoint_names, to_frame(mesh.keypoints, frame)):
             out.append(f"# keypoint {_safe_name(name)} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}\n")
     if mtl_file is not None:
         out.append(f"mtllib {mtl_file}\n")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .gltf import _frame
+from .frame import to_frame
 from .obj import _safe_name
 from .textured import TexturedMesh
 
@@ -28,8 +28,8 @@ def ply_bytes(mesh: TexturedMesh, *, frame: str = "gltf") -> bytes:
     nrm[idx] = mesh.vertex_normals()
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     colors = mesh.baked_vertex_colors()
-    pos = _frame(vw, frame)
-    nrm = _frame(nrm, frame)
+    pos = to_frame(vw, frame)
+    nrm = to_frame(nrm, frame)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
     if colors is not None:
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
@@ -45,7 +45,7 @@ def ply_bytes(mesh: TexturedMesh, *, frame: str = "gltf") -> bytes:
     face["i"] = fw
     head = ["ply", "format binary_little_endian 1.0", f"comment cmr mesh {_safe_name(mesh.name)}, frame {frame}"]
     if mesh.keypoints is not None:
-        for name, p in zip(mesh.keypoint_names, _frame(mesh.keypoints, frame)):
+        for name, p in zip(mesh.keypoint_names, to_frame(mesh.keypoints, frame)):
             head.append(f"comment keypoint {_safe_name(name)} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}")
     head.append(f"element vertex {len(vw)}")
     head += [f"property float {n}" for n in ("x", "y", "z", "nx", "ny", "nz")]

@@ -1,6 +1,6 @@
 """What a trained model learned about shape: its mean shape and its shape space.
 
-- :class:`MeanShape` / :func:`model_mean_shape`: the learned mean shape ``(V, 3)`` of a
+- :class:`LearnedMeanShape` / :func:`model_mean_shape`: the learned mean shape ``(V, 3)`` of a
   :class:`~cmr_cli.model.CMRNet` with its 3D keypoints ``vert2kp @ mean`` ``(K, 3)``;
   :func:`mean_shape_mesh` makes it an exportable, untextured :class:`TexturedMesh` whose
   keypoints the GLB writer turns into named nodes.
@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Callable, NamedTuple, Sequence
 
 import numpy as np
 
+from ..camera import axis_rotation_np
 from ..errors import CmrError
 from .textured import TexturedMesh
 
@@ -39,12 +40,13 @@ if TYPE_CHECKING:  # pragma: no cover
     import torch
     from PIL import Image
 
-__all__ = ["MeanShape", "model_mean_shape", "mean_shape_mesh", "ShapeSpace", "shape_pca",
+__all__ = ["LearnedMeanShape", "model_mean_shape", "mean_shape_mesh", "ShapeSpace", "shape_pca",
            "predict_deformations", "mode_steps", "render_shapes", "render_shape_grid", "shape_view_rotation"]
 
 
-class MeanShape(NamedTuple):
-    """A model's learned mean shape.
+class LearnedMeanShape(NamedTuple):
+    """A trained model's learned mean shape with its 3D keypoints, for export (not the SfM
+    initialisation :class:`cmr_cli.sfm.meanshape.MeanShape`, which a model starts from).
 
     Attributes:
         verts: ``(V, 3)`` float64 vertices, canonical frame (``CMRNet.mean_shape()``).
@@ -61,8 +63,8 @@ class MeanShape(NamedTuple):
     category: str
 
 
-def model_mean_shape(net, keypoint_names: Sequence[str] | None = None, category: str = "") -> MeanShape:
-    """The :class:`MeanShape` of a :class:`~cmr_cli.model.CMRNet` (any device)."""
+def model_mean_shape(net, keypoint_names: Sequence[str] | None = None, category: str = "") -> LearnedMeanShape:
+    """The :class:`LearnedMeanShape` of a :class:`~cmr_cli.model.CMRNet` (any device)."""
     import torch
 
     with torch.no_grad():
@@ -72,11 +74,11 @@ def model_mean_shape(net, keypoint_names: Sequence[str] | None = None, category:
     names = [f"kp{i}" for i in range(K)] if keypoint_names is None else [str(n) for n in keypoint_names]
     if len(names) != K:
         raise CmrError(f"the model has {K} keypoints but {len(names)} keypoint names were given")
-    return MeanShape(mean.cpu().numpy(), net.faces.cpu().numpy().astype(np.int64), kp.cpu().numpy(), names,
+    return LearnedMeanShape(mean.cpu().numpy(), net.faces.cpu().numpy().astype(np.int64), kp.cpu().numpy(), names,
                      str(category))
 
 
-def mean_shape_mesh(ms: MeanShape, name: str = "mean_shape", with_keypoints: bool = True) -> TexturedMesh:
+def mean_shape_mesh(ms: LearnedMeanShape, name: str = "mean_shape", with_keypoints: bool = True) -> TexturedMesh:
     """An untextured :class:`TexturedMesh` of ``ms`` (the GLB writer gives it a white
     non-metallic material), with the keypoints as named points unless ``with_keypoints``
     is false."""
@@ -203,12 +205,10 @@ def shape_view_rotation(azimuth_deg: float = -40.0, elevation_deg: float = 25.0)
     back, not the belly, is seen)."""
     side = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
     a, e = np.deg2rad(azimuth_deg), np.deg2rad(elevation_deg)
-    rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
     # Looking from above: tilt the view about its x axis (top of the object towards the viewer).
     # In view coordinates (y down, z away) the object's dorsal axis is -y; turning it
     # towards the viewer (-z) by e: y' = cos(e) y - sin(e) z, z' = sin(e) y + cos(e) z.
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(e), -np.sin(e)], [0.0, np.sin(e), np.cos(e)]])
-    return rx @ side @ rz
+    return axis_rotation_np("x", e) @ side @ axis_rotation_np("z", a)
 
 
 def render_shapes(verts: np.ndarray, faces: np.ndarray, size: int = 160, rotation: np.ndarray | None = None,

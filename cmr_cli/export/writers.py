@@ -1,14 +1,20 @@
-"""``export_mesh``: write a :class:`TexturedMesh` in the format its path's extension names."""
+"""``export_mesh``: write a :class:`TexturedMesh` in the format its path's extension names;
+and the checks before a write: which files it writes, whether one of them is an input
+(:func:`overwritten_input`, :func:`check_outputs`) or a file no earlier export wrote
+(:func:`foreign_companions`)."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Iterable, NamedTuple, Sequence
 
 from ..errors import CmrError
+from .frame import FRAMES
 from .textured import TexturedMesh
 
-__all__ = ["EXPORT_FORMATS", "export_mesh", "output_files", "foreign_companions"]
+__all__ = ["EXPORT_FORMATS", "export_mesh", "output_files", "foreign_companions", "Overwrite", "overwritten_input",
+           "check_outputs"]
 
 #: Supported extensions and what each writes.
 EXPORT_FORMATS = {
@@ -75,6 +81,77 @@ def foreign_companions(path: str | os.PathLike, textured: bool = True) -> list[P
     return out
 
 
+def _file_id(p: Path):
+    """``(device, inode)`` of an existing file, else None."""
+    try:
+        st = p.stat()
+    except (OSError, ValueError):
+        return None
+    return st.st_dev, st.st_ino
+
+
+def _resolved(p: Path):
+    try:
+        return p.resolve()
+    except (OSError, RuntimeError, ValueError):
+        return None
+
+
+class Overwrite(NamedTuple):
+    """An output that is one of the inputs: the output's path and the input's index."""
+
+    output: Path
+    input_index: int
+
+
+def overwritten_input(outputs: Iterable[str | os.PathLike], inputs: Iterable[str | os.PathLike | None]
+                      ) -> Overwrite | None:
+    """The first of ``outputs`` that is one of ``inputs`` (the same path, or the same file
+    through a link), with the index of the first input it is; None when there is none.
+    ``None`` inputs are skipped.
+
+    The inputs are indexed once (their inodes and resolved paths), so checking the outputs
+    of a folder of N images against its N inputs costs O(N) file lookups, not O(N^2)."""
+    ids: dict = {}
+    paths: dict = {}
+    for k, i in enumerate(inputs):
+        if i is None:
+            continue
+        fid, rp = _file_id(Path(i)), _resolved(Path(i))
+        if fid is not None:
+            ids.setdefault(fid, k)
+        if rp is not None:
+            paths.setdefault(rp, k)
+    for o in outputs:
+        o = Path(o)
+        hits = [k for k in (ids.get(_file_id(o)), paths.get(_resolved(o))) if k is not None]
+        if hits:
+            return Overwrite(o, min(hits))
+    return None
+
+
+def check_outputs(output: str | os.PathLike, inputs: Sequence[tuple], textured: bool, force: bool = False
+                  ) -> list[Path]:
+    """The files writing ``output`` creates (:func:`output_files`), after refusing
+    (CmrError) any that is one of ``inputs`` (``(path, what)`` pairs: the input file, a
+    prediction's source image; ``path`` may be None), even with ``force``; and, unless
+    ``force``, any file besides ``output`` (an OBJ's ``.mtl`` / ``.png``) that exists and is
+    not from an earlier export of the same name (:func:`foreign_companions`): the user
+    named only ``output``."""
+    output = Path(output)
+    files = output_files(output, textured)  # raises on an unknown extension
+    hit = overwritten_input(files, [path for path, _ in inputs])
+    if hit is not None:
+        p, what = hit.output, inputs[hit.input_index][1]
+        extra = "" if p == files[0] else f" (writing {output.name} also writes {p.name})"
+        raise CmrError(f"the output would overwrite {what}{extra}; choose another -o name", p)
+    if not force:
+        for p in foreign_companions(output, textured):
+            raise CmrError(f"writing {output.name} would also replace this existing file, which no earlier export of "
+                           f"{output.name} wrote: choose another -o name (or --force to replace it)", p)
+    return files
+
+
 def export_mesh(mesh: TexturedMesh, path: str | os.PathLike, *, frame: str = "gltf", **kw) -> list[Path]:
     """Write ``mesh`` to ``path`` by its extension (``.glb``, ``.obj``, ``.ply``), atomically.
 
@@ -101,7 +178,7 @@ def export_mesh(mesh: TexturedMesh, path: str | os.PathLike, *, frame: str = "gl
 
     path = Path(path)
     suffix = _suffix(path)
-    if frame not in ("gltf", "canonical"):
+    if frame not in FRAMES:
         raise CmrError(f"unknown frame {frame!r}: use gltf or canonical")
     for p in output_files(path, mesh.has_texture):
         if p.is_dir():

@@ -14,7 +14,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -23,7 +23,25 @@ from .preprocess import prepare_image
 from .result import write_prediction_json
 from .run import write_prediction
 
-__all__ = ["BatchResult", "run_predictions"]
+__all__ = ["PredictJob", "BatchResult", "run_predictions"]
+
+
+class PredictJob(NamedTuple):
+    """One image of a run and the files it writes (``None``: not written).
+
+    Attributes:
+        image: the input image.
+        output: the prediction (``.npz``) or mesh (``.glb`` / ``.obj`` / ``.ply``) file.
+        preview: the ``--preview`` PNG.
+        turntable: the ``--turntable`` GIF.
+        json: the ``--json`` file.
+    """
+
+    image: Path
+    output: Path
+    preview: Path | None = None
+    turntable: Path | None = None
+    json: Path | None = None
 
 
 @dataclass
@@ -47,7 +65,7 @@ class BatchResult:
                                                    "json": 0.0})
 
 
-def run_predictions(predictor, jobs: Sequence[tuple], *, box: np.ndarray | None = None, mask=None,
+def run_predictions(predictor, jobs: Sequence[PredictJob], *, box: np.ndarray | None = None, mask=None,
                     texture_mode: str = "predicted", batch_size: int = 16, atlas_size: int = 1024,
                     markers: bool = False, preview_size: int = 256, show_progress: bool = False,
                     stop_on_error: bool | None = None) -> BatchResult:
@@ -55,13 +73,15 @@ def run_predictions(predictor, jobs: Sequence[tuple], *, box: np.ndarray | None 
 
     Args:
         predictor: a :class:`~cmr_cli.predict.predictor.Predictor`.
-        jobs: ``(image, output, preview | None, turntable | None, json | None)`` paths.
+        jobs: the images and their outputs (:class:`PredictJob`; plain 5-tuples in that
+            order work too).
         box, mask: ``--bbox`` / ``--mask`` (only with one job).
         stop_on_error: raise on the first bad image (default: when there is one job).
     """
     from .. import ui
 
     t_start = time.perf_counter()
+    jobs = [PredictJob(*j) for j in jobs]
     res = BatchResult()
     stop = len(jobs) == 1 if stop_on_error is None else stop_on_error
     from .predictor import SAMPLED_DETAIL_SIZE
@@ -88,7 +108,7 @@ def run_predictions(predictor, jobs: Sequence[tuple], *, box: np.ndarray | None 
     return res
 
 
-def _run_batch(predictor, chunk: Sequence[tuple], res: BatchResult, stop: bool, bar, task, *, box, mask,
+def _run_batch(predictor, chunk: Sequence[PredictJob], res: BatchResult, stop: bool, bar, task, *, box, mask,
                texture_mode: str, atlas_size: int, shared_atlas, markers: bool, preview_size: int,
                detail: int | None) -> None:
     """Decode, predict and write one batch into ``res``. Everything of the batch (crops,
@@ -98,20 +118,20 @@ def _run_batch(predictor, chunk: Sequence[tuple], res: BatchResult, stop: bool, 
     t0 = time.perf_counter()
     crops, ok = [], []
     for job in chunk:
-        need_view = job[2] is not None
+        need_view = job.preview is not None
         try:
-            crops.append(prepare_image(job[0], predictor.crop_size, bbox=box, mask=mask,
+            crops.append(prepare_image(job.image, predictor.crop_size, bbox=box, mask=mask,
                                        view_size=preview_size if need_view else None, detail_size=detail))
             ok.append(job)
         except CmrError as e:
             if stop:
                 raise
-            res.failed.append((job[0], str(e)))
+            res.failed.append((job.image, str(e)))
             if bar:
                 bar.advance(task)
     t1 = time.perf_counter()
     tm["decode"] += t1 - t0
-    preds = predictor.predict(crops, [str(j[0]) for j in ok], texture_mode, errors="keep") if crops else []
+    preds = predictor.predict(crops, [str(j.image) for j in ok], texture_mode, errors="keep") if crops else []
     tm["network"] += time.perf_counter() - t1
     for crop, job, pred in zip(crops, ok, preds):
         image, out, pv, tt, js = job

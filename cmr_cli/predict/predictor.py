@@ -309,10 +309,11 @@ class Predictor:
 
     @property
     def auto_atlas_size(self) -> int:
-        """The default atlas side for this model: four atlas texels per UV-image texel
-        along the width, between 256 and 1024 (256 for the CPU preset's 32 x 64 texture,
-        1024 for the release's 128 x 256): the bake and the PNG cost grow with its area."""
-        return int(min(1024, max(256, 4 * int(self.net.cfg.uv_width))))
+        """The default atlas side for this model (:func:`cmr_cli.export.atlas.auto_atlas_size`
+        of its UV width)."""
+        from ..export.atlas import auto_atlas_size
+
+        return auto_atlas_size(self.net.cfg.uv_width)
 
     def texel_table(self) -> TexelTable:
         """The :func:`texel_table` of the model's UV map (built once, on the device)."""

@@ -28,8 +28,9 @@ OUTPUT_FORMATS = (".glb", ".obj", ".ply", ".npz")
 def check_sizes(atlas_size: int, preview_size: int) -> None:
     """The ``--atlas-size`` (0: automatic, else 16..8192) and ``--preview-size`` (32..2048)
     of ``cmr predict`` and ``cmr texture-transfer``; a CmrError otherwise."""
-    if atlas_size != 0 and not 16 <= atlas_size <= 8192:
-        raise CmrError(f"--atlas-size must be between 16 and 8192, got {atlas_size}")
+    from ..export.atlas import check_atlas_size
+
+    check_atlas_size(atlas_size)
     if not 32 <= preview_size <= 2048:
         raise CmrError(f"--preview-size must be between 32 and 2048, got {preview_size}")
 
@@ -65,43 +66,15 @@ def output_files_for(out: Path, textured: bool = True) -> list[Path]:
     return output_files(out, textured)
 
 
-def _file_id(p: Path):
-    """``(device, inode)`` of an existing file, else None."""
-    try:
-        st = p.stat()
-    except (OSError, ValueError):
-        return None
-    return st.st_dev, st.st_ino
-
-
-def _resolved(p: Path):
-    try:
-        return p.resolve()
-    except (OSError, RuntimeError, ValueError):
-        return None
-
-
 def check_not_inputs(outputs: Iterable[Path], inputs: Iterable[Path]) -> None:
     """Refuse (CmrError) any output that is one of the inputs: the same file (also
-    through a link) or the same path.
+    through a link) or the same path (:func:`cmr_cli.export.writers.overwritten_input`,
+    which indexes the inputs once: linear in the number of images)."""
+    from ..export.writers import overwritten_input
 
-    The inputs are indexed once (their inodes and resolved paths), so checking the
-    outputs of a folder of N images against its N inputs costs O(N) file lookups, not
-    O(N^2) (seconds at 1,000 images)."""
-    ids, paths = set(), set()
-    for i in inputs:
-        if i is None:
-            continue
-        fid, rp = _file_id(Path(i)), _resolved(Path(i))
-        if fid is not None:
-            ids.add(fid)
-        if rp is not None:
-            paths.add(rp)
-    for o in outputs:
-        o = Path(o)
-        fid = _file_id(o)
-        if (fid is not None and fid in ids) or _resolved(o) in paths:
-            raise CmrError("output would overwrite an input; choose another output name", o)
+    hit = overwritten_input(outputs, inputs)
+    if hit is not None:
+        raise CmrError("output would overwrite an input; choose another output name", hit.output)
 
 
 def unique_stems(paths: Sequence[Path]) -> list[str]:

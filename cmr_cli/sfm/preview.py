@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..camera import axis_rotation_np
+
 __all__ = ["VIEWS", "draw_keypoint_shape", "draw_mesh"]
 
 VIEWS = {
@@ -23,18 +25,8 @@ VIEWS = {
 }
 
 
-def _rx(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def _ry(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-
-
 def _three_quarter():
-    return _rx(np.deg2rad(-25)) @ _ry(np.deg2rad(35)) @ VIEWS["side (from +X)"]
+    return axis_rotation_np("x", np.deg2rad(-25)) @ axis_rotation_np("y", np.deg2rad(35)) @ VIEWS["side (from +X)"]
 
 
 _PALETTE = [(230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180),

@@ -18,15 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..camera import rotation_angle_deg
 from .geometry import max_pairwise, similarity_align
 
-__all__ = ["SfmScore", "score_sfm", "rotation_angle_deg"]
-
-
-def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
-    """Geodesic angle in degrees between rotations ``(..., 3, 3)``."""
-    tr = np.einsum("...ji,...ji->...", Ra, Rb)
-    return np.degrees(np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)))
+__all__ = ["SfmScore", "score_sfm"]
 
 
 @dataclass
