@@ -81,8 +81,9 @@ def compute_atlas(verts: np.ndarray, faces: np.ndarray, atlas_size: int = 1024,
 
     Args:
         pack_resolution: xatlas packs at this resolution (padding scaled to match) and
-            the normalised UVs are used at ``atlas_size``: packing at 512 is twice as fast
-            as at 1024 and fills the square as well. ``None``: pack at ``atlas_size``.
+            the normalised UVs are used at ``atlas_size``: packing at 512 is faster than at
+            1024 (``benchmarks/README.md``) and fills the square as well. ``None``: pack at
+            ``atlas_size``.
         chart_iterations: xatlas ``ChartOptions.max_iterations``; 0 (xatlas's fastest)
             gives fewer, larger charts on these smooth blobs -- more texels per unit area
             than xatlas's default of 1, with the same stretch.

@@ -10,6 +10,10 @@
   inference (half-precision checkpoints cast to float32), batched prediction, the
   texture modes.
 - :mod:`cmr_cli.predict.views` -- the ``--preview`` PNG and the ``--turntable`` GIF.
+- :mod:`cmr_cli.predict.run`, :mod:`cmr_cli.predict.batch` -- the commands' input lists,
+  output names and checks, and batched runs over :class:`~cmr_cli.predict.batch.PredictJob`.
+- :mod:`cmr_cli.predict.source` -- finding a saved prediction (its ``.npz``, or the
+  ``--json`` file naming one) for ``cmr export``.
 
 Importing this package imports neither torch nor xatlas; the predictor modules do.
 """

@@ -1,7 +1,8 @@
 """Decoding an input image and cutting the network's square crop, as the release does.
 
-The crop follows the training pipeline (``shared/REFERENCE.md``, "Crop pipeline";
-:mod:`cmr_cli.data.dataset`) without jitter or mirror:
+The crop follows the release's training crop (:mod:`cmr_cli.data.dataset`: the box made
+0-indexed, each side grown by 5%, made square around its centre, white outside the image,
+resized to the network's input) without its jitter or mirror:
 
 - ``--bbox x1,y1,x2,y2``: **0-indexed, inclusive** pixel coordinates in the displayed
   (EXIF-rotated) image; each side grows by 5% of the box size (``padding``) and the box
@@ -208,7 +209,7 @@ def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray |
     """Decode ``path`` (any mode, EXIF orientation applied, bomb limit) and crop it.
 
     A JPEG much larger than the crop is decoded at 1/2, 1/4 or 1/8 scale (libjpeg's DCT
-    scaling, several times faster), keeping at least twice the resolution the crop (and
+    scaling, which decodes fewer pixels), keeping at least twice the resolution the crop (and
     the view) needs; the box is mapped onto the reduced pixels (pixel centres: ``x_s =
     (x + 0.5) w / W - 0.5``), so the crop is the same up to resampling.
 
