@@ -43,7 +43,7 @@ def _mesh_kw(path: Path, markers: bool) -> dict:
 
 
 def _load_net(checkpoint: Path, device: str):
-    from ..train.evaluation import load_model
+    from ..model.load import load_model
     from ..utils import resolve_device
 
     dev = resolve_device(device)
@@ -72,7 +72,7 @@ def _export_mean_shape(checkpoint: Path, output: Path, device: str, markers: boo
 def _collection_dataset(path: Path, split: str, images: Optional[Path], ck, checkpoint: Path):
     from ..data.dataset import CropDataset
     from ..train.files import resolve_files
-    from ..train.loop import load_training_data
+    from ..train.data import load_training_data
 
     if path.is_dir():
         files = resolve_files(path, split, None, images, None, None, None, False, False)
