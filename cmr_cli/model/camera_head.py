@@ -1,0 +1,309 @@
+"""Camera heads: how the network represents and is taught the weak-perspective camera.
+
+Three heads share one output, the ``(B, 7)`` camera ``[s, tx, ty, qw, qx, qy, qz]`` of
+:mod:`cmr_cli.camera` (active rotation ``X_cam = R X``, normalised crop coordinates, x right,
+y down), so everything downstream (losses through the camera, evaluation, prediction,
+export) is the same for all of them. They differ in how the rotation is predicted and in
+the camera term of the objective (:func:`camera_head_loss`):
+
+``quat`` (the paper's and the release's)
+    ``normalize(Linear(latent, 4))``, taught by the release's ``1 - |<q, q_sfm>|``.
+``6d``
+    The continuous 6-D representation of Zhou et al. (CVPR 2019): two 3-vectors,
+    orthonormalised by Gram-Schmidt into the first two columns of R; taught by the
+    geodesic angle.
+``anchors``
+    Viewpoint classification plus a residual (as Tulsiani and Malik, CVPR 2015, with bins
+    over azimuth / elevation / roll, generalised to SO(3)): ``K`` anchor rotations found by
+    k-means on the training set's SfM rotations and their mirror images (so no category's
+    axes are assumed); the head scores every anchor and predicts a small residual rotation
+    for each. The camera is the best-scoring anchor times its residual. Taught by a
+    cross-entropy against a soft target over the anchors (a Gaussian of the geodesic
+    distance to the SfM rotation) plus the geodesic angle of the nearest anchor's
+    hypothesis. A front/back ambiguity stays two modes of the scores instead of being
+    averaged into a rotation between them, which is what regression does.
+
+Scale and translation are regressed the same way by all three heads (the release's
+``relu(Linear + 1) + 1e-12`` and ``Linear(latent, 2)``, squared error against SfM).
+
+Mirroring: a horizontally flipped crop sees ``D R D`` (``D = diag(-1, 1, 1)``);
+:func:`rot6d_flip` is that map in 6-D, and the anchors come in mirror pairs
+(:attr:`AnchorSet.flip_index`), so each head can represent both crops of a pair exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..camera import quat_canonical, quat_conj, quat_flip, quat_mul, quat_to_rotmat, rotmat_to_quat
+
+__all__ = [
+    "CAMERA_HEADS", "CameraHeadOutput", "CameraHead", "CameraLoss", "AnchorSet", "rot6d_to_rotmat",
+    "rotmat_to_rot6d", "rot6d_flip", "quat_angle", "geodesic_loss", "fit_anchors", "camera_head_loss",
+]
+
+CAMERA_HEADS = ("quat", "6d", "anchors")
+
+# Below this cosine of the half angle the loss is flat, so it is exactly 0 at the true rotation
+# and its gradient finite everywhere (acos has an infinite slope at 1).
+_COS_CAP = 1.0 - 1e-7
+
+
+# --------------------------------------------------------------------------- representations
+
+def rot6d_to_rotmat(x: Tensor) -> Tensor:
+    """Rotation matrices ``(..., 3, 3)`` from 6-D vectors ``(..., 6)`` (Zhou et al. 2019).
+
+    ``x = [a1, a2]``; ``b1 = a1 / |a1|``, ``b2`` = ``a2`` minus its ``b1`` part, normalised,
+    ``b3 = b1 x b2``; the columns of R are ``b1, b2, b3``.
+    """
+    a1, a2 = x[..., :3], x[..., 3:]
+    b1 = F.normalize(a1, dim=-1, eps=1e-12)
+    b2 = F.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1, eps=1e-12)
+    b3 = torch.cross(b1, b2, dim=-1)
+    return torch.stack([b1, b2, b3], dim=-1)
+
+
+def rotmat_to_rot6d(R: Tensor) -> Tensor:
+    """The 6-D representation ``(..., 6)`` (first two columns) of rotations ``(..., 3, 3)``."""
+    return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
+
+
+def rot6d_flip(x: Tensor) -> Tensor:
+    """6-D vectors ``(..., 6)`` of ``D R D`` for those of ``R`` (``D = diag(-1, 1, 1)``).
+
+    Column ``j`` of ``D R D`` is ``d_j D r_j``: the first column is ``-D r_1``, the second
+    ``D r_2``; so ``[a, b] -> [a_x, -a_y, -a_z, -b_x, b_y, b_z]``.
+    """
+    return x * x.new_tensor([1.0, -1.0, -1.0, -1.0, 1.0, 1.0])
+
+
+def quat_angle(qa: Tensor, qb: Tensor) -> Tensor:
+    """Geodesic angle in radians ``(...)`` between unit quaternions ``(..., 4)`` (sign free).
+
+    ``2 acos(|<qa, qb>|)``, with the cosine capped just below 1 and the angle of the cap
+    subtracted: exactly 0 for equal rotations, with a finite gradient everywhere.
+    """
+    c = (qa * qb).sum(-1).abs().clamp(max=_COS_CAP)
+    return 2.0 * (torch.acos(c) - math.acos(_COS_CAP))
+
+
+def geodesic_loss(qa: Tensor, qb: Tensor) -> Tensor:
+    """Mean geodesic angle (radians) between quaternion batches ``(B, 4)``."""
+    return quat_angle(qa, qb).mean()
+
+
+# --------------------------------------------------------------------------- anchors
+
+class AnchorSet(NamedTuple):
+    """Anchor rotations of the ``anchors`` head.
+
+    Attributes:
+        quats: ``(K, 4)`` unit quaternions ``[w, x, y, z]``, ``w >= 0``; ``K`` even, mirror
+            pairs: anchor ``flip_index[k]`` is ``D R_k D``.
+        flip_index: ``(K,)`` long, an involution.
+        sigma: the soft target's width in radians (the median angle from an anchor to its
+            nearest neighbour).
+    """
+
+    quats: Tensor
+    flip_index: Tensor
+    sigma: float
+
+
+def _pairwise_angles(qa: Tensor, qb: Tensor) -> Tensor:
+    """``(N, M)`` geodesic angles in radians between ``qa (N, 4)`` and ``qb (M, 4)``."""
+    return 2.0 * torch.acos((qa @ qb.T).abs().clamp(max=1.0))
+
+
+def fit_anchors(quats: Tensor, k: int, seed: int = 0, iters: int = 30) -> AnchorSet:
+    """Mirror-symmetric k-means on SO(3) of training rotations and their mirror images.
+
+    Args:
+        quats: ``(N, 4)`` rotations (e.g. the SfM cameras of the training images).
+        k: number of anchors, even: ``k // 2`` centres and their mirror images, fitted
+            together (a centre's members are its own and the mirror images of its mirror's).
+        seed: seed of the k-means++ start; the same inputs and seed give the same anchors.
+        iters: Lloyd iterations. A centre is the principal eigenvector of the sum of
+            ``q q^T`` over its members (the chordal mean, sign free).
+
+    Returns:
+        An :class:`AnchorSet` of ``k`` anchors.
+    """
+    if k < 2 or k % 2:
+        raise ValueError(f"the number of anchors must be even and at least 2, got {k}")
+    q = quat_canonical(quats.detach().to(torch.float64).reshape(-1, 4))
+    if q.shape[0] == 0:
+        raise ValueError("no rotations to fit anchors to")
+    data = torch.cat([q, quat_canonical(quat_flip(q))], dim=0)
+    n, half = data.shape[0], k // 2
+
+    def full(C: Tensor) -> Tensor:  # the centres and their mirror images
+        return torch.cat([C, quat_canonical(quat_flip(C))], dim=0)
+
+    g = torch.Generator().manual_seed(seed)
+    # k-means++ start, each pick adding a centre and its mirror image
+    C = data[torch.randint(n, (1,), generator=g)]
+    while C.shape[0] < half:
+        d = _pairwise_angles(data, full(C)).min(dim=1).values ** 2
+        idx = torch.randint(n, (1,), generator=g) if float(d.sum()) <= 0 else torch.multinomial(d / d.sum(), 1, generator=g)
+        C = torch.cat([C, data[idx]])
+    for _ in range(iters):
+        assign = _pairwise_angles(data, full(C)).argmin(dim=1)
+        newC = C.clone()
+        for j in range(half):
+            # members of anchor j, and the mirror images of the members of its mirror anchor
+            m = torch.cat([data[assign == j], quat_flip(data[assign == j + half])])
+            if m.shape[0] == 0:
+                continue
+            _, vecs = torch.linalg.eigh(m.T @ m)
+            newC[j] = vecs[:, -1]
+        newC = quat_canonical(newC)
+        if torch.allclose(newC, C):
+            break
+        C = newC
+    anchors = full(C)
+    flip = torch.cat([torch.arange(half, k), torch.arange(0, half)])
+    ang = _pairwise_angles(anchors, anchors) + torch.eye(k, dtype=anchors.dtype) * 10.0
+    sigma = float(ang.min(dim=1).values.median().clamp_min(math.radians(2.0)))
+    return AnchorSet(anchors.to(torch.float32), flip, sigma)
+
+
+# --------------------------------------------------------------------------- the head
+
+class CameraHeadOutput(NamedTuple):
+    """What :class:`CameraHead` returns for a batch of B latents (K anchors).
+
+    Attributes:
+        cam: ``(B, 7)`` the camera ``[s, tx, ty, qw, qx, qy, qz]`` (q unit, sign free).
+        raw: ``(B, 4)`` quaternion before normalisation (``quat``), ``(B, 6)`` (``6d``),
+            or None.
+        logits: ``(B, K)`` anchor scores (``anchors``), else None.
+        hyp_quats: ``(B, K, 4)`` every anchor's hypothesis, anchor times residual
+            (``anchors``), else None.
+    """
+
+    cam: Tensor
+    raw: Tensor | None
+    logits: Tensor | None
+    hyp_quats: Tensor | None
+
+
+class CameraHead(nn.Module):
+    """Latent ``(B, nz)`` -> :class:`CameraHeadOutput`.
+
+    Args:
+        nz_feat: latent size.
+        kind: ``quat`` | ``6d`` | ``anchors`` (see the module docstring).
+        num_anchors: K for ``anchors`` (even). The anchors are a buffer: call
+            :meth:`set_anchors` with the training rotations before training; they are saved
+            in the state dict, so a loaded model predicts with the anchors it learned.
+    """
+
+    def __init__(self, nz_feat: int, kind: str = "quat", num_anchors: int = 32):
+        super().__init__()
+        if kind not in CAMERA_HEADS:
+            raise ValueError(f"unknown camera head {kind!r} (heads: {', '.join(CAMERA_HEADS)})")
+        self.kind = kind
+        self.scale = nn.Linear(nz_feat, 1)
+        self.trans = nn.Linear(nz_feat, 2)
+        if kind == "quat":
+            self.quat = nn.Linear(nz_feat, 4)
+        elif kind == "6d":
+            self.rot6d = nn.Linear(nz_feat, 6)
+            # start at identity-ish columns rather than at a degenerate pair
+            with torch.no_grad():
+                self.rot6d.weight.mul_(0.1)
+                self.rot6d.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
+        else:
+            if num_anchors < 2 or num_anchors % 2:
+                raise ValueError(f"the number of anchors must be even and at least 2, got {num_anchors}")
+            self.num_anchors = num_anchors
+            self.logits = nn.Linear(nz_feat, num_anchors)
+            self.residual = nn.Linear(nz_feat, num_anchors * 3)
+            with torch.no_grad():
+                self.residual.weight.mul_(0.1)
+                self.residual.bias.zero_()
+            q0 = torch.zeros(num_anchors, 4)
+            q0[:, 0] = 1.0
+            self.register_buffer("anchor_quats", q0)
+            self.register_buffer("anchor_flip", torch.arange(num_anchors))
+            self.register_buffer("anchor_sigma", torch.tensor(math.radians(20.0)))
+
+    def set_anchors(self, anchors: AnchorSet) -> None:
+        """Install fitted anchors (``anchors`` head only)."""
+        if self.kind != "anchors":
+            raise ValueError("only the anchors head has anchors")
+        if anchors.quats.shape != self.anchor_quats.shape:
+            raise ValueError(f"expected {self.num_anchors} anchors, got {anchors.quats.shape[0]}")
+        self.anchor_quats.copy_(anchors.quats)
+        self.anchor_flip.copy_(anchors.flip_index)
+        self.anchor_sigma.fill_(anchors.sigma)
+
+    def forward(self, feat: Tensor) -> CameraHeadOutput:
+        s = F.relu(self.scale(feat) + 1.0) + 1e-12
+        t = self.trans(feat)
+        raw = logits = hyp = None
+        if self.kind == "quat":
+            raw = self.quat(feat)
+            q = F.normalize(raw, dim=-1, eps=1e-12)
+        elif self.kind == "6d":
+            raw = self.rot6d(feat)
+            q = rotmat_to_quat(rot6d_to_rotmat(raw))
+        else:
+            logits = self.logits(feat)
+            B, K = logits.shape
+            # residual: half-angle axis vector; q_res = normalize([1, v])
+            v = self.residual(feat).view(B, K, 3)
+            q_res = F.normalize(torch.cat([torch.ones_like(v[..., :1]), v], dim=-1), dim=-1)
+            hyp = quat_mul(self.anchor_quats.to(q_res.dtype).expand(B, K, 4), q_res)
+            best = logits.argmax(dim=1)
+            q = hyp[torch.arange(B, device=feat.device), best]
+        return CameraHeadOutput(torch.cat([s, t, q], dim=-1), raw, logits, hyp)
+
+
+class CameraLoss(NamedTuple):
+    """The camera term, split.
+
+    Attributes:
+        total: scalar, ``rot + cls + st``.
+        rot: scalar, the rotation part (release: ``1 - |<q, q_sfm>|``; ``6d`` / ``anchors``:
+            mean geodesic angle in radians, for ``anchors`` of the nearest anchor's hypothesis).
+        cls: scalar, the anchor cross-entropy (0 for the other heads).
+        st: scalar, squared error of ``[s, tx, ty]``.
+    """
+
+    total: Tensor
+    rot: Tensor
+    cls: Tensor
+    st: Tensor
+
+
+def camera_head_loss(head: CameraHead, out: CameraHeadOutput, cam_gt: Tensor) -> CameraLoss:
+    """The camera term of the objective for ``head``'s output against ``cam_gt (B, 7)``."""
+    st = ((out.cam[:, :3] - cam_gt[:, :3]) ** 2).mean()
+    q_gt = cam_gt[:, 3:7]
+    zero = st.new_zeros(())
+    if head.kind == "quat":
+        qd = quat_mul(out.cam[:, 3:7], quat_conj(q_gt))
+        rot = F.relu(1.0 - qd[:, 0].abs()).mean()
+        cls = zero
+    elif head.kind == "6d":
+        rot = geodesic_loss(out.cam[:, 3:7], q_gt)
+        cls = zero
+    else:
+        anchors = head.anchor_quats.to(q_gt.dtype)
+        ang = 2.0 * torch.acos((q_gt.detach() @ anchors.T).abs().clamp(max=1.0))  # (B, K)
+        sigma = head.anchor_sigma.to(q_gt.dtype)
+        target = torch.softmax(-(ang / sigma) ** 2 / 2.0, dim=1)
+        cls = -(target * F.log_softmax(out.logits, dim=1)).sum(1).mean()
+        near = ang.argmin(dim=1)
+        hq = out.hyp_quats[torch.arange(q_gt.shape[0], device=q_gt.device), near]
+        rot = geodesic_loss(hq, q_gt)
+    return CameraLoss(rot + cls + st, rot, cls, st)
+
