@@ -53,7 +53,7 @@ def test_head_loss_zero_at_truth_with_finite_gradient(kind):
     feat = torch.randn(5, 16, dtype=torch.float64)
     out = head(feat)
     # the camera the head predicts is the truth: rotation / st parts vanish
-    loss = camera_head_loss(head, out, out.cam.detach())
+    loss = camera_head_loss(out, out.cam.detach())
     assert float(loss.st.detach()) == 0.0
     if kind != "anchors":  # anchors: the nearest anchor's hypothesis may differ from the argmax one
         assert float(loss.rot.detach()) == pytest.approx(0.0, abs=1e-12)
@@ -70,7 +70,7 @@ def test_anchor_head_at_truth_when_hypothesis_is_exact():
         head.logits.weight.zero_(); head.logits.bias.copy_(torch.tensor([0.0, 0.0, 5.0, 0.0]))
     out = head(torch.randn(3, 4, dtype=torch.float64))
     assert torch.allclose(quat_canonical(out.cam[:, 3:]), A.quats[2].double().expand(3, 4), atol=1e-7)
-    loss = camera_head_loss(head, out, out.cam.detach())
+    loss = camera_head_loss(out, out.cam.detach())
     assert float(loss.rot) == pytest.approx(0.0, abs=1e-6)
 
 
@@ -113,7 +113,7 @@ def test_anchor_soft_target_prefers_nearest_anchor():
         with torch.no_grad():
             head.logits.weight.zero_(); head.logits.bias.zero_(); head.logits.bias[k] = 8.0
         out = head(torch.zeros(1, 2, dtype=torch.float64))
-        losses.append(float(camera_head_loss(head, out, gt).cls))
+        losses.append(float(camera_head_loss(out, gt).cls))
     assert losses[0] < losses[1]
 
 

@@ -93,6 +93,13 @@ def train_command(
                                                      "(the release), pred, or both (sfm for the shape, and "
                                                      "the predicted camera also fitted through the keypoint "
                                                      "and mask terms with the shape held fixed)."),
+    camera_head: Optional[str] = typer.Option(None, "--camera-head",
+                                              help="Rotation of the camera head: quat (the paper's), 6d "
+                                                   "(continuous 6-D, geodesic loss) or anchors (scores over "
+                                                   "anchor rotations fitted to the SfM cameras, plus a "
+                                                   "residual each)."),
+    num_anchors: Optional[int] = typer.Option(None, "--num-anchors", help="Anchor rotations of --camera-head "
+                                              "anchors (even; 32)."),
     texture_loss: Optional[str] = typer.Option(None, "--texture-loss",
                                                help="l1-ssim (default; needs nothing) or perceptual (LPIPS, the "
                                                     "paper's; needs the lpips package and local weights)."),

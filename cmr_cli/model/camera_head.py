@@ -180,18 +180,24 @@ class CameraHeadOutput(NamedTuple):
     """What :class:`CameraHead` returns for a batch of B latents (K anchors).
 
     Attributes:
+        kind: the head (``quat`` | ``6d`` | ``anchors``).
         cam: ``(B, 7)`` the camera ``[s, tx, ty, qw, qx, qy, qz]`` (q unit, sign free).
         raw: ``(B, 4)`` quaternion before normalisation (``quat``), ``(B, 6)`` (``6d``),
             or None.
         logits: ``(B, K)`` anchor scores (``anchors``), else None.
         hyp_quats: ``(B, K, 4)`` every anchor's hypothesis, anchor times residual
             (``anchors``), else None.
+        anchor_quats: ``(K, 4)`` the anchors (``anchors``), else None.
+        anchor_sigma: ``()`` the soft target's width in radians (``anchors``), else None.
     """
 
+    kind: str
     cam: Tensor
     raw: Tensor | None
     logits: Tensor | None
     hyp_quats: Tensor | None
+    anchor_quats: Tensor | None = None
+    anchor_sigma: Tensor | None = None
 
 
 class CameraHead(nn.Module):
@@ -264,7 +270,10 @@ class CameraHead(nn.Module):
             hyp = quat_mul(self.anchor_quats.to(q_res.dtype).expand(B, K, 4), q_res)
             best = logits.argmax(dim=1)
             q = hyp[torch.arange(B, device=feat.device), best]
-        return CameraHeadOutput(torch.cat([s, t, q], dim=-1), raw, logits, hyp)
+        cam = torch.cat([s, t, q], dim=-1)
+        if self.kind != "anchors":
+            return CameraHeadOutput(self.kind, cam, raw, None, None)
+        return CameraHeadOutput(self.kind, cam, None, logits, hyp, self.anchor_quats, self.anchor_sigma)
 
 
 class CameraLoss(NamedTuple):
@@ -284,22 +293,22 @@ class CameraLoss(NamedTuple):
     st: Tensor
 
 
-def camera_head_loss(head: CameraHead, out: CameraHeadOutput, cam_gt: Tensor) -> CameraLoss:
-    """The camera term of the objective for ``head``'s output against ``cam_gt (B, 7)``."""
+def camera_head_loss(out: CameraHeadOutput, cam_gt: Tensor) -> CameraLoss:
+    """The camera term of the objective for a head's output against ``cam_gt (B, 7)``."""
     st = ((out.cam[:, :3] - cam_gt[:, :3]) ** 2).mean()
     q_gt = cam_gt[:, 3:7]
     zero = st.new_zeros(())
-    if head.kind == "quat":
+    if out.kind == "quat":
         qd = quat_mul(out.cam[:, 3:7], quat_conj(q_gt))
         rot = F.relu(1.0 - qd[:, 0].abs()).mean()
         cls = zero
-    elif head.kind == "6d":
+    elif out.kind == "6d":
         rot = geodesic_loss(out.cam[:, 3:7], q_gt)
         cls = zero
     else:
-        anchors = head.anchor_quats.to(q_gt.dtype)
+        anchors = out.anchor_quats.to(q_gt.dtype)
         ang = 2.0 * torch.acos((q_gt.detach() @ anchors.T).abs().clamp(max=1.0))  # (B, K)
-        sigma = head.anchor_sigma.to(q_gt.dtype)
+        sigma = out.anchor_sigma.to(q_gt.dtype)
         target = torch.softmax(-(ang / sigma) ** 2 / 2.0, dim=1)
         cls = -(target * F.log_softmax(out.logits, dim=1)).sum(1).mean()
         near = ang.argmin(dim=1)

@@ -36,11 +36,12 @@ from torch import Tensor, nn
 
 from ..errors import CmrError
 from ..mesh import SymmetricMesh, expand_free
+from .camera_head import CAMERA_HEADS, CameraHead, CameraHeadOutput
 from .conv import Conv2d
 from .resnet import IMAGENET_MEAN, IMAGENET_STD, ResNet18Trunk, trunk_output_size
 
 __all__ = ["MeshTopology", "ModelConfig", "ModelOutput", "Encoder", "ShapePredictor",
-           "CameraPredictor", "TextureFlowPredictor", "CMRNet", "mirror_uv_half",
+           "TextureFlowPredictor", "CMRNet", "mirror_uv_half",
            "sample_texture_from_flow"]
 
 
@@ -161,6 +162,9 @@ class ModelConfig:
         tex_min_channels: the decoder halves channels per block down to this (8).
         tex_fc_layers: FC layers from the latent to the first feature map (2).
         tex_convs: 3x3 convs per upsampling block (2).
+        camera_head: ``quat`` (the paper's), ``6d`` or ``anchors``
+            (:mod:`cmr_cli.model.camera_head`).
+        num_anchors: anchor rotations of the ``anchors`` head (even).
     """
 
     image_size: int = 256
@@ -174,12 +178,18 @@ class ModelConfig:
     tex_min_channels: int = 8
     tex_fc_layers: int = 2
     tex_convs: int = 2
+    camera_head: str = "quat"
+    num_anchors: int = 32
 
     def validate(self) -> "ModelConfig":
         if self.image_size < 48:
             raise CmrError(f"image size must be at least 48 pixels, got {self.image_size}")
         if self.num_keypoints < 1:
             raise CmrError("a model needs at least one keypoint")
+        if self.camera_head not in CAMERA_HEADS:
+            raise CmrError(f"unknown camera head {self.camera_head!r} (heads: {', '.join(CAMERA_HEADS)})")
+        if self.camera_head == "anchors" and (self.num_anchors < 2 or self.num_anchors % 2):
+            raise CmrError(f"the number of camera anchors must be even and at least 2, got {self.num_anchors}")
         if self.texture:
             f = 2 ** self.tex_upconv
             if self.uv_width % 4 or self.uv_height % f or (self.uv_width // 2) % f:
@@ -210,6 +220,8 @@ class ModelOutput(NamedTuple):
         kp3d: ``(B, K, 3)`` 3D keypoints ``vert2kp @ verts``.
         tex_flow: ``(B, Huv, Wuv, 2)`` texture flow in [-1, 1] (full, mirrored), or None.
         uv_image: ``(B, 3, Huv, Wuv)`` the input image sampled at the flow, or None.
+        cam_head: the camera head's whole output (anchor scores and hypotheses for the
+            ``anchors`` head), which its loss needs; ``cam`` is its ``cam``.
     """
 
     latent: Tensor
@@ -221,6 +233,7 @@ class ModelOutput(NamedTuple):
     kp3d: Tensor
     tex_flow: Tensor | None
     uv_image: Tensor | None
+    cam_head: CameraHeadOutput | None = None
 
 
 # --------------------------------------------------------------------------- blocks
@@ -275,23 +288,6 @@ class ShapePredictor(nn.Module):
 
     def forward(self, feat: Tensor) -> Tensor:
         return self.pred_layer(feat).view(-1, self.num_free, 3)
-
-
-class CameraPredictor(nn.Module):
-    """Scale ``relu(Linear + 1) + 1e-12``, translation ``Linear(nz, 2)``, quaternion
-    ``normalize(Linear(nz, 4))``. ``forward(latent) -> (B, 7)``."""
-
-    def __init__(self, nz_feat: int):
-        super().__init__()
-        self.scale = nn.Linear(nz_feat, 1)
-        self.trans = nn.Linear(nz_feat, 2)
-        self.quat = nn.Linear(nz_feat, 4)
-
-    def forward(self, feat: Tensor) -> Tensor:
-        s = F.relu(self.scale(feat) + 1.0) + 1e-12
-        t = self.trans(feat)
-        q = F.normalize(self.quat(feat), dim=-1, eps=1e-12)
-        return torch.cat([s, t, q], dim=-1)
 
 
 def mirror_uv_half(half: Tensor) -> Tensor:
@@ -375,7 +371,7 @@ class CMRNet(nn.Module):
         self.mesh = mesh
         self.encoder = Encoder(cfg.image_size, cfg.nz_feat)
         self.shape_predictor = ShapePredictor(cfg.nz_feat, mesh.num_free)
-        self.cam_predictor = CameraPredictor(cfg.nz_feat)
+        self.cam_predictor = CameraHead(cfg.nz_feat, cfg.camera_head, cfg.num_anchors)
         self.texture_predictor = TextureFlowPredictor(cfg) if cfg.texture else None
         self.mean_free = nn.Parameter(torch.from_numpy(np.asarray(mesh.verts[:mesh.num_free], np.float32)).clone())
         self.vert2kp_logits = nn.Parameter(torch.zeros(cfg.num_keypoints, mesh.num_verts))
@@ -412,11 +408,12 @@ class CMRNet(nn.Module):
         delta = expand_free(self.shape_predictor(feat), self.mesh.num_indep)
         mean = self.mean_shape()
         verts = mean[None] + delta
-        cam = self.cam_predictor(feat)
+        head = self.cam_predictor(feat)
+        cam = head.cam
         A = self.vert2kp()
         kp3d = torch.einsum("kv,bvc->bkc", A, verts)
         flow = uv = None
         if texture and self.texture_predictor is not None:
             flow = self.texture_predictor(feat)
             uv = sample_texture_from_flow(image, flow)
-        return ModelOutput(feat, delta, verts, mean, cam, A, kp3d, flow, uv)
+        return ModelOutput(feat, delta, verts, mean, cam, A, kp3d, flow, uv, head)

@@ -25,6 +25,7 @@ last good checkpoint in place.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import time
@@ -182,6 +183,19 @@ class Trainer:
             raise CmrError(f"--batch-size {opts.batch_size} (the total over all processes) is not a multiple of "
                            f"the {info.world} processes")
 
+    def fit_camera_anchors(self) -> None:
+        """A new run's ``anchors`` camera head: anchors fitted to the training images' SfM
+        rotations and their mirror images (:func:`cmr_cli.model.camera_head.fit_anchors`)."""
+        from ..camera import rotmat_to_quat
+        from ..model import fit_anchors
+
+        opts = self.opts
+        rot = torch.from_numpy(np.asarray(self.data.sfm.rot, np.float64)[self.data.indices])
+        anchors = fit_anchors(rotmat_to_quat(rot), opts.num_anchors, seed=opts.seed)
+        self.net.cam_predictor.set_anchors(anchors)
+        self.say(f"camera: {opts.num_anchors} anchor rotations from the training SfM cameras and their mirror "
+                 f"images (spacing {math.degrees(anchors.sigma):.0f} deg)")
+
     def build(self) -> None:
         """The network (seeded; the encoder from ``backbone_weights`` on a new run), its
         data-parallel wrapper, the optimiser, the AMP scaler, the renderer and the objective."""
@@ -190,6 +204,8 @@ class Trainer:
         opts, dev, info, say = self.opts, self.dev, self.info, self.say
         torch.manual_seed(opts.seed)
         self.net = net = build_model(opts, self.topo, self.spec.num_keypoints).to(dev)
+        if self.ckpt is None and opts.camera_head == "anchors":
+            self.fit_camera_anchors()
         if self.ckpt is None and opts.backbone_weights:
             rep = load_backbone_weights(net.encoder.resnet, opts.backbone_weights)
             self.backbone = str(opts.backbone_weights)

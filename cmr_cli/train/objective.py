@@ -33,6 +33,7 @@ from ..losses import (LossWeights, camera_loss, deform_loss, dt_barrier_batch, k
 from ..mesh import Laplacian
 from ..model import MeshTopology, ModelOutput
 from ..render.renderer import RasterRenderer, Renderer, resize_images, resize_masks, to_render_ndc
+from ..model.camera_head import camera_head_loss
 
 __all__ = ["Objective", "LossResult"]
 
@@ -110,7 +111,9 @@ class Objective(nn.Module):
             cam_sil = self.renderer.silhouette(to_render_ndc(out.verts.detach(), out.cam, S), self.faces,
                                                self.mask_size)
             terms["mask"] = terms["mask"] + mask_loss(cam_sil, mask_true)
-        terms["cam"] = camera_loss(out.cam, sfm_cam)
+        head = out.cam_head
+        terms["cam"] = (camera_loss(out.cam, sfm_cam) if head is None or head.kind == "quat"
+                        else camera_head_loss(head, sfm_cam).total)
         terms["deform"] = deform_loss(out.delta)
         terms["smooth"] = smoothness_loss(self.laplacian, out.verts)
         terms["vert2kp"] = vert2kp_entropy(out.vert2kp)

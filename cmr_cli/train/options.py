@@ -64,6 +64,8 @@ class TrainOptions:
     faces_per_pixel: int = 4
     sigma: float = 1e-4
     render_camera: str = "sfm"
+    camera_head: str = "quat"
+    num_anchors: int = 32
     texture_loss: str = "l1-ssim"
     texture: bool = True
     weights: dict = field(default_factory=lambda: LossWeights().to_dict())
@@ -101,6 +103,12 @@ class TrainOptions:
         need(math.isfinite(self.vert2kp_lr_mult) and self.vert2kp_lr_mult > 0, "vert2kp_lr_mult must be positive")
         need(self.render_camera in ("sfm", "pred", "both"),
              f"--render-camera must be sfm, pred or both, got {self.render_camera!r}")
+        from ..model.camera_head import CAMERA_HEADS
+
+        need(self.camera_head in CAMERA_HEADS,
+             f"--camera-head must be {', '.join(CAMERA_HEADS)}, got {self.camera_head!r}")
+        need(self.num_anchors >= 2 and self.num_anchors % 2 == 0,
+             f"--num-anchors must be even and at least 2, got {self.num_anchors}")
         need(self.texture_loss in TEXTURE_LOSSES,
              f"--texture-loss must be {' or '.join(TEXTURE_LOSSES)}, got {self.texture_loss!r}")
         need(self.mask_size >= 8 and self.tex_render_size >= 8, "render sizes must be at least 8 pixels")
@@ -133,7 +141,8 @@ class TrainOptions:
                            nz_feat=self.nz_feat, num_keypoints=num_keypoints, texture=self.texture,
                            tex_upconv=self.tex_upconv, tex_channels=self.tex_channels,
                            tex_min_channels=self.tex_min_channels, tex_fc_layers=self.tex_fc_layers,
-                           tex_convs=self.tex_convs).validate()
+                           tex_convs=self.tex_convs, camera_head=self.camera_head,
+                           num_anchors=self.num_anchors).validate()
 
 
 LR_SCHEDULES = ("constant", "cosine")
