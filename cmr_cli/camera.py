@@ -12,23 +12,22 @@ Conventions (the release's, which the paper's camera ``pi = (s, t, q)`` follows)
   ``R -> D R D`` with ``D = diag(-1, 1, 1)`` and ``tx -> -tx``; for the quaternion this
   is ``[w, x, y, z] -> [w, x, -y, -z]``.
 
-Every torch function is batched over leading dimensions, differentiable (but
-:func:`rotation_error_deg`, a report) and device agnostic. Two numpy functions serve the
-torch-free code (the SfM previews and scores, the evaluation figures):
-:func:`axis_rotation_np` and :func:`rotation_angle_deg`; torch itself is imported on
-first use, so importing this module for them does not import it.
+Every function is batched over leading dimensions, differentiable (but
+:func:`rotation_error_deg`, a report) and device agnostic. The numpy rotation helpers that
+the torch-free code needs (SfM previews and scores, evaluation figures) live in
+:mod:`cmr_cli.rotation` and are re-exported here.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
+import torch
+from torch import Tensor
 
-if TYPE_CHECKING:  # pragma: no cover
-    import torch
-    from torch import Tensor
+from .rotation import axis_entries, axis_rotation_np, rotation_angle_deg
 
 __all__ = [
     "Camera", "quat_normalize", "quat_canonical", "quat_mul", "quat_conj", "quat_to_rotmat",
@@ -36,21 +35,6 @@ __all__ = [
     "rotation_error_deg", "rotation_angle_deg", "euler_to_rotmat", "axis_rotation", "axis_rotation_np",
     "axis_angle_to_rotmat", "random_rotations",
 ]
-
-
-class _LazyTorch:
-    """Stands for the ``torch`` module until its first use, then puts the module in its
-    place (so later calls look it up directly)."""
-
-    def __getattr__(self, name: str):
-        import torch as module
-
-        globals()["torch"] = module
-        return getattr(module, name)
-
-
-if not TYPE_CHECKING:
-    torch = _LazyTorch()
 
 
 class Camera(NamedTuple):
@@ -194,14 +178,6 @@ def flip_camera(cam: Tensor) -> Tensor:
     return Camera(s, t, quat_flip(q)).to_tensor()
 
 
-def rotation_angle_deg(Ra, Rb) -> np.ndarray:
-    """Geodesic angle in degrees ``(...)`` between rotation matrices ``(..., 3, 3)``
-    (numpy): ``arccos((trace(Ra^T Rb) - 1) / 2)``, the cosine clipped to [-1, 1]."""
-    rel = np.einsum("...ji,...jk->...ik", Ra, Rb)
-    cos = np.clip((np.trace(rel, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
-    return np.degrees(np.arccos(cos))
-
-
 def rotation_error_deg(Ra: Tensor, Rb: Tensor) -> Tensor:
     """:func:`rotation_angle_deg` of tensors ``(..., 3, 3)``: ``(...)`` degrees, with
     ``Ra``'s dtype and device. A report, not differentiable (computed in float64 numpy)."""
@@ -220,33 +196,11 @@ def axis_angle_to_rotmat(axis_angle: Tensor) -> Tensor:
     return quat_to_rotmat(q)
 
 
-def _axis_entries(axis: str, c, s, one, zero) -> list:
-    """The nine entries, row by row, of the rotation about ``axis`` by the angle whose
-    cosine and sine are ``c`` and ``s``: the right-hand rule, ``Rz = [[c, -s, 0], [s, c, 0],
-    [0, 0, 1]]``, ``Rx = [[1, 0, 0], [0, c, -s], [0, s, c]]``, ``Ry = [[c, 0, s], [0, 1, 0],
-    [-s, 0, c]]``."""
-    if axis == "x":
-        return [one, zero, zero, zero, c, -s, zero, s, c]
-    if axis == "y":
-        return [c, zero, s, zero, one, zero, -s, zero, c]
-    if axis == "z":
-        return [c, -s, zero, s, c, zero, zero, zero, one]
-    raise ValueError(f"axis must be 'x', 'y' or 'z', got {axis!r}")
-
-
 def axis_rotation(axis: str, angle: Tensor) -> Tensor:
     """Rotations ``(..., 3, 3)`` about ``axis`` (``"x"``, ``"y"`` or ``"z"``) by ``angle
     (...)`` radians (right-hand rule: active, counter-clockwise looking down the axis)."""
-    entries = _axis_entries(axis, torch.cos(angle), torch.sin(angle), torch.ones_like(angle), torch.zeros_like(angle))
+    entries = axis_entries(axis, torch.cos(angle), torch.sin(angle), torch.ones_like(angle), torch.zeros_like(angle))
     return torch.stack(entries, -1).reshape(angle.shape + (3, 3))
-
-
-def axis_rotation_np(axis: str, angle) -> np.ndarray:
-    """:func:`axis_rotation` in numpy: ``(..., 3, 3)`` float64 from ``angle (...)`` radians
-    (a number gives one ``(3, 3)`` matrix)."""
-    a = np.asarray(angle, dtype=np.float64)
-    entries = _axis_entries(axis, np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a))
-    return np.stack(entries, -1).reshape(a.shape + (3, 3))
 
 
 def euler_to_rotmat(azimuth: Tensor, elevation: Tensor, roll: Tensor) -> Tensor:

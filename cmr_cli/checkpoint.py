@@ -171,9 +171,9 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         raise CmrError("checkpoint content does not match its digest: the file was edited or damaged", p)
     if not isinstance(payload["model"], dict) or not all(isinstance(v, Tensor) for v in payload["model"].values()):
         raise CmrError("checkpoint model state is not a dict of tensors", p)
-    from .model.compact import expand_state_dict
+    from .compact import expand_state_dict
 
-    try:  # a shipped model may hold float16 / 8-bit weights (cmr_cli.model.compact): widen them
+    try:  # a shipped model may hold float16 / 8-bit weights (cmr_cli.compact): widen them
         model = expand_state_dict(payload["model"])
     except ValueError as e:
         raise CmrError(f"checkpoint model state is inconsistent: {e}", p) from e

@@ -30,7 +30,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from .camera import rotation_angle_deg
+from .rotation import rotation_angle_deg
 
 __all__ = ["IOU_THRESHOLDS", "PCK_THRESHOLDS", "PCK_SCALE", "mask_iou", "iou_curve", "PCKResult", "pck",
            "keypoint_errors", "rotation_errors", "Similarity", "fit_similarity", "apply_similarity",

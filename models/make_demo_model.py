@@ -10,7 +10,7 @@ mesh topology, category spec, the run's options and its epoch / step / time) and
 the optimiser state and RNG states, which only ``cmr train --resume`` needs. Floating-point
 tensors are stored in half precision, and the big weights (ResNet layers 3 and 4, the
 encoder conv) in 8 bits with a scale per output channel, unless ``--float32``
-(:mod:`cmr_cli.model.compact`); the loader widens them back to float32. The file is an ordinary cmr checkpoint (``weights_only``
+(:mod:`cmr_cli.compact`); the loader widens them back to float32. The file is an ordinary cmr checkpoint (``weights_only``
 loadable, with its digest).
 """
 
@@ -23,7 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cmr_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint  # noqa: E402
-from cmr_cli.model.compact import compact_state_dict  # noqa: E402
+from cmr_cli.compact import compact_state_dict  # noqa: E402
 
 KEEP_TRAIN_STATE = ("epoch", "batch", "step", "seconds", "nan_skipped")
 

@@ -5,7 +5,7 @@ import torch
 
 from cmr_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from cmr_cli.errors import CmrError
-from cmr_cli.model.compact import INT8_SUFFIX, SCALE_SUFFIX, compact_state_dict, expand_state_dict, is_compact
+from cmr_cli.compact import INT8_SUFFIX, SCALE_SUFFIX, compact_state_dict, expand_state_dict, is_compact
 
 
 def _state():

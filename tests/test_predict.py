@@ -120,7 +120,7 @@ def test_load_prediction_refuses_foreign_and_broken_files(tmp_path, assets, pred
 
 
 def test_half_precision_checkpoint_without_optimizer_loads_as_float32(tmp_path, assets, predictor):
-    from cmr_cli.model.compact import compact_state_dict
+    from cmr_cli.compact import compact_state_dict
 
     half = Predictor.load(_save(assets["net"], tmp_path / "half.pt", half=True), "cpu")
     assert all(p.dtype == torch.float32 for p in half.net.parameters())
@@ -128,7 +128,7 @@ def test_half_precision_checkpoint_without_optimizer_loads_as_float32(tmp_path, 
     crop = prepare_image(assets["a"], S)
     [a], [b] = predictor.predict([crop], ["a"]), half.predict([crop], ["a"])
     assert np.abs(a.verts - b.verts).max() < 2e-2 and np.abs(a.cam - b.cam).max() < 2e-2
-    # The shipped form (float16 + int8 weights, cmr_cli.model.compact) too.
+    # The shipped form (float16 + int8 weights, cmr_cli.compact) too.
     net = assets["net"]
     compact = compact_state_dict(net.state_dict(), int8_min_numel=10_000)
     save_checkpoint(tmp_path / "c.pt", Checkpoint(net.cfg.to_dict(), net.mesh.to_dict(),

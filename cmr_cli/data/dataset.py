@@ -1,5 +1,8 @@
 """The release's crop pipeline as a ``torch.utils.data.Dataset``, with a decoded-crop cache.
 
+(Over 500 lines: the crop geometry, its cache and the sample types are one pipeline whose
+steps must agree to the pixel; they stay together so the rules below read in one place.)
+
 Per image (the release's crop pipeline, step by step), at any crop size ``S``:
 
 1. the bbox is made 0-indexed;

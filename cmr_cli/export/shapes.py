@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Callable, NamedTuple, Sequence
 
 import numpy as np
 
-from ..camera import axis_rotation_np
+from ..rotation import axis_rotation_np
 from ..errors import CmrError
 from .textured import TexturedMesh
 

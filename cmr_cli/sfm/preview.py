@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..camera import axis_rotation_np
+from ..rotation import axis_rotation_np
 
 __all__ = ["VIEWS", "draw_keypoint_shape", "draw_mesh"]
 

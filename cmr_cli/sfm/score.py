@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import rotation_angle_deg
+from ..rotation import rotation_angle_deg
 from .geometry import max_pairwise, similarity_align
 
 __all__ = ["SfmScore", "score_sfm"]

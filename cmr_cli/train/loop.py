@@ -2,6 +2,10 @@
 :func:`cmr_cli.train.step.train_step`; the run folder's housekeeping is in
 :mod:`cmr_cli.train.rundir`).
 
+(Over 500 lines: the trainer's steps share one run's state, and splitting the class across
+files would scatter it; the step, the run folder and the inputs are already modules of
+their own.)
+
 One run lives in ``RUN_DIR``::
 
     RUN_DIR/options.json      the resolved options and input files
