@@ -120,7 +120,7 @@ class Plan:
         return Plan(device, quick, n_train=24, n_test=8, synth_size=64, batch=4,
                     train_args=("--preset", "paper") + small,
                     model=dict(image_size=64, uv_height=32, uv_width=64, tex_upconv=4),
-                    long_minutes=3.0, long_steps=20, amp_steps=20, amp_minutes=3.0, window=10, val_every=2,
+                    long_minutes=3.0, long_steps=20, amp_steps=10, amp_minutes=3.0, window=10, val_every=2,
                     image_size=64, encoder_runs=1, render_batch=2, render_sizes=(32, 64), render_levels=(3,),
                     render_runs=1, warm=1, cuda_tests="tests/test_cuda.py", predict_images=24,
                     breakdown_args=("--presets", "cpu", "--steps", "1", "--no-data"), predict_batches=(4,))

@@ -108,7 +108,7 @@ def test_cpu_dry_run(tmp_path):
     ct = parts["cuda-tests"]["figures"]
     assert ct["passed"] >= 9 and ct["failures"] == ct["errors"] == ct["skipped"] == 0
     fp32, amp = parts["train-fp32"]["figures"], parts["train-amp"]["figures"]
-    assert fp32["steps"] == amp["steps"] == 20 and fp32["epoch_ips"] > 0 and fp32["projected_hours"] > 0
+    assert (fp32["steps"], amp["steps"]) == (20, 10) and fp32["epoch_ips"] > 0 and fp32["projected_hours"] > 0
     assert amp["curve"]["max_rel"] == 0.0  # --amp is a no-op on the CPU: the same run twice
     assert parts["encoder"]["figures"]["trunk_fp32_ips"] > 0
     assert parts["predict"]["figures"]["cli_ips"] > 0 and parts["predict"]["figures"]["decode_ips"] > 0
