@@ -402,8 +402,8 @@ def part_encoder(p: Part, plan: Plan, ctx: dict) -> None:
         def f():
             with torch.autocast(dev.type, torch.float16, enabled=amp):
                 y = module(x)
-            y = y.verts.sum() + y.cam.sum() + y.uv_image.sum() if hasattr(y, "verts") else y.sum()
-            y.float().backward()
+            parts = (y.verts, y.cam, y.uv_image) if hasattr(y, "verts") else (y,)
+            sum(t.float().sum() for t in parts).backward()  # float32 sums: no float16 overflow
         return f
 
     for amp in ((False, True) if dev.type == "cuda" else (False,)):
