@@ -319,10 +319,14 @@ def test_gt_npz_fields(coll):
         assert np.all((gt["elevation"] >= -20) & (gt["elevation"] <= 45))
 
 
-def test_truncated_birds(monkeypatch):
-    monkeypatch.setattr(R, "TRUNC_P", 1.0)
+def test_truncated_birds():
+    import dataclasses
+
+    from cmr_cli.synth.categories import get
+
+    cut = dataclasses.replace(get("bird"), trunc_p=1.0)
     for i in range(3):
-        r = R.render(np.random.default_rng(100 + i), 80)
+        r = R.render(np.random.default_rng(100 + i), 80, cut)
         h, w = r.mask.shape
         x1, y1, x2, y2 = r.bbox
         assert x1 == 1 or y1 == 1 or x2 == w or y2 == h
@@ -374,7 +378,7 @@ def test_cli(tmp_path, capsys):
     assert main(["synth", str(out), "--n-train", "2", "--n-test", "1", "--image-size", "64",
                  "--seed", "5", "--workers", "1"]) == 0
     cap = capsys.readouterr()
-    assert "wrote 2 train + 1 test images" in cap.out
+    assert "wrote 2 train + 1 test bird images" in cap.out
     assert (out / "train.mat").is_file()
     # not empty -> one clear error line, exit 1
     assert main(["synth", str(out), "--n-train", "2", "--n-test", "1", "--image-size", "64"]) == 1

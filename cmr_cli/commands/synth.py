@@ -1,4 +1,4 @@
-"""``cmr synth``: write the synthetic annotated bird collection (see :mod:`cmr_cli.synth`)."""
+"""``cmr synth``: write a synthetic annotated collection of birds, aeroplanes or cars (see :mod:`cmr_cli.synth`)."""
 
 from __future__ import annotations
 
@@ -17,12 +17,14 @@ def synth(
     workers: int = typer.Option(2, "--workers", help="Worker processes (the output does not depend on it)."),
     fmt: str = typer.Option("jpg", "--format", help="Image format: jpg or png."),
     force: bool = typer.Option(False, "--force", help="Overwrite a non-empty output folder."),
+    category: str = typer.Option("bird", "--category", help="bird (the 15 CUB keypoints), aeroplane (8) or car "
+                                                            "(12; PASCAL3D+ keypoints, seen from all around)."),
 ):
-    """Write an annotated synthetic bird collection (CUB layout) with 3D ground truth."""
+    """Write an annotated synthetic collection (CUB layout) with 3D ground truth: birds by default."""
     from ..synth import check_args, generate
     from ..ui import console, progress
 
-    check_args(out, n_train, n_test, image_size, workers, force, fmt, seed)   # before the progress bar
+    cat = check_args(out, n_train, n_test, image_size, workers, force, fmt, seed, category)   # before the bar
     total = n_train + n_test
     with progress() as bar:
         task = bar.add_task("synth", total=total, info="")
@@ -31,13 +33,13 @@ def synth(
             bar.update(task, advance=1, info=f"{split} {index}")
 
         summary = generate(out, n_train, n_test, image_size=image_size, seed=seed, workers=workers,
-                           force=force, fmt=fmt, on_image=on_image)
+                           force=force, fmt=fmt, on_image=on_image, category=cat.name)
     rate = total / max(summary.seconds, 1e-9)
-    console.print(f"wrote {summary.counts['train']} train + {summary.counts['test']} test images "
+    console.print(f"wrote {summary.counts['train']} train + {summary.counts['test']} test {cat.noun} images "
                   f"({image_size} px, seed {seed}) to {summary.out} in {summary.seconds:.1f} s "
                   f"({rate:.1f} images/s, {workers} workers)", highlight=False)
     console.print(f"  {summary.mean_visible:.1f} visible keypoints per image on average, "
-                  f"{summary.truncated} birds cut by the border", highlight=False)
+                  f"{summary.truncated} {cat.noun}s cut by the border", highlight=False)
     console.print(f"  annotations: {summary.out / 'train.mat'}, {summary.out / 'test.mat'}; "
                   f"ground truth: {summary.out / 'gt'}; look at {summary.out / 'preview.png'}",
                   highlight=False)

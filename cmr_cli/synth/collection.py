@@ -18,8 +18,8 @@ import numpy as np
 
 from ..errors import CmrError
 from ..utils import atomic_path, atomic_write_text
-from . import bird as B
 from . import render as R
+from .categories import SynthCategory, get
 
 SPLITS = ("train", "test")
 MAX_IMAGES = 50_000
@@ -48,9 +48,10 @@ def image_seed(seed: int, split: str, index: int) -> np.random.SeedSequence:
 
 def _render_one(job: tuple) -> dict:
     """Worker: render image ``index`` of ``split``, write its file, return its records."""
-    out, split, index, seed, size, fmt = job
+    out, split, index, seed, size, fmt, category = job
+    cat = get(category)
     rng = np.random.default_rng(image_seed(seed, split, index))
-    r = R.render(rng, size)
+    r = R.render(rng, size, cat)
     rel = f"{split}/{index:05d}.{fmt}"
     _write_image(Path(out) / "images" / rel, r.image, fmt)
     h, w = r.mask.shape
@@ -60,7 +61,7 @@ def _render_one(job: tuple) -> dict:
         "keypoints3d": r.bird.keypoints, "keypoints2d": r.keypoints2d, "visible": r.visible,
         "verts": r.bird.verts.astype(np.float32), "view": (r.azimuth, r.elevation, r.roll),
         "truncated": r.truncated, "posture": r.bird.posture,
-        "shape": np.array([getattr(r.bird.shape, k) for k in B.BirdShape.field_names()]),
+        "shape": np.array([getattr(r.bird.shape, k) for k in cat.shape.field_names()]),
     }
 
 
@@ -79,8 +80,10 @@ def _write_image(path: Path, rgb: np.ndarray, fmt: str) -> None:
 
 
 def check_args(out: Path, n_train: int, n_test: int, image_size: int, workers: int = 2, force: bool = False,
-               fmt: str = "jpg", seed: int = 0) -> None:
-    """Raise :class:`CmrError` (one line) on out-of-range options or a non-empty ``out``."""
+               fmt: str = "jpg", seed: int = 0, category: str = "bird") -> SynthCategory:
+    """Raise :class:`CmrError` (one line) on an unknown category, out-of-range options or a
+    non-empty ``out``; return the category."""
+    cat = get(category)
     if not 0 <= seed < 2 ** 63:
         raise CmrError(f"--seed must be a whole number from 0 to 2^63 - 1, got {seed}")
     for name, n in (("--n-train", n_train), ("--n-test", n_test)):
@@ -102,6 +105,7 @@ def check_args(out: Path, n_train: int, n_test: int, image_size: int, workers: i
         raise CmrError("output exists and is not a folder", out)
     if out.is_dir() and any(out.iterdir()) and not force:
         raise CmrError("output folder exists and is not empty (use --force to overwrite it)", out)
+    return cat
 
 
 def _clear_outputs(out: Path) -> None:
@@ -129,8 +133,9 @@ def _save_npz(path: Path, **arrays) -> None:
 
 def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int = 256, seed: int = 0,
              workers: int = 2, force: bool = False, fmt: str = "jpg",
-             on_image: Callable[[str, int], None] | None = None) -> Summary:
-    """Write a synthetic collection to ``out`` (see :mod:`cmr_cli.synth`).
+             on_image: Callable[[str, int], None] | None = None, category: str = "bird") -> Summary:
+    """Write a synthetic collection of ``category`` (``bird``, ``aeroplane`` or ``car``) to
+    ``out`` (see :mod:`cmr_cli.synth`).
 
     Args:
         on_image: called as ``on_image(split, index)`` after each image (progress bars).
@@ -139,7 +144,7 @@ def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int 
     from ..data.category import load_category
 
     out = Path(out)
-    check_args(out, n_train, n_test, image_size, workers, force, fmt, seed)
+    cat = check_args(out, n_train, n_test, image_size, workers, force, fmt, seed, category)
     t0 = time.perf_counter()
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -152,9 +157,9 @@ def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int 
         raise CmrError(f"cannot create the output folder: {e.strerror or e}", out) from e
 
     counts = {"train": n_train, "test": n_test}
-    jobs = [(str(out), s, i, seed, image_size, fmt) for s in SPLITS for i in range(counts[s])]
+    jobs = [(str(out), s, i, seed, image_size, fmt, cat.name) for s in SPLITS for i in range(counts[s])]
     results: dict[str, list[dict]] = {s: [] for s in SPLITS}
-    B.canonical_transform()   # warm the cache before forking
+    cat.design_frame()   # warm the cache (a serial run uses it)
     if workers == 1:
         it = map(_render_one, jobs)
         pool = None
@@ -187,8 +192,8 @@ def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int 
             pool.terminate()
             pool.join()
 
-    spec = load_category("cub")
-    template = B.template_bird()
+    spec = load_category(cat.name)
+    template = cat.template()
     next_id = 1
     for s in SPLITS:
         recs = []
@@ -212,11 +217,11 @@ def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int 
                   truncated=np.array([r["truncated"] for r in rs]),
                   posture=np.stack([r["posture"] for r in rs]),
                   shape_params=np.stack([r["shape"] for r in rs]),
-                  shape_param_names=np.array(B.BirdShape.field_names()),
+                  shape_param_names=np.array(cat.shape.field_names()),
                   keypoint_names=np.array(spec.keypoints))
         _save_npz(out / "gt" / f"meshes_{s}.npz",
                   verts=np.stack([r["verts"] for r in rs]), faces=template.faces.astype(np.int32),
-                  face_part=template.face_part.astype(np.uint8), part_names=np.array(B.PARTS),
+                  face_part=template.face_part.astype(np.uint8), part_names=np.array(cat.part_names),
                   mean_verts=template.verts.astype(np.float32))
         write_annotations(out / f"{s}.mat", recs)
         results[s] = [{k: r[k] for k in ("rel_path", "parts", "mask_bits", "width", "height", "visible",
@@ -229,11 +234,11 @@ def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int 
     mean_vis = float(np.mean([r["visible"].sum() for s in SPLITS for r in results[s]]))
     from .preview import contact_sheet
 
-    sheet = contact_sheet(out, [r for s in SPLITS for r in results[s]][:16])
+    sheet = contact_sheet(out, [r for s in SPLITS for r in results[s]][:16], names=spec.keypoints)
     with atomic_path(out / "preview.png") as tmp:
         sheet.save(tmp, format="PNG")
-    atomic_write_text(out / "README.txt", _readme(n_train, n_test, image_size, seed, fmt, truncated, mean_vis))
-    atomic_write_text(out / "gt" / "README.txt", GT_README)
+    atomic_write_text(out / "README.txt", cat.readme(n_train, n_test, image_size, seed, fmt, truncated, mean_vis))
+    atomic_write_text(out / "gt" / "README.txt", cat.gt_readme)
     return Summary(out, counts, time.perf_counter() - t0, image_size, truncated, mean_vis, workers)
 
 
@@ -244,7 +249,7 @@ def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _write_template_ply(path: Path, bird: B.Bird) -> None:
+def _write_template_ply(path: Path, bird) -> None:
     import trimesh
 
     m = trimesh.Trimesh(bird.verts, bird.faces, process=False)
@@ -252,7 +257,7 @@ def _write_template_ply(path: Path, bird: B.Bird) -> None:
         tmp.write_bytes(m.export(file_type="ply"))
 
 
-def _readme(n_train, n_test, size, seed, fmt, truncated, mean_vis) -> str:
+def bird_readme(n_train, n_test, size, seed, fmt, truncated, mean_vis) -> str:
     return f"""Synthetic bird collection written by `cmr synth` (seed {seed}).
 
 {n_train} training and {n_test} test images of procedurally built birds (body, neck, head,

@@ -16,8 +16,10 @@ _KP_COLOURS = [
 ]
 
 
-def contact_sheet(out: str | Path, records: list[dict], tile: int = 256, cols: int = 4):
-    """A PIL image: each record's image with its mask outline, bbox and visible keypoints.
+def contact_sheet(out: str | Path, records: list[dict], tile: int = 256, cols: int = 4,
+                  names: tuple[str, ...] = B.KEYPOINTS):
+    """A PIL image: each record's image with its mask outline, bbox and visible keypoints,
+    and a legend of the keypoint ``names`` (the CUB ones by default).
 
     ``records`` hold ``rel_path``, ``parts`` (3 x K, 1-indexed), ``mask_bits`` (packed
     H*W bits), ``width`` and ``height``.
@@ -51,12 +53,20 @@ def contact_sheet(out: str | Path, records: list[dict], tile: int = 256, cols: i
         sheet[y:y + th, x:x + tw] = small
         cv2.putText(sheet, r["rel_path"], ((k % cols) * tile + 4, (k // cols) * tile + 12),
                     cv2.FONT_HERSHEY_PLAIN, 0.8, (255, 255, 255), 1, cv2.LINE_AA)
-    # legend
-    legend = np.full((22, sheet.shape[1], 3), 40, np.uint8)
+    # legend (wrapped onto more rows when the names do not fit on one)
     x = 4
-    for j, name in enumerate(B.KEYPOINTS):
-        cv2.circle(legend, (x + 3, 11), 3, _KP_COLOURS[j % len(_KP_COLOURS)], -1, cv2.LINE_AA)
-        cv2.putText(legend, name, (x + 9, 15), cv2.FONT_HERSHEY_PLAIN, 0.8, (230, 230, 230), 1, cv2.LINE_AA)
+    rows: list[list] = [[]]
+    for j, name in enumerate(names):
+        if x + 12 + 8 * len(name) > sheet.shape[1] and rows[-1]:
+            rows.append([])
+            x = 4
+        rows[-1].append((j, name, x))
         x += 12 + 8 * len(name)
+    legend = np.full((22 * len(rows), sheet.shape[1], 3), 40, np.uint8)
+    for r_, row in enumerate(rows):
+        for j, name, x in row:
+            y = 22 * r_
+            cv2.circle(legend, (x + 3, y + 11), 3, _KP_COLOURS[j % len(_KP_COLOURS)], -1, cv2.LINE_AA)
+            cv2.putText(legend, name, (x + 9, y + 15), cv2.FONT_HERSHEY_PLAIN, 0.8, (230, 230, 230), 1, cv2.LINE_AA)
     sheet = np.concatenate([sheet, legend], axis=0)
     return Image.fromarray(sheet[..., ::-1].copy())

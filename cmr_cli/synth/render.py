@@ -40,17 +40,18 @@ def rot_z(a):
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
-def view_rotation(azimuth_deg: float, elevation_deg: float, roll_deg: float) -> np.ndarray:
-    """Canonical -> camera rotation for a viewpoint given in the bird's upright design frame.
+def view_rotation(azimuth_deg: float, elevation_deg: float, roll_deg: float,
+                  frame: np.ndarray | None = None) -> np.ndarray:
+    """Canonical -> camera rotation for a viewpoint given in the object's upright design frame.
 
     ``R = Rz(roll) Rx(elevation + 90) Rz(azimuth) A^T`` where ``A`` is the design ->
-    canonical rotation. Azimuth 0 looks at the bird's face, 90 at its right side, 180 at
-    its back and 270 at its left side; positive elevation looks down on its back; roll
-    turns the image. This is the camera of the fixed frame of
-    :func:`~cmr_cli.synth.bird.design_to_canonical`; a bird's own canonical frame needs
-    ``view_rotation(...) @ bird.posture.T`` (what :func:`render` uses).
+    canonical rotation (``frame``; the bird's by default). Azimuth 0 looks at the object's
+    front (a bird's face), 90 at its right side, 180 at its back and 270 at its left side;
+    positive elevation looks down on it; roll turns the image. This is the camera of the
+    fixed frame of :func:`~cmr_cli.synth.bird.design_to_canonical`; an instance's own
+    canonical frame needs ``view_rotation(...) @ instance.posture.T`` (what :func:`render` uses).
     """
-    A_, _, _ = B.canonical_transform()
+    A_ = B.canonical_transform()[0] if frame is None else frame
     R = rot_z(np.deg2rad(roll_deg)) @ rot_x(np.deg2rad(elevation_deg + 90.0)) @ rot_z(np.deg2rad(azimuth_deg))
     return R @ A_.T
 
@@ -72,7 +73,7 @@ class Rendered:
     elevation: float
     roll: float
     truncated: bool
-    bird: B.Bird
+    bird: B.Bird             # the instance (a Bird, or a loft.Instance for the other categories)
 
 
 def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -86,7 +87,7 @@ def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 class _Caster:
-    def __init__(self, bird: B.Bird):
+    def __init__(self, bird):
         self.rc = bird.caster
         self.vn = vertex_normals(bird.verts, bird.faces)
         self.tri = bird.verts[bird.faces]
@@ -118,13 +119,13 @@ def _barycentric(tri, p):
     return np.clip(np.stack([1 - v - w, v, w], axis=1), 0, 1)
 
 
-def _shade(caster, bird, pal, light, rot, faces_hit, loc):
+def _shade(caster, bird, pal, light, rot, faces_hit, loc, albedo=A.albedo):
     bary = _barycentric(caster.tri[faces_hit], loc)
     f = bird.faces[faces_hit]
     n = (caster.vn[f] * bary[..., None]).sum(1)
     n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
     local = (bird.local[f] * bary[..., None]).sum(1)
-    alb = A.albedo(pal, bird, bird.face_part[faces_hit], local, loc)
+    alb = albedo(pal, bird, bird.face_part[faces_hit], local, loc)
     nc = n @ rot.T
     lam = np.clip(nc @ light["dir"], 0, None)
     sky = 0.5 * (1 - nc[:, 1])                   # normals facing up (camera -y) get sky light
@@ -150,17 +151,37 @@ def sample_image_size(rng: np.random.Generator, size: int) -> tuple[int, int]:
     return (size, short) if rng.random() < 0.7 else (short, size)
 
 
-def render(rng: np.random.Generator, size: int, spec_k: int = 15) -> Rendered:
-    """Draw a bird, a view and a background from ``rng`` and ray-cast the image."""
-    shape = B.BirdShape.sample(rng)
-    bird = B.build_bird(shape)
-    pal = A.Palette.sample(rng)
+def draw_bird_perch(rng, bg, bird, rot, scale, trans, bw, bh) -> None:
+    """Sometimes (birds with folded wings, 60%) a branch under the feet, drawn into ``bg``."""
+    if bird.shape.wing_spread < 0.5 and rng.random() < 0.6:
+        vpart = np.zeros(len(bird.verts), np.int64)
+        vpart[bird.faces] = bird.face_part[:, None]
+        feet = bird.verts[np.isin(vpart, (B.LTOES, B.RTOES))]
+        foot_px = scale * (feet.mean(0) @ rot.T)[:2] + trans
+        foot_px[1] = scale * (feet @ rot.T)[:, 1].max() + trans[1]
+        b = np.deg2rad(rng.uniform(-50, 50))
+        A_, _, _ = B.canonical_transform()
+        d3 = bird.posture @ A_ @ np.array([np.cos(b), np.sin(b), 0.0])   # horizontal in the design frame
+        A.draw_perch(rng, bg, foot_px, (rot @ d3)[:2], rng.uniform(0.04, 0.08) * max(bw, bh))
+
+
+def render(rng: np.random.Generator, size: int, category=None) -> Rendered:
+    """Draw an instance of ``category`` (a :class:`~cmr_cli.synth.categories.SynthCategory`;
+    birds by default), a view and a background from ``rng`` and ray-cast the image."""
+    from .categories import get
+
+    cat = get("bird") if category is None else category
+    shape = cat.shape.sample(rng)
+    bird = cat.build(shape)
+    pal = cat.palette(rng, shape)
     W, H = sample_image_size(rng, size)
     caster = _Caster(bird)
-    frac = rng.uniform(0.3, 0.9)
+    frac = rng.uniform(*cat.fill)
+    frame = cat.design_frame()[0]
+    spec_k = len(cat.keypoints)
     for attempt in range(30):
-        az, el, roll = sample_view(rng)
-        rot = view_rotation(az, el, roll) @ bird.posture.T   # the camera absorbs the posture
+        az, el, roll = cat.sample_view(rng)
+        rot = view_rotation(az, el, roll, frame) @ bird.posture.T   # the camera absorbs the posture
         P = bird.verts @ rot.T
         lo, hi = P.min(0), P.max(0)
         ex, ey = hi[0] - lo[0], hi[1] - lo[1]
@@ -168,10 +189,10 @@ def render(rng: np.random.Generator, size: int, spec_k: int = 15) -> Rendered:
         bw, bh = scale * ex, scale * ey
         x0 = rng.uniform(0.5, max(0.5, W - 1.5 - bw))
         y0 = rng.uniform(0.5, max(0.5, H - 1.5 - bh))
-        truncated = rng.random() < TRUNC_P
+        truncated = rng.random() < cat.trunc_p
         if truncated:
             side = int(rng.integers(4))
-            q = rng.uniform(0.08, 0.3)
+            q = rng.uniform(*cat.trunc_q)
             if side == 0:
                 x0 = -q * bw
             elif side == 1:
@@ -190,7 +211,7 @@ def render(rng: np.random.Generator, size: int, spec_k: int = 15) -> Rendered:
         zhit = np.full(len(kp2), np.inf)
         zhit[ray] = loc @ rot[2]
         visible = inside & (zhit >= kp_cam[:, 2] - VIS_EPS)
-        if visible.sum() >= min(MIN_VISIBLE, spec_k):
+        if visible.sum() >= min(cat.min_visible, spec_k):
             break
     # --- primary rays over the projected box (1 px margin), clipped to the image
     ix0, ix1 = max(0, int(np.floor(x0)) - 1), min(W - 1, int(np.ceil(x0 + bw)) + 1)
@@ -208,19 +229,11 @@ def render(rng: np.random.Generator, size: int, spec_k: int = 15) -> Rendered:
     hx, hy = px[ray].astype(np.int64), py[ray].astype(np.int64)
     mask[hy, hx] = 1
     part[hy, hx] = bird.face_part[face]
-    colour[hy, hx] = _shade(caster, bird, pal, light, rot, face, loc)
+    colour[hy, hx] = _shade(caster, bird, pal, light, rot, face, loc, cat.albedo)
 
-    bg = A.background(rng, H, W)
-    if shape.wing_spread < 0.5 and rng.random() < 0.6:
-        vpart = np.zeros(len(bird.verts), np.int64)
-        vpart[bird.faces] = bird.face_part[:, None]
-        feet = bird.verts[np.isin(vpart, (B.LTOES, B.RTOES))]
-        foot_px = scale * (feet.mean(0) @ rot.T)[:2] + trans
-        foot_px[1] = scale * (feet @ rot.T)[:, 1].max() + trans[1]
-        b = np.deg2rad(rng.uniform(-50, 50))
-        A_, _, _ = B.canonical_transform()
-        d3 = bird.posture @ A_ @ np.array([np.cos(b), np.sin(b), 0.0])   # horizontal in the design frame
-        A.draw_perch(rng, bg, foot_px, (rot @ d3)[:2], rng.uniform(0.04, 0.08) * max(bw, bh))
+    bg = cat.background(rng, H, W)
+    if cat.decorate is not None:
+        cat.decorate(rng, bg, bird, rot, scale, trans, bw, bh)
 
     # --- anti-aliasing: 4 extra samples at silhouette and part boundaries
     edge = np.zeros((H, W), bool)
@@ -241,7 +254,7 @@ def render(rng: np.random.Generator, size: int, spec_k: int = 15) -> Rendered:
         r2, f2, l2 = caster.cast(o, d)
         samp = np.repeat(bg[ey_, ex_], 4, axis=0).astype(np.float64)
         if len(r2):
-            samp[r2] = _shade(caster, bird, pal, light, rot, f2, l2)
+            samp[r2] = _shade(caster, bird, pal, light, rot, f2, l2, cat.albedo)
         samp = samp.reshape(-1, 4, 3)
         img[ey_, ex_] = (samp.sum(1) + img[ey_, ex_]) / 5.0
     img = img + rng.normal(0, 0.012, img.shape).astype(np.float32)   # sensor grain
