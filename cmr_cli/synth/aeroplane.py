@@ -200,7 +200,7 @@ def _wing(pid, sh: AeroShape, x_root, y_le, z_root, semi, chord, taper, sweep, d
     le = y_le + (x - x_root) * np.tan(np.deg2rad(sweep))
     z = z_root + (x - x_root) * np.tan(np.deg2rad(dihedral))
     centres = np.stack([x, le + c / 2, z], 1)
-    th = np.maximum(0.5 * thick * c, 0.0035)
+    th = np.maximum(0.5 * thick * c, 0.005)     # at least 1% of the length thick: thin, but not lost in the mask
     e1 = Y_[None] * (c / 2)[:, None]
     e2 = Z_[None] * th[:, None]
     start = centres[0] - X_ * 0.01

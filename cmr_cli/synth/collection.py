@@ -105,6 +105,13 @@ def check_args(out: Path, n_train: int, n_test: int, image_size: int, workers: i
         raise CmrError("output exists and is not a folder", out)
     if out.is_dir() and any(out.iterdir()) and not force:
         raise CmrError("output folder exists and is not empty (use --force to overwrite it)", out)
+    base = out.absolute()
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise CmrError(f"cannot create the output folder: {base} is not a folder", out)
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise CmrError(f"cannot create the output folder: {base} is not writable", out)
     return cat
 
 

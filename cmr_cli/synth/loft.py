@@ -16,6 +16,9 @@ Per-vertex *local* coordinates ``(tag, f(cos t), f(sin t))`` (poles: ``(tag, 0, 
 parameterise the paint: ``tag`` is a per-ring number chosen by the builder (e.g. the
 position along a fuselage).
 
+Quads are split into triangles mirror-symmetrically too, so a point on the surface mirrored
+is on the surface.
+
 A part that an instance does not have (the engines of a glider) keeps its vertices but is
 shrunk by :func:`hide` to a speck inside another part, so the topology stays shared and the
 speck is never seen.
@@ -51,11 +54,14 @@ def loft_faces(n: int, m: int) -> np.ndarray:
     f = []
     j = np.arange(m)
     jn = (j + 1) % m
+    half = j < m // 2
     for i in range(n - 1):
         a, b = i * m + j, i * m + jn
         c, d = (i + 1) * m + j, (i + 1) * m + jn
-        f.append(np.stack([a, b, c], 1))
-        f.append(np.stack([b, d, c], 1))
+        # quads split along b-c on one side of the mirror plane and along a-d on the other,
+        # so that the triangulation (not only the vertices) is symmetric under j -> M - j
+        f.append(np.where(half[:, None], np.stack([a, b, c], 1), np.stack([a, b, d], 1)))
+        f.append(np.where(half[:, None], np.stack([b, d, c], 1), np.stack([a, d, c], 1)))
     s, e = n * m, n * m + 1
     f.append(np.stack([np.full(m, s), jn, j], 1))
     last = (n - 1) * m
