@@ -1,4 +1,9 @@
-"""``cmr synth``: an annotated synthetic bird collection with ground truth.
+"""``cmr synth``: an annotated synthetic collection with ground truth: birds (the default),
+aeroplanes or cars (``--category``; :mod:`.categories` holds what differs between them).
+The layout below is the birds'; aeroplanes and cars have the same files with the 8 or 12
+PASCAL3D+ keypoints of their built-in category specs (in the spec's order), their own
+canonical frames (the spec's axes: :mod:`.aeroplane`, :mod:`.car`) and views from all
+around (:mod:`.scenes`); each writes its own ``gt/README.txt``.
 
 :func:`generate` writes, under ``OUT``:
 
@@ -36,7 +41,9 @@ how many images are made). Equal seeds give byte-identical files, except that ea
 
 Modules: :mod:`.bird` (shape, mesh, keypoints), :mod:`.appearance` (colours,
 backgrounds), :mod:`.render` (camera, ray casting, visibility, annotation noise),
-:mod:`.collection` (the whole folder), :mod:`.preview` (contact sheet).
+:mod:`.collection` (the whole folder), :mod:`.preview` (contact sheet); for the rigid
+categories :mod:`.loft` (closed lofted parts, instances), :mod:`.aeroplane`, :mod:`.car`,
+:mod:`.scenes` (views, backgrounds, README texts) and :mod:`.categories` (the registry).
 """
 
 from .collection import Summary, check_args, generate, image_seed

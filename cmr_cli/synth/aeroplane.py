@@ -1,5 +1,8 @@
 """Procedural aeroplanes: shape, mesh (lofted parts), the 8 PASCAL3D+ keypoints, paint.
 
+(About 550 lines: the seven kinds' parameter ranges and the part builders share the design
+frame's conventions and are read together; the paint is the last section.)
+
 Kinds (drawn with the weights of :data:`KINDS`): airliners (two or four engines under swept
 wings, sometimes a T-tail), fighter jets (pointed nose, delta-ish wings, no visible
 engines), business jets (engines on the rear fuselage, T-tail), light propeller planes
