@@ -70,12 +70,13 @@ def _rigid(name: str) -> SynthCategory:
         return SynthCategory(
             "aeroplane", "aeroplane", AE.KEYPOINTS, AE.PARTS, AE.AeroShape, AE.build, AE.template,
             AE.canonical_transform, AE.Livery.sample, AE.albedo, S.aeroplane_view, S.aeroplane_background,
-            None, (0.35, 0.95), S.TRUNC_P, (0.08, 0.35), 4, S.AERO_ELEVATION, S.AERO_ROLL,
-            S.aeroplane_readme, S.gt_readme("aeroplane"))
+            None, (0.35, 0.95), S.TRUNC_P, (0.08, 0.35), S.AERO_MIN_VISIBLE, S.AERO_ELEVATION, S.AERO_ROLL,
+            S.aeroplane_readme, S.gt_readme("aeroplane", S.AERO_MIN_VISIBLE))
     return SynthCategory(
         "car", "car", CA.KEYPOINTS, CA.PARTS, CA.CarShape, CA.build, CA.template, CA.canonical_transform,
         CA.CarPaint.sample, CA.albedo, S.car_view, S.car_background, S.car_shadow, (0.35, 0.95), S.TRUNC_P,
-        (0.08, 0.35), 5, S.CAR_ELEVATION, S.CAR_ROLL, S.car_readme, S.gt_readme("car"))
+        (0.08, 0.35), S.CAR_MIN_VISIBLE, S.CAR_ELEVATION, S.CAR_ROLL, S.car_readme,
+        S.gt_readme("car", S.CAR_MIN_VISIBLE))
 
 
 @lru_cache(maxsize=None)

@@ -19,6 +19,7 @@ AERO_ELEVATION = (-40.0, 50.0)
 AERO_ROLL = 15.0
 CAR_ELEVATION = (-10.0, 45.0)
 CAR_ROLL = 8.0
+AERO_MIN_VISIBLE, CAR_MIN_VISIBLE = 4, 5     # views with fewer visible keypoints are drawn again
 
 
 def aeroplane_view(rng: np.random.Generator) -> tuple[float, float, float]:
@@ -260,22 +261,31 @@ _FRAMES = {
 }
 
 
-def gt_readme(name: str) -> str:
+def gt_readme(name: str, min_visible: int) -> str:
     from . import aeroplane as AE
     from . import car as CA
+
+    import textwrap
 
     x, y, z, view, dist = _FRAMES[name]
     mod = AE if name == "aeroplane" else CA
     k = len(mod.KEYPOINTS)
-    return f"""Ground truth of this synthetic {name} collection.
-
-Canonical frame (the category spec's axes, the SfM frame): {x}; +Y along {y};
+    wrap = lambda t: textwrap.fill(" ".join(t.split()), 90)  # noqa: E731
+    frame = wrap(f"""Canonical frame (the category spec's axes, the SfM frame): {x}; +Y along {y};
 {z}. Every mesh is symmetric about x = 0. The template (mean) {name} has {y}
 exactly along +Y, its keypoint centroid at the origin and largest pairwise keypoint
 distance 2. Each instance is built upright in a design frame and mapped to the canonical
 frame by the template's similarity; then it is turned about X so that its keypoints best
 match the template's (least squares after centring; its `posture`), so `rot` is the camera
-of the category's mean shape.
+of the category's mean shape.""")
+    views = wrap(f"""Viewpoint distribution (PASCAL3D+-like): {dist}. The object's extent is 35-95% of the
+image's (uniform); {int(TRUNC_P * 100)}% of the images cut the object by the border (8-35% of
+its extent outside); views with fewer than {min_visible} visible keypoints are
+drawn again.""")
+    view = textwrap.fill(view, 90, initial_indent=" " * 28, subsequent_indent=" " * 28).lstrip()
+    return f"""Ground truth of this synthetic {name} collection.
+
+{frame}
 
 Camera (SfM file convention, pixels of the original image): a canonical 3D point X lands at
     x_pix0 = scale * (rot @ X)[:2] + trans
@@ -283,10 +293,7 @@ where x_pix0 = parts[:2] - 1 are 0-indexed pixel coordinates (x right, y down; p
 centres at integers). The camera looks along +z of rot @ X (smaller z is nearer); rays are
 orthographic (weak perspective). `rot` is exactly the rotation used to render.
 
-Viewpoint distribution (PASCAL3D+-like): {dist}. The object's extent is 35-95% of the
-image's (uniform); {int(TRUNC_P * 100)}% of the images cut the object by the border (8-35% of
-its extent outside); views with fewer than the category's minimum of visible keypoints are
-drawn again.
+{views}
 
 <split>.npz (split = train | test; N images, in the order of <split>.mat):
   rot (N,3,3) float64, scale (N,) float64, trans (N,2) float64     the true camera
