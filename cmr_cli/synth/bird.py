@@ -1,5 +1,9 @@
 """Procedural birds: a parametric shape built from parts, its mesh and its 15 CUB keypoints.
 
+(Over 500 lines: the bird's parts, their parameter ranges and the 15 keypoints placed on
+them are one design, read together when a part changes; the mesh and appearance code that
+does not depend on it lives in the other synth modules.)
+
 A bird is the union (by concatenation, no boolean operations) of deformed icospheres:
 body, neck, head, beak, tail, two wings, two legs (tarsus) and eight toes. Each part is
 a unit icosphere ``v`` mapped by ``p = centre + frame @ (radii * taper(v))``; the left
