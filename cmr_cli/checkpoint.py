@@ -21,6 +21,7 @@ another format version is refused. All of these raise :class:`CmrError` with one
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -39,7 +40,7 @@ from .errors import CmrError
 from .utils import atomic_path
 
 __all__ = ["CHECKPOINT_FORMAT", "FORMAT_VERSION", "Checkpoint", "save_checkpoint", "load_checkpoint",
-           "payload_digest"]
+           "payload_digest", "keep_copy"]
 
 CHECKPOINT_FORMAT = "cmr-checkpoint"
 FORMAT_VERSION = 1
@@ -125,6 +126,35 @@ def save_checkpoint(path: str | os.PathLike, ckpt: Checkpoint) -> None:
             torch.save(payload, f)
             f.flush()
             os.fsync(f.fileno())
+
+
+def keep_copy(src: str | os.PathLike, dst: str | os.PathLike) -> bool:
+    """Make ``dst`` hold what ``src`` holds, atomically: a hard link to ``src`` where the file
+    system allows one, else a copy. Returns True for a link.
+
+    Safe with :func:`save_checkpoint`, which never writes into an existing file but renames
+    a new one over it: the next ``latest.pt`` gets a new inode and ``dst`` keeps the old
+    content (and from then on its own disk space).
+    """
+    import shutil
+
+    src, dst = Path(src), Path(dst)
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    with contextlib.suppress(FileNotFoundError):
+        tmp.unlink()
+    try:
+        os.link(src, tmp)
+        linked = True
+    except OSError:  # no hard links here (some network and FAT file systems): copy
+        shutil.copyfile(src, tmp)
+        linked = False
+    try:
+        os.replace(tmp, dst)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    return linked
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> Checkpoint:

@@ -26,6 +26,7 @@ except ImportError:  # pragma: no cover - older typer uses the click package
 
 from . import __version__
 from .errors import CmrError
+from .help_format import tidy_help
 from .ui import err_console, styled
 
 app = typer.Typer(
@@ -69,6 +70,19 @@ def _register_commands() -> None:
 _register_commands()
 
 
+_COMMAND = None
+
+
+def _command():
+    """The click command of :data:`app`, built once, with :func:`~cmr_cli.help_format.tidy_help`'s
+    help (the form of every placeholder and default)."""
+    global _COMMAND
+    if _COMMAND is None:
+        _COMMAND = typer.main.get_command(app)
+        tidy_help(_COMMAND)
+    return _COMMAND
+
+
 def _debug_requested(argv: list[str]) -> bool:
     return "--debug" in argv
 
@@ -83,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         args = ["--debug"] + args
     code = 0
     try:
-        rv = app(args=args, prog_name="cmr", standalone_mode=False)
+        rv = _command()(args=args, prog_name="cmr", standalone_mode=False)
         code = rv if isinstance(rv, int) else 0
         if code == 130:  # typer turns Ctrl-C into a silent exit status 130 (no command returns it)
             err_console.print(styled(("interrupted", "bold red")))

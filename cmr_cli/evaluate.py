@@ -18,6 +18,9 @@
   (scale, rotation, translation; Umeyama, no reflection) that maps the predicted 3D
   keypoints onto the true ones; the predicted mesh is aligned with it before the shape
   measures.
+- :func:`align_frames`: the similarity between a model's (SfM) frame and the true frame,
+  fitted on the two *mean* keypoint shapes, with its residual (:class:`FrameAlignment`);
+  :func:`align_rotations` is the rotation-only fit used when no shape is at hand.
 - :func:`chamfer_distance`: symmetric mean nearest-neighbour distance of surface samples.
 - :func:`voxelize` / :func:`voxel_iou`: solid occupancy of closed meshes on a ``32^3`` grid
   by ray parity (a vertical ray per voxel column, crossings sorted and filled pairwise),
@@ -34,6 +37,7 @@ from .camera import rotation_angle_deg
 
 __all__ = ["IOU_THRESHOLDS", "PCK_THRESHOLDS", "PCK_SCALE", "mask_iou", "iou_curve", "PCKResult", "pck",
            "keypoint_errors", "rotation_errors", "Similarity", "fit_similarity", "apply_similarity",
+           "FrameAlignment", "align_frames", "align_rotations", "share_under",
            "chamfer_distance", "sample_surface", "mesh_chamfer", "mesh_components", "voxelize", "voxel_grid", "voxel_iou",
            "MaskScores", "summarise_masks"]
 
@@ -186,6 +190,61 @@ def apply_similarity(sim: Similarity, points) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- Chamfer
+
+UNRELIABLE_RESIDUAL = 0.25
+"""A frame alignment whose residual exceeds this share of the target's spread is flagged."""
+
+
+class FrameAlignment(NamedTuple):
+    """How one frame maps onto the true frame.
+
+    Attributes:
+        sim: the :class:`Similarity` (source frame -> true frame).
+        source: what it was fitted on, in words (e.g. ``"the training SfM mean shape"``).
+        residual: RMS of ``sim(src) - dst`` over the RMS spread of ``dst`` about its
+            centroid (0: exact; about 1: no better than the centroid); NaN for a
+            rotation-only fit.
+        reliable: ``residual <= UNRELIABLE_RESIDUAL`` (a rotation-only fit is reliable).
+    """
+
+    sim: Similarity
+    source: str
+    residual: float
+    reliable: bool
+
+    def to_dict(self) -> dict:
+        return {"source": self.source, "scale": float(self.sim.scale), "residual": float(self.residual),
+                "reliable": bool(self.reliable)}
+
+
+def align_frames(src, dst, source: str) -> FrameAlignment:
+    """:func:`fit_similarity` of ``src (K, 3)`` (e.g. the SfM mean shape ``S.T``) onto
+    ``dst (K, 3)`` (the true mean keypoints), with its relative residual."""
+    X, Y = _np(src), _np(dst)
+    sim = fit_similarity(X, Y)
+    spread = float(np.sqrt(((Y - Y.mean(0)) ** 2).sum(1).mean()))
+    rms = float(np.sqrt(((apply_similarity(sim, X) - Y) ** 2).sum(1).mean()))
+    residual = rms / max(spread, 1e-12)
+    return FrameAlignment(sim, source, residual, residual <= UNRELIABLE_RESIDUAL)
+
+
+def align_rotations(R_src, R_dst, source: str) -> FrameAlignment:
+    """The rotation ``R_a`` that best maps the frame of the cameras ``R_src (N, 3, 3)``
+    onto the true frame of ``R_dst (N, 3, 3)`` (``R_src_i ~ R_dst_i @ R_a``, least squares
+    in the Frobenius norm: the projection of ``sum R_dst_i^T R_src_i`` onto SO(3))."""
+    M = np.einsum("nji,njk->ik", _np(R_dst), _np(R_src))
+    U, _, Vt = np.linalg.svd(M)
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    return FrameAlignment(Similarity(1.0, U @ D @ Vt, np.zeros(3)), source, float("nan"), True)
+
+
+def share_under(errors_deg, limit: float = 30.0) -> float:
+    """The fraction of ``errors_deg`` below ``limit`` degrees (NaN for none)."""
+    e = _np(errors_deg).ravel()
+    return float((e < limit).mean()) if e.size else float("nan")
+
 
 def chamfer_distance(a, b) -> float:
     """Symmetric Chamfer distance ``mean_a min_b |a - b| + mean_b min_a |b - a|`` (not

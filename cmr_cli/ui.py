@@ -13,7 +13,13 @@ from rich.text import Text
 console = Console(markup=False, highlight=False)
 err_console = Console(stderr=True, markup=False, highlight=False)
 
-__all__ = ["console", "err_console", "progress", "styled", "escape", "Text"]
+__all__ = ["console", "err_console", "progress", "train_progress", "plural", "styled", "escape", "Text"]
+
+
+def plural(n: int, word: str, many: str | None = None) -> str:
+    """``"1 worker"``, ``"2 workers"``: ``n`` and ``word``, made plural (``many``, else
+    ``word + "s"``) unless ``n`` is 1."""
+    return f"{n} {word if n == 1 else (many or word + 's')}"
 
 
 def styled(*parts) -> Text:
@@ -21,9 +27,28 @@ def styled(*parts) -> Text:
     return Text.assemble(*parts)
 
 
+class _LazyProgress(Progress):
+    """A ``Progress`` that draws nothing until its first task: used as a context manager
+    around work that may fail first, it leaves no empty line before the error."""
+
+    def __enter__(self) -> "_LazyProgress":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.live.is_started:
+            self.stop()
+
+    def add_task(self, *args, **kwargs):
+        task = super().add_task(*args, **kwargs)
+        if not self.live.is_started:
+            self.start()
+        return task
+
+
 def progress(**kwargs) -> Progress:
-    """A rich progress bar with count, elapsed time and ETA (writes to stderr)."""
-    return Progress(
+    """A rich progress bar with count, elapsed time and ETA (writes to stderr); it starts
+    drawing at its first task."""
+    return _LazyProgress(
         TextColumn("{task.description}", style="bold", markup=False),
         BarColumn(),
         MofNCompleteColumn(),
@@ -33,5 +58,23 @@ def progress(**kwargs) -> Progress:
         TextColumn("{task.fields[info]}", markup=False),
         console=err_console,
         transient=False,
+        **kwargs,
+    )
+
+
+def train_progress(**kwargs) -> Progress:
+    """The bar of ``cmr train``: ``epoch E/N step B/M``, the bar, elapsed time, ETA and
+    the task's ``info`` field (rate and loss). At 80 columns all of it fits; the loss terms
+    belong in the per-epoch summary lines, not here."""
+    return Progress(
+        TextColumn("{task.description}", markup=False),
+        BarColumn(bar_width=None),
+        TimeElapsedColumn(),
+        TextColumn("eta", markup=False),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[info]}", markup=False),
+        console=err_console,
+        transient=False,
+        expand=True,
         **kwargs,
     )

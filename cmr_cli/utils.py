@@ -31,6 +31,23 @@ def resolve_device(name: str = "auto"):
     raise CmrError(f"unknown device {name!r}: use auto, cpu or cuda")
 
 
+def make_folder(folder: str | os.PathLike) -> Path:
+    """Create ``folder`` and its parents (nothing if it is there).
+
+    Raises:
+        CmrError: one line; when a file stands where a folder must be, it names that file.
+    """
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        blocker = next((a for a in (folder, *folder.parents) if a.exists() and not a.is_dir()), None)
+        if blocker is not None:
+            raise CmrError(f"is a file, in the way of the output folder {folder}", blocker) from e
+        raise CmrError(f"cannot create output folder: {e.strerror or e}", folder) from e
+    return folder
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it replaces ``path`` atomically.
@@ -46,10 +63,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """
     path = Path(path)
     parent = path.parent if str(path.parent) else Path(".")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise CmrError(f"cannot create output folder: {e.strerror or e}", parent) from e
+    make_folder(parent)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=parent)
     except OSError as e:

@@ -33,8 +33,11 @@ def register(app: typer.Typer) -> None:
                                       help="Check every image and report the bad ones instead of stopping "
                                            "at the first."),
         min_visible: int = typer.Option(DEFAULT_MIN_VISIBLE, "--min-visible", min=0,
-                                        help=f"Least visible keypoints per image (the release dropped CUB "
-                                             f"images with fewer than {RELEASE_MIN_VISIBLE})."),
+                                        help=f"Least visible keypoints of a good image, as `cmr train` "
+                                             f"requires (the release dropped CUB images with fewer than "
+                                             f"{RELEASE_MIN_VISIBLE}). `cmr sfm --min-visible` is 3: three "
+                                             f"keypoints fix a camera, so an image with 3 gets one but is "
+                                             f"not trained on."),
     ):
         """Check annotations against their images: files, decoding, keypoints, bboxes, masks."""
         run_check(annotations, images, category, skip_bad, min_visible)

@@ -17,7 +17,7 @@ def print_scores(res: dict) -> None:
     """The rich tables of an evaluation result."""
     from rich.table import Table
 
-    from ..ui import console
+    from ..ui import console, styled
 
     t = Table(title=f"cmr evaluate: {res['num_images']} images ({res['annotations']})", title_justify="left")
     for c in ("shape", "camera", "mask IoU", "PCK@0.1", "PCK@0.15", "images"):
@@ -28,15 +28,25 @@ def print_scores(res: dict) -> None:
         t.add_row(names[s], names[c], f"{v['mean_iou']:.3f}", f"{v['pck@0.1']:.3f}", f"{v['pck@0.15']:.3f}",
                   str(v["num_images"]))
     console.print(t)
+    fa = res.get("frame_alignment")
     if "rotation" in res:
         r = res["rotation"]
-        line = f"camera rotation error: median {r['median_deg']:.1f} deg, mean {r['mean_deg']:.1f} deg (predicted)"
+        line = (f"camera rotation error: median {r['median_deg']:.1f} deg, mean {r['mean_deg']:.1f} deg, "
+                f"{100 * r['share_under_30deg']:.0f}% under 30 deg (predicted)")
         if "median_deg_sfm" in r:
-            line += f"; SfM cameras {r['median_deg_sfm']:.1f} deg"
+            line += (f"; SfM cameras: median {r['median_deg_sfm']:.1f} deg, "
+                     f"{100 * r['share_under_30deg_sfm']:.0f}% under 30 deg")
         console.print(line, highlight=False)
+    if fa is not None:
+        console.print(f"frames aligned on {fa['source']} (fit residual {100 * fa['residual']:.0f}% of the true "
+                      f"shape's spread)", highlight=False)
+        if not fa["reliable"]:
+            console.print(styled(("warning:", "bold yellow"), " the frame alignment is unreliable, and with it "
+                                 "the rotation errors and 3D scores above and below: they measure the alignment, "
+                                 "not the model"), highlight=False)
     if "shape3d" in res:
         s3 = res["shape3d"]
-        t3 = Table(title=f"3D shape vs ground truth ({s3['num_images']} images, similarity fitted on 3D keypoints)",
+        t3 = Table(title=f"3D shape vs ground truth ({s3['num_images']} images, in the aligned frame)",
                    title_justify="left")
         for c in ("shape", "Chamfer", f"voxel IoU {s3['voxel_res']}^3"):
             t3.add_column(c, justify="left" if c == "shape" else "right")

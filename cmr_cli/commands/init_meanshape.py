@@ -64,7 +64,7 @@ def init_meanshape_cmd(
             Path(tmp).write_text(data if isinstance(data, str) else data.decode())
         console.print(f"wrote {obj}", highlight=False)
     if preview is not None:
-        from ..sfm.preview import draw_mesh
+        from ..sfm.preview import draw_mesh, gap_note, hull_gaps
 
         names = None
         K = ms.kp_shape.shape[0]
@@ -74,8 +74,10 @@ def init_meanshape_cmd(
             names = category_for_keypoints(K).keypoints
         except CmrError:
             names = [str(k) for k in range(K)]
+        gaps = hull_gaps(m.verts, ms.kp_shape, ms.hull_faces)
         img = draw_mesh(m.verts, m.faces, ms.kp_shape, names,
-                        title=f"initial mean shape: icosphere level {subdivisions} on the keypoint hull ({sfm_file.name})")
+                        title=f"initial mean shape: icosphere level {subdivisions} on the keypoint hull ({sfm_file.name})",
+                        note=gap_note(gaps, names, m.num_verts), rings=tuple(g.k for g in gaps))
         with atomic_path(preview) as tmp:
             img.save(tmp, format="PNG")
         console.print(f"wrote {preview}", highlight=False)

@@ -151,7 +151,10 @@ def sfm(
     preview: Optional[Path] = typer.Option(None, "--preview",
                                            help="Draw the mean shape (three views, labelled keypoints, hull) to this PNG."),
     min_visible: int = typer.Option(3, "--min-visible",
-                                    help="Images with fewer visible keypoints get valid = 0 (at least 3)."),
+                                    help="Images with fewer visible keypoints get valid = 0; at least 3, "
+                                         "the least that fixes a camera. `cmr check` and `cmr train` want 4 "
+                                         "(`cmr check --min-visible`), for redundancy: an image with 3 gets a "
+                                         "camera but is not trained on."),
     skip_bad: bool = typer.Option(False, "--skip-bad",
                                   help="Keep going past malformed entries and images with the wrong keypoint "
                                        "count: they get valid = 0 and are reported."),

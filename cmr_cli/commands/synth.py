@@ -20,7 +20,7 @@ def synth(
 ):
     """Write an annotated synthetic bird collection (CUB layout) with 3D ground truth."""
     from ..synth import check_args, generate
-    from ..ui import console, progress
+    from ..ui import console, plural, progress
 
     check_args(out, n_train, n_test, image_size, workers, force, fmt, seed)   # before the progress bar
     total = n_train + n_test
@@ -35,7 +35,7 @@ def synth(
     rate = total / max(summary.seconds, 1e-9)
     console.print(f"wrote {summary.counts['train']} train + {summary.counts['test']} test images "
                   f"({image_size} px, seed {seed}) to {summary.out} in {summary.seconds:.1f} s "
-                  f"({rate:.1f} images/s, {workers} workers)", highlight=False)
+                  f"({rate:.1f} images/s, {plural(workers, 'worker')})", highlight=False)
     console.print(f"  {summary.mean_visible:.1f} visible keypoints per image on average, "
                   f"{summary.truncated} birds cut by the border", highlight=False)
     console.print(f"  annotations: {summary.out / 'train.mat'}, {summary.out / 'test.mat'}; "

@@ -75,14 +75,15 @@ def train_command(
     meanshape: Optional[Path] = typer.Option(None, "--meanshape", help="Mean shape from `cmr init-meanshape`."),
     category: Optional[str] = typer.Option(None, "--category", help="cub | aeroplane | car | SPEC.json."),
     preset: str = typer.Option("cpu", "--preset", help=_PRESET_HELP),
-    epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs (preset: cpu 60, paper 500)."),
-    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Batch size (16)."),
-    image_size: Optional[int] = typer.Option(None, "--image-size", help="Crop size in pixels (cpu 64, paper 256)."),
-    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (cpu 1e-3, paper 1e-4)."),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs (default: cpu 60, paper 500)."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Batch size (default: 16)."),
+    image_size: Optional[int] = typer.Option(None, "--image-size", help="Crop size in pixels (default: cpu 64, paper 256)."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (default: cpu 1e-3, paper 1e-4)."),
     lr_schedule: Optional[str] = typer.Option(None, "--lr-schedule",
-                                              help="constant (paper, the release) or cosine (cpu: warm-up, then "
-                                                   "a cosine decay to 2% that ends with the run or its time budget)."),
-    uv_size: Optional[str] = typer.Option(None, "--uv-size", help="UV texture HxW (cpu 32x64, paper 128x256)."),
+                                              help="constant (the release's) or cosine (warm-up, then a cosine decay "
+                                                   "to 2% that ends with the run or its time budget) "
+                                                   "(default: cpu cosine, paper constant)."),
+    uv_size: Optional[str] = typer.Option(None, "--uv-size", help="UV texture HxW (default: cpu 32x64, paper 128x256)."),
     tex_upconv: Optional[int] = typer.Option(None, "--tex-upconv", help="Upsampling blocks of the texture head."),
     mask_size: Optional[int] = typer.Option(None, "--mask-size", help="Silhouette render size of the mask loss."),
     tex_render_size: Optional[int] = typer.Option(None, "--tex-render-size", help="Render size of the texture loss."),
@@ -99,10 +100,10 @@ def train_command(
                                                    "anchor rotations fitted to the SfM cameras, plus a "
                                                    "residual each)."),
     num_anchors: Optional[int] = typer.Option(None, "--num-anchors", help="Anchor rotations of --camera-head "
-                                              "anchors (even; 32)."),
+                                              "anchors, an even number (default: 32)."),
     texture_loss: Optional[str] = typer.Option(None, "--texture-loss",
-                                               help="l1-ssim (default; needs nothing) or perceptual (LPIPS, the "
-                                                    "paper's; needs the lpips package and local weights)."),
+                                               help="l1-ssim (needs nothing) or perceptual (LPIPS, the paper's; "
+                                                    "needs the lpips package and local weights) (default: l1-ssim)."),
     no_texture: bool = typer.Option(False, "--no-texture", help="Train shape and camera only."),
     weight: list[str] = typer.Option([], "--weight", help="Loss weight TERM=VALUE (kp, mask, cam, deform, smooth, "
                                                           "vert2kp, tex, tex_dt); repeatable."),
@@ -117,26 +118,31 @@ def train_command(
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from latest.pt."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a run in --out."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of initialisation, data order, augmentation (0)."),
-    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop after this many steps in all."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of initialisation, data order, augmentation (default: 0)."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop after this many steps in all (default: no limit)."),
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes",
                                                 help="Stop after this many minutes of training in all (a "
-                                                     "checkpoint is written; --resume continues; cpu preset: 55)."),
-    num_workers: Optional[int] = typer.Option(None, "--num-workers", help="DataLoader worker processes (0)."),
+                                                     "checkpoint is written; --resume continues) "
+                                                     "(default: cpu 55, paper none)."),
+    num_workers: Optional[int] = typer.Option(None, "--num-workers", help="DataLoader worker processes (default: 0)."),
     amp: bool = typer.Option(False, "--amp", help="Mixed precision for the network (CUDA only)."),
-    val_every: Optional[int] = typer.Option(None, "--val-every", help="Validate every N epochs (5)."),
-    val_max_images: Optional[int] = typer.Option(None, "--val-max-images", help="Validation images (200)."),
-    vis_every: Optional[int] = typer.Option(None, "--vis-every", help="Write a vis/ grid every N epochs (5)."),
-    save_every: Optional[int] = typer.Option(None, "--save-every", help="Keep epoch_NNNN.pt every N epochs (10)."),
+    val_every: Optional[int] = typer.Option(None, "--val-every", help="Validate every N epochs, and after the last (default: cpu 5, paper 10)."),
+    val_max_images: Optional[int] = typer.Option(None, "--val-max-images", help="Validation images (default: 200)."),
+    vis_every: Optional[int] = typer.Option(None, "--vis-every", help="Write a vis/ grid every N epochs, and after the first and the last (default: cpu 5, paper 10)."),
+    save_every: Optional[int] = typer.Option(None, "--save-every", help="Keep epoch_NNNN.pt every N epochs and after the last; 0: keep "
+                                                      "none, only latest.pt. A checkpoint (weights and optimiser "
+                                                      "state) is about 170 MB with the cpu preset; an epoch file "
+                                                      "equal to latest.pt is a hard link to it, so it takes no more "
+                                                      "space until latest.pt moves on (default: cpu 10, paper 20)."),
     checkpoint_minutes: Optional[float] = typer.Option(None, "--checkpoint-minutes",
-                                                       help="Also refresh latest.pt every N minutes (10)."),
+                                                       help="Also refresh latest.pt every N minutes (default: 10)."),
     checkpoint_every_steps: Optional[int] = typer.Option(None, "--checkpoint-every-steps",
-                                                         help="Also refresh latest.pt every N steps (off)."),
+                                                         help="Also refresh latest.pt every N steps (default: off)."),
 ):
     """Train the CMR model on an annotated image collection."""
     given = _given_options(locals())
     from ..train.files import resolve_files
-    from ..train.loop import RESUME_OVERRIDABLE, run_training
+    from ..train.loop import RESUME_OVERRIDABLE, resume_flags, run_training
     from ..train.options import preset_options
 
     files = resolve_files(collection, "train", annotations, images, sfm, meanshape, category, True, True)
@@ -159,7 +165,7 @@ def train_command(
         not_ok = [k for k in over if k not in RESUME_OVERRIDABLE]
         if not_ok:
             raise CmrError(f"--resume continues the run with its own options; drop --{not_ok[0].replace('_', '-')}"
-                           f" (changeable: {', '.join(RESUME_OVERRIDABLE)})")
+                           f" (changeable: {resume_flags()})")
         if preset != "cpu":
             raise CmrError("--resume continues the run with its own preset; drop --preset")
         result = run_training(files, None, out, resume=True, resume_overrides=over, device=device,
@@ -167,11 +173,18 @@ def train_command(
     else:
         opts = preset_options(preset, **{k: v for k, v in given.items() if v is not None})
         result = run_training(files, opts, out, overwrite=overwrite, device=device, val_files=val_files)
-    from ..ui import console
+    from ..ui import console, plural
 
-    console.print(f"done: {result.steps} steps, {result.epochs} epochs in {result.seconds / 60:.1f} min "
-                  f"({result.images_per_s:.1f} images/s); checkpoint {Path(out) / 'latest.pt'}"
-                  + (f"; {result.nan_skipped} steps skipped (NaN)" if result.nan_skipped else ""), highlight=False)
+    latest = Path(out) / "latest.pt"
+    if result.new_steps == 0:
+        console.print(f"nothing to do: the run had already finished ({plural(result.steps, 'step')}, "
+                      f"{plural(result.epochs, 'epoch')}; give --epochs or --max-steps to go further); "
+                      f"checkpoint {latest}", highlight=False)
+        return
+    console.print(f"done: {plural(result.steps, 'step')}, {plural(result.epochs, 'epoch')} in "
+                  f"{result.seconds / 60:.1f} min ({result.images_per_s:.1f} images/s); checkpoint {latest}"
+                  + (f"; {plural(result.nan_skipped, 'step')} skipped (NaN)" if result.nan_skipped else ""),
+                  highlight=False)
 
 
 def register(app: typer.Typer) -> None:

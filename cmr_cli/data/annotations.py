@@ -126,7 +126,7 @@ def load_mat(path: str | os.PathLike, what: str = "MATLAB file") -> dict:
     """
     p = Path(path)
     if p.is_dir():
-        raise CmrError(f"is a folder, not a {what}", p)
+        raise CmrError(f"is a folder, not {'an' if what[:1] in 'aeiou' else 'a'} {what}", p)
     if not p.is_file():
         raise CmrError(f"no such {what}", p)
     size = p.stat().st_size

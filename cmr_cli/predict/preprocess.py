@@ -86,13 +86,24 @@ def parse_bbox(text: str) -> np.ndarray:
     return vals
 
 
-def check_bbox(bbox0: np.ndarray, width: int, height: int, path=None) -> None:
-    """Refuse a box that leaves the ``width x height`` image (one pixel of slack for
-    boxes written with exclusive ends)."""
+def check_bbox(bbox0: np.ndarray, width: int, height: int, path=None) -> np.ndarray:
+    """The box clipped to the ``width x height`` image (one pixel of slack for boxes
+    written with exclusive ends): a box wholly outside is refused, one partly outside is
+    clipped, with a one-line warning that says so."""
     x1, y1, x2, y2 = (float(v) for v in bbox0)
+    where = (f"the image, which is {width} x {height} pixels (0-indexed: x in 0..{width - 1}, "
+             f"y in 0..{height - 1})")
+    if x2 < 0 or y2 < 0 or x1 > width - 1 or y1 > height - 1:
+        raise CmrError(f"--bbox {x1:g},{y1:g},{x2:g},{y2:g} is wholly outside {where}", path)
     if x1 < -0.5 or y1 < -0.5 or x2 > width or y2 > height:
-        raise CmrError(f"--bbox {x1:g},{y1:g},{x2:g},{y2:g} is outside the image, which is {width} x {height} "
-                       f"pixels (0-indexed: x in 0..{width - 1}, y in 0..{height - 1})", path)
+        c = np.clip(np.array([x1, y1, x2, y2]), 0.0, [width - 1.0, height - 1.0, width - 1.0, height - 1.0])
+        from ..ui import err_console, styled
+
+        err_console.print(styled(("warning:", "bold yellow"), f" {'' if path is None else str(path) + ': '}--bbox "
+                                 f"{x1:g},{y1:g},{x2:g},{y2:g} reaches outside {where}; clipped to "
+                                 f"{c[0]:g},{c[1]:g},{c[2]:g},{c[3]:g}"), soft_wrap=True)
+        return c
+    return np.array([x1, y1, x2, y2], np.float64)
 
 
 def bbox_from_mask(mask: np.ndarray, path=None) -> np.ndarray:
@@ -113,8 +124,7 @@ def choose_box(width: int, height: int, bbox0: np.ndarray | None = None, mask: n
                            mask_path)
         b, src = bbox_from_mask(mask, mask_path), "mask"
     elif bbox0 is not None:
-        check_bbox(bbox0, width, height, image_path)
-        b, src = np.asarray(bbox0, np.float64), "bbox"
+        b, src = check_bbox(bbox0, width, height, image_path), "bbox"
     else:
         b, src, padding = np.array([0.0, 0.0, width - 1.0, height - 1.0]), "image", 0.0
     x1, y1, x2, y2 = b

@@ -334,7 +334,7 @@ def _run_sfm(keypoints, bbox, spec, *, min_visible, ba_iters):
         raise CmrError(f"the annotations have {K} keypoints per image but the category "
                        f"'{spec.name}' has {spec.num_keypoints}")
     if min_visible < 3:
-        raise CmrError("min_visible must be at least 3 (fewer keypoints cannot fix a camera)")
+        raise CmrError(f"--min-visible must be at least 3 (fewer keypoints cannot fix a camera), got {min_visible}")
     W, vis, centre, size = normalise_keypoints(kp, bbox)
     nvis = vis.sum(1)
     if not vis.any():
@@ -462,7 +462,7 @@ def _fit_cameras(keypoints, bbox, S, *, min_visible, conv_tri):
     if S.shape != (K, 3):
         raise CmrError(f"the shape has {S.shape[0]} keypoints but the annotations have {K} per image")
     if min_visible < 3:
-        raise CmrError("min_visible must be at least 3 (fewer keypoints cannot fix a camera)")
+        raise CmrError(f"--min-visible must be at least 3 (fewer keypoints cannot fix a camera), got {min_visible}")
     W, vis, centre, size = normalise_keypoints(kp, bbox)
     nvis = vis.sum(1)
     if not vis.any():

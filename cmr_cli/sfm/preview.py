@@ -12,11 +12,13 @@ Views use the SfM camera convention (``cam = R @ X``; screen x right, y down; la
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from ..camera import axis_rotation_np
 
-__all__ = ["VIEWS", "draw_keypoint_shape", "draw_mesh"]
+__all__ = ["VIEWS", "draw_keypoint_shape", "draw_mesh", "HullGap", "hull_gaps", "gap_note"]
 
 VIEWS = {
     "side (from +X)": np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]]),
@@ -111,27 +113,82 @@ def draw_keypoint_shape(S: np.ndarray, names: list[str] | tuple[str, ...], hull_
     return img
 
 
+class HullGap(NamedTuple):
+    """A keypoint the initial mesh does not reach: index ``k``, the distance ``gap`` from
+    it to the nearest vertex, that as a share of its distance from the origin
+    (``relative``), and ``angle_deg``, how far the nearest vertex ray is from its direction."""
+
+    k: int
+    gap: float
+    relative: float
+    angle_deg: float
+
+
+def hull_gaps(verts: np.ndarray, keypoints: np.ndarray, hull_faces: np.ndarray | None = None,
+              min_relative: float = 0.15) -> list[HullGap]:
+    """The keypoints on the hull (corners of ``hull_faces``; all without it) that lie
+    more than ``min_relative`` of their distance from the origin away from every vertex of
+    the mesh ``verts (V, 3)``, furthest first.
+
+    The mean mesh moves each icosphere vertex along its ray onto the hull, so it reaches a
+    hull corner only if some ray passes close to it; a long, thin tip of the hull (a bird's
+    tail) subtends a smaller angle than the rays are apart, and the mesh stops short of it.
+    That is the release's construction, not an error: the training's keypoint term moves
+    the mesh out to the keypoint."""
+    V = np.asarray(verts, np.float64)
+    P = np.asarray(keypoints, np.float64)
+    corners = range(len(P)) if hull_faces is None or len(hull_faces) == 0 else \
+        sorted(set(np.asarray(hull_faces, np.int64).ravel().tolist()))
+    u = V / np.maximum(np.linalg.norm(V, axis=1, keepdims=True), 1e-12)
+    out = []
+    for k in corners:
+        r = float(np.linalg.norm(P[k]))
+        gap = float(np.linalg.norm(V - P[k], axis=1).min())
+        if r > 0 and gap > min_relative * r:
+            ang = float(np.degrees(np.arccos(np.clip(u @ (P[k] / r), -1.0, 1.0)).min()))
+            out.append(HullGap(int(k), gap, gap / r, ang))
+    return sorted(out, key=lambda g: -g.relative)
+
+
+def gap_note(gaps: list[HullGap], names, num_verts: int) -> str:
+    """One line for the preview: which keypoints the mesh stops short of, and why."""
+    if not gaps:
+        return ""
+    what = ", ".join(f"{names[g.k] if names is not None else g.k} by {g.gap:.2f} ({100 * g.relative:.0f}% of its "
+                     f"radius; nearest ray {g.angle_deg:.1f} deg off)" for g in gaps[:3])
+    return (f"The mesh stops short of {what}: the hull's tip there is narrower than the {num_verts} vertex rays "
+            f"are apart (the release's construction; training's keypoint term pulls the mesh out; a finer icosphere "
+            f"level (--subdivisions) comes closer).")
+
+
 def draw_mesh(verts: np.ndarray, faces: np.ndarray, keypoints: np.ndarray | None = None,
               names: list[str] | tuple[str, ...] | None = None, title: str = "", panel: int = 360,
-              color=(120, 160, 215)):
+              color=(120, 160, 215), note: str = "", rings: tuple[int, ...] = ()):
     """Flat-shaded orthographic views of a mesh (outward ``faces``), keypoints on top.
 
     Back faces are culled and the rest painted far to near; the light comes from the
-    viewer. Returns a ``PIL.Image`` (RGB).
+    viewer. ``note`` is written under the views (wrapped), and the keypoints ``rings`` get a
+    red ring. Returns a ``PIL.Image`` (RGB).
     """
+    import textwrap
+
     from PIL import Image, ImageDraw
 
     V = np.asarray(verts, dtype=np.float64)
     Fc = np.asarray(faces, dtype=np.int64)
     views = list(VIEWS.items()) + [("3/4 view", _three_quarter())]
     head = 26
-    img = Image.new("RGB", (panel * len(views), panel + head + (22 if title else 0)), (255, 255, 255))
+    note_lines = textwrap.wrap(note, width=max(40, panel * len(views) // 8)) if note else []
+    foot = 18 * len(note_lines) + (8 if note_lines else 0)
+    img = Image.new("RGB", (panel * len(views), panel + head + (22 if title else 0) + foot), (255, 255, 255))
     draw = ImageDraw.Draw(img)
     f_small, f_big = _font(12), _font(15)
     y0 = 0
     if title:
         draw.text((8, 3), title, fill=(0, 0, 0), font=f_big)
         y0 = 22
+    for i, line in enumerate(note_lines):
+        draw.text((8, y0 + panel + head + 4 + 18 * i), line, fill=(150, 20, 20), font=f_small)
     pts = V if keypoints is None else np.concatenate([V, np.asarray(keypoints, dtype=np.float64)])
     extent = _extent(pts, [R for _, R in views], 1.08)
     for j, (label, R) in enumerate(views):
@@ -168,4 +225,6 @@ def draw_mesh(verts: np.ndarray, faces: np.ndarray, keypoints: np.ndarray | None
                     draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=col, outline=(0, 0, 0))
                 if names is not None:
                     draw.text((x + 5, y - 7), str(names[k]), fill=faded, font=f_small)
+                if k in rings:
+                    draw.ellipse([x - 8, y - 8, x + 8, y + 8], outline=(220, 0, 0), width=2)
     return img

@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import CmrError
-from ..utils import atomic_path, atomic_write_text
+from ..utils import atomic_path, atomic_write_text, make_folder
 from . import bird as B
 from . import render as R
 
@@ -141,8 +141,8 @@ def generate(out: str | os.PathLike, n_train: int, n_test: int, image_size: int 
     out = Path(out)
     check_args(out, n_train, n_test, image_size, workers, force, fmt, seed)
     t0 = time.perf_counter()
+    make_folder(out)  # names a file in the way
     try:
-        out.mkdir(parents=True, exist_ok=True)
         if force:
             _clear_outputs(out)
         for s in SPLITS:

@@ -8,11 +8,25 @@ IoU, the IoU curve, PCK@0.1 / 0.15) and, given ``cmr synth`` ground truth
 distance and 32^3 voxel IoU after a similarity fitted on the 3D keypoints) for the full
 model and for the mean shape alone.
 
-Rotation error. The model's canonical frame is the SfM's, which matches the true frame
-only up to a rotation. One rotation ``R_a``, the rotation of the similarity that maps the
-learned mean shape's 3D keypoints onto the true mean keypoints, aligns the frames; the
-error of image i is the angle between ``R_pred_i`` and ``R_true_i @ R_a``. The unaligned
-error is reported too (``rot_err_raw``).
+Frame alignment. The model's canonical frame is the frame of the SfM mean keypoint shape
+``S`` it was trained with, which matches the true frame only up to a similarity. That
+similarity is fitted once, on ``S`` against the true mean keypoints
+(:func:`cmr_cli.evaluate.align_frames`), so it does not depend on how well the checkpoint
+has learned anything: ``S`` comes from the checkpoint's ``options["kp_shape"]`` (runs
+since this was added) or from the mean-shape / SfM file the run names. Only when neither is
+found is it fitted on the model's learned mean keypoints, as before, and then the result
+says so (``frame_alignment.source``) and flags a poor fit (``reliable``: an untrained
+keypoint assignment gives a large residual). The SfM-camera row uses the test SfM file's
+own ``S`` (or, without one, the rotation that best maps its cameras onto the true ones),
+never the checkpoint.
+
+Rotation error of image i: the angle between ``R_pred_i`` and ``R_true_i @ R_a``, ``R_a``
+the alignment's rotation; also the unaligned median and the share under 30 degrees.
+
+3D error of image i: the predicted (and the mean) mesh mapped by the same alignment into
+the true mean frame, then by the similarity that maps the true mean keypoints onto image
+i's true keypoints (ground truth only), against the true mesh: Chamfer distance and
+32^3 voxel IoU.
 """
 
 from __future__ import annotations
@@ -27,15 +41,16 @@ import torch
 
 from ..camera import project, quat_to_rotmat
 from ..errors import CmrError
-from ..evaluate import (apply_similarity, fit_similarity, mask_iou, mesh_chamfer, pck,
-                        rotation_errors, summarise_masks, voxel_grid, voxelize)
+from ..evaluate import (FrameAlignment, align_frames, align_rotations, apply_similarity, fit_similarity,
+                        mask_iou, mesh_chamfer, pck, rotation_errors, share_under, summarise_masks, voxel_grid,
+                        voxelize)
 from ..model import CMRNet
 from ..model.load import load_model  # noqa: F401 (importable from here for cmr export)
 from ..render import Renderer, to_render_ndc
 from .data import load_training_data
 
 __all__ = ["Predictions", "predict", "GroundTruth", "load_ground_truth", "score", "SHAPES", "CAMERAS", "load_model",
-           "evaluate_checkpoint"]
+           "evaluate_checkpoint", "model_frame_shape"]
 
 SHAPES = ("full", "mean")
 CAMERAS = ("pred", "sfm")
@@ -207,13 +222,21 @@ def _nanmean(x) -> float:
 
 def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None = 100,
           voxel_res: int = 32, chamfer_points: int = 5000,
-          on_item: Callable[[int], None] | None = None) -> dict:
+          on_item: Callable[[int], None] | None = None, model_shape: np.ndarray | None = None,
+          model_shape_source: str = "the training SfM mean shape", sfm_shape: np.ndarray | None = None) -> dict:
     """The release's numbers (plain dict, JSON-ready); ``grid`` has one entry per
     ``"shape/camera"`` pair of :data:`SHAPES` x :data:`CAMERAS` that has images.
 
     ``{"num_images", "grid": {"full/pred": {"mean_iou", "curve": [...], "pck@0.1", "pck@0.15",
-    "num_images"}, ...}, "iou_thresholds": [...], "rotation": {...}, "shape3d": {...}}``;
-    the 3D parts only with ground truth, over at most ``max_3d`` images (evenly spread).
+    "num_images"}, ...}, "iou_thresholds": [...], "frame_alignment": {...}, "rotation": {...},
+    "shape3d": {...}}``; the 3D parts only with ground truth, over at most ``max_3d`` images
+    (evenly spread).
+
+    Args:
+        model_shape: ``(K, 3)`` the SfM mean keypoint shape of the model's frame (see the
+            module doc); None: fit on the model's learned mean keypoints (flagged).
+        sfm_shape: ``(K, 3)`` the mean shape of the SfM file of ``pred.sfm_cam``; None: a
+            rotation-only fit of the SfM cameras onto the true ones.
     """
     res: dict = {"num_images": int(len(pred.index)), "grid": {}}
     for (s, c), iou in pred.iou.items():
@@ -231,15 +254,28 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
     idx = pred.index
     R_pred = quat_to_rotmat(torch.from_numpy(pred.cam[:, 3:7]).double()).numpy()
     R_gt = gt.rot[idx]
-    align = fit_similarity(pred.mean_kp3d, gt.mean_keypoints3d)
+    if model_shape is not None:
+        frame = align_frames(model_shape, gt.mean_keypoints3d, model_shape_source)
+    else:
+        frame = align_frames(pred.mean_kp3d, gt.mean_keypoints3d, "the model's learned mean keypoints "
+                             "(no SfM mean shape found for the checkpoint)")
+        frame = frame._replace(reliable=False) if frame.reliable else frame
+    res["frame_alignment"] = frame.to_dict()
+    align = frame.sim
     err = rotation_errors(R_pred, R_gt @ align.R)
     raw = rotation_errors(R_pred, R_gt)
     res["rotation"] = {"median_deg": float(np.median(err)), "mean_deg": float(err.mean()),
-                       "median_deg_raw": float(np.median(raw)), "frame_alignment_scale": align.scale}
+                       "share_under_30deg": share_under(err, 30.0),
+                       "median_deg_raw": float(np.median(raw)), "frame_alignment_scale": float(align.scale)}
     if pred.has_sfm.any():
         R_sfm = quat_to_rotmat(torch.from_numpy(pred.sfm_cam[pred.has_sfm, 3:7]).double()).numpy()
-        e_sfm = rotation_errors(R_sfm, R_gt[pred.has_sfm] @ align.R)
+        sfm_frame = (align_frames(sfm_shape, gt.mean_keypoints3d, "the SfM file's mean shape")
+                     if sfm_shape is not None else
+                     align_rotations(R_sfm, R_gt[pred.has_sfm], "the SfM cameras against the true ones"))
+        e_sfm = rotation_errors(R_sfm, R_gt[pred.has_sfm] @ sfm_frame.sim.R)
         res["rotation"]["median_deg_sfm"] = float(np.median(e_sfm))
+        res["rotation"]["share_under_30deg_sfm"] = share_under(e_sfm, 30.0)
+        res["frame_alignment_sfm"] = sfm_frame.to_dict()
     if gt.verts is None:
         return res
     n = len(idx)
@@ -248,11 +284,10 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
     for j in pick:
         i = idx[j]
         gv = gt.verts[i].astype(np.float64)
-        cand = {"full": (pred.verts[j], pred.kp3d[j]), "mean": (pred.mean_verts, pred.mean_kp3d)}
-        aligned = {}
-        for s, (v, k) in cand.items():
-            sim = fit_similarity(k, gt.keypoints3d[i])
-            aligned[s] = apply_similarity(sim, v)
+        # The one frame alignment, then the true mean -> this bird (ground truth alone).
+        to_bird = fit_similarity(gt.mean_keypoints3d, gt.keypoints3d[i])
+        aligned = {s: apply_similarity(to_bird, apply_similarity(align, v))
+                   for s, v in (("full", pred.verts[j]), ("mean", pred.mean_verts))}
         origin, spacing = voxel_grid(gv, *aligned.values(), res=voxel_res)
         occ_gt = voxelize(gv, gt.faces, origin, spacing, voxel_res)
         for s, v in aligned.items():
@@ -267,6 +302,40 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
     res["shape3d"]["num_images"] = int(len(pick))
     res["shape3d"]["voxel_res"] = int(voxel_res)
     return res
+
+
+def model_frame_shape(ck) -> tuple[np.ndarray | None, str]:
+    """The SfM mean keypoint shape ``(K, 3)`` that fixes the frame of the checkpoint ``ck``
+    and where it came from: the checkpoint's ``options["kp_shape"]``, else the mean-shape
+    file (its ``kp_shape``) or SfM file (its ``S``) the run names, when still readable;
+    ``(None, "")`` when none is."""
+    K = len(ck.category.get("keypoints") or [])
+    kp = ck.options.get("kp_shape")
+    if kp is not None:
+        a = np.asarray(kp, np.float64)
+        if a.ndim == 2 and a.shape[1] == 3 and (K == 0 or a.shape[0] == K):
+            return a, "the training SfM mean shape (stored in the checkpoint)"
+    files = ck.options.get("files") or {}
+    ms = files.get("meanshape")
+    if ms and Path(ms).is_file():
+        try:
+            with np.load(ms, allow_pickle=False) as z:
+                a = np.asarray(z["kp_shape"], np.float64)
+            if a.ndim == 2 and a.shape[1] == 3 and (K == 0 or a.shape[0] == K):
+                return a, f"the training SfM mean shape ({ms})"
+        except Exception:  # unreadable now: try the SfM file
+            pass
+    sf = files.get("sfm")
+    if sf and Path(sf).is_file():
+        try:
+            from ..data.annotations import read_sfm
+
+            S = read_sfm(sf).S
+            if S is not None and np.asarray(S).shape == (3, K):
+                return np.asarray(S, np.float64).T, f"the training SfM mean shape ({sf})"
+        except CmrError:
+            pass
+    return None, ""
 
 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, files, device: str = "auto", batch_size: int = 16,
@@ -318,7 +387,14 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, files, device: str = "aut
         if on_progress:
             on_progress("3d", done3[0], n3)
 
-    res = score(pred, gt, max_3d=max_3d, on_item=tick3)
+    model_shape, model_source = model_frame_shape(ck)
+    sfm_shape = None
+    if data.sfm is not None and getattr(data.sfm, "S", None) is not None:
+        sfm_shape = np.asarray(data.sfm.S, np.float64).T
+        if sfm_shape.shape != (data.spec.num_keypoints, 3):
+            sfm_shape = None
+    res = score(pred, gt, max_3d=max_3d, on_item=tick3, model_shape=model_shape,
+                model_shape_source=model_source, sfm_shape=sfm_shape)
     res["checkpoint"] = str(checkpoint)
     res["annotations"] = str(files.annotations)
     res["sfm"] = None if files.sfm is None else str(files.sfm)

@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import time
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -35,11 +34,11 @@ from typing import Callable, NamedTuple
 import numpy as np
 import torch
 
-from ..checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from ..checkpoint import Checkpoint, keep_copy, load_checkpoint, save_checkpoint
 from ..errors import CmrError
 from ..model import MeshTopology, load_backbone_weights
-from ..ui import styled
-from ..utils import atomic_write_text, resolve_device
+from ..ui import plural, styled
+from ..utils import atomic_write_text, make_folder, resolve_device
 from .data import TrainData, load_meanshape_topology, load_training_data  # noqa: F401 (re-exported)
 from .evaluation import predict, score
 from .files import RunFiles
@@ -59,6 +58,11 @@ RESUME_OVERRIDABLE = ("epochs", "max_steps", "max_minutes", "max_nan_steps", "ch
 """Options that ``--resume`` may change; every other option is the run's own."""
 
 
+def resume_flags() -> str:
+    """:data:`RESUME_OVERRIDABLE` as the flags of ``cmr train`` (``--epochs, --max-steps, ...``)."""
+    return ", ".join(f"--{k.replace('_', '-')}" for k in RESUME_OVERRIDABLE if k not in ("log_every", "max_nan_steps"))
+
+
 # --------------------------------------------------------------------------- run
 
 class TrainResult(NamedTuple):
@@ -73,6 +77,8 @@ class TrainResult(NamedTuple):
     seconds: float
     images_per_s: float
     nan_skipped: int
+    new_steps: int = 0
+    """Steps this call took (0: a resumed run that had already finished)."""
 
 
 def _rng_state() -> dict:
@@ -146,8 +152,8 @@ class Trainer:
             over = dict(self.resume_overrides or {})
             bad = [k for k, v in over.items() if k not in RESUME_OVERRIDABLE and saved.get(k) != v]
             if bad:
-                raise CmrError(f"--resume continues the run with its own options; {bad[0]} cannot be changed "
-                               f"(only {', '.join(RESUME_OVERRIDABLE)})", run_dir)
+                raise CmrError(f"--resume continues the run with its own options; --{bad[0].replace('_', '-')} "
+                               f"cannot be changed (only {resume_flags()})", run_dir)
             self.opts = TrainOptions.from_dict({**saved, **over}).validate()
         elif self.opts is None:
             raise ValueError("opts are needed unless resuming")
@@ -171,6 +177,9 @@ class Trainer:
                 raise CmrError(f"the category ({spec.name}) does not match the run's ({ckpt.category.get('name')})",
                                run_dir / "latest.pt")
         self.topo = topo
+        if kp_shape is None and getattr(self.data.sfm, "S", None) is not None:
+            kp_shape = np.asarray(self.data.sfm.S).T
+        self.kp_shape = kp_shape  # the SfM mean shape: it fixes the model's frame (cmr evaluate aligns on it)
         if opts.mask_size > 4 * opts.image_size or opts.tex_render_size > 4 * opts.image_size:
             raise CmrError("render sizes above 4x the crop size make no sense")
         self.val_data = None
@@ -282,7 +291,7 @@ class Trainer:
 
         run_dir, ckpt = self.run_dir, self.ckpt
         if self.main_rank:
-            run_dir.mkdir(parents=True, exist_ok=True)
+            make_folder(run_dir)
             remove_stale_temp_files(run_dir)
             stopped_early = (ckpt is None and any((run_dir / n).exists() for n in RUN_FILES)
                              and not (run_dir / "latest.pt").exists() and not any(run_dir.glob("epoch_*.pt")))
@@ -292,7 +301,8 @@ class Trainer:
         self.meta_opts = {"train": self.opts.to_dict(), "texture_loss": self.opts.texture_loss,
                           "backbone": self.backbone,
                           "files": {k: (str(v) if v is not None else None) for k, v in vars(self.files).items()},
-                          "device": str(self.dev)}
+                          "device": str(self.dev),
+                          "kp_shape": None if self.kp_shape is None else np.asarray(self.kp_shape, float).tolist()}
         if self.main_rank:
             if ckpt is None:
                 atomic_write_text(run_dir / "options.json", json.dumps(self.meta_opts, indent=2) + "\n")
@@ -379,7 +389,7 @@ class Trainer:
                                      "yellow")))
                 self.metrics.write({"type": "nan", "step": step, "epoch": epoch + 1, "bad": list(res.bad_terms)})
                 if self.consecutive_nan >= opts.max_nan_steps:
-                    raise CmrError(f"training diverged: {self.consecutive_nan} steps in a row had a NaN or infinite "
+                    raise CmrError(f"training diverged: {plural(self.consecutive_nan, 'step')} in a row had a NaN or infinite "
                                    f"loss ({', '.join(res.bad_terms)}); the last good checkpoint is "
                                    f"{run_dir / 'latest.pt'} (try a lower --lr)")
             else:
@@ -389,10 +399,9 @@ class Trainer:
                 sums["total"] = sums.get("total", 0.0) + res.total
                 count += 1
             ips = batch.image.shape[0] * info.world / max(dt_step, 1e-9)
-            if self.bar:
-                line = (f"epoch {epoch + 1}/{opts.epochs} step {bi + 1}/{self.nb} {ips:5.1f} img/s "
-                        f"loss {res.total:.3f} " + " ".join(f"{k} {v:.3g}" for k, v in res.terms.items()))
-                self.bar.update(self.task, completed=step, info=line)
+            if self.bar:  # the loss terms are in the epoch's summary line: this fits 80 columns
+                self.bar.update(self.task, completed=step, description=f"epoch {epoch + 1}/{opts.epochs} step "
+                                f"{bi + 1}/{self.nb}", info=f"{ips:5.1f} img/s loss {res.total:.3g}")
             if step % opts.log_every == 0:
                 self.metrics.write({"type": "step", "step": step, "epoch": epoch + 1, "batch": bi + 1,
                                     "loss": res.total, **res.terms, "images_per_s": ips, "lr": opts.lr * lr_f,
@@ -420,6 +429,11 @@ class Trainer:
         rec = {"type": "epoch", "step": self.step, "epoch": epoch + 1, **self.epoch_terms,
                "images_per_s": count * opts.batch_size / max(secs, 1e-9), "seconds": secs, "time": self.elapsed()}
         done = epoch + 1
+        terms = self.epoch_terms
+        # The summary first, then this epoch's validation line under it.
+        self.out_say(f"epoch {done}/{opts.epochs}: loss {terms.get('total', float('nan')):.4g} "
+                     f"({rec['images_per_s']:.1f} img/s); "
+                     + " ".join(f"{k} {v:.3g}" for k, v in terms.items() if k != "total"))
         if self.val_ds is not None and self.main_rank and (done % opts.val_every == 0 or done == opts.epochs):
             self.validate(done)
         self.metrics.write(rec)
@@ -431,17 +445,12 @@ class Trainer:
             self.horizon = max(self.step + 1, min(self.total_steps,
                                                   self.step + int(left * self.steps_this_call / max(spent, 1e-9))))
         self.save(done, 0)
-        if self.main_rank and (done % opts.save_every == 0 or done == opts.epochs):
-            shutil.copyfile(run_dir / "latest.pt", run_dir / f".epoch_{done:04d}.pt.tmp")
-            os.replace(run_dir / f".epoch_{done:04d}.pt.tmp", run_dir / f"epoch_{done:04d}.pt")
-        terms = self.epoch_terms
-        self.out_say(f"epoch {done}/{opts.epochs}: loss {terms.get('total', float('nan')):.4f} "
-                     + " ".join(f"{k} {v:.4g}" for k, v in terms.items() if k != "total")
-                     + f" ({rec['images_per_s']:.1f} img/s)")
+        if self.main_rank and opts.save_every and (done % opts.save_every == 0 or done == opts.epochs):
+            keep_copy(run_dir / "latest.pt", run_dir / f"epoch_{done:04d}.pt")  # a hard link where it can
 
     def run(self) -> TrainResult:
         """All the steps (see the class doc)."""
-        from ..ui import progress
+        from ..ui import train_progress
 
         from . import distributed as D
 
@@ -470,8 +479,10 @@ class Trainer:
         self.images_seen = 0
         self.epoch_terms: dict = {}
         self.val_scores = None
-        self.bar = bar = progress() if (self.show_progress and self.main_rank) else None
-        self.task = (bar.add_task("train", total=self.total_steps, completed=min(self.step, self.total_steps), info="")
+        left = self.step < self.total_steps and self.start_epoch < opts.epochs  # a finished run: no bar
+        self.bar = bar = train_progress() if (self.show_progress and self.main_rank and left) else None
+        self.task = (bar.add_task(f"epoch {min(self.start_epoch + 1, opts.epochs)}/{opts.epochs}",
+                                  total=self.total_steps, completed=min(self.step, self.total_steps), info="")
                      if bar else None)
         self.out_say = (lambda s: bar.console.print(s, highlight=False)) if bar else self.say
         try:
@@ -496,7 +507,8 @@ class Trainer:
         D.barrier()
         secs = time.perf_counter() - self.t_run
         return TrainResult(self.run_dir, self.step // self.nb, self.step, self.epoch_terms, self.val_scores,
-                           self.elapsed0 + secs, self.images_seen / max(secs, 1e-9), self.nan_total)
+                           self.elapsed0 + secs, self.images_seen / max(secs, 1e-9), self.nan_total,
+                           self.steps_this_call)
 
 
 def run_training(files: RunFiles, opts: TrainOptions | None, run_dir: str | os.PathLike, *, resume: bool = False,

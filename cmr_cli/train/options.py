@@ -114,6 +114,11 @@ class TrainOptions:
         need(self.mask_size >= 8 and self.tex_render_size >= 8, "render sizes must be at least 8 pixels")
         need(self.faces_per_pixel >= 1, "--faces-per-pixel must be at least 1")
         need(self.max_nan_steps >= 1, "max_nan_steps must be at least 1")
+        need(self.save_every >= 0, f"--save-every must be 0 (no epoch files) or more, got {self.save_every}")
+        for flag, v in (("--vis-every", self.vis_every), ("--val-every", self.val_every),
+                        ("--val-max-images", self.val_max_images)):
+            need(v >= 1, f"{flag} must be at least 1, got {v}")
+        need(self.num_workers >= 0, f"--num-workers must be 0 or more, got {self.num_workers}")
         need(self.max_minutes is None or (math.isfinite(self.max_minutes) and self.max_minutes > 0),
              f"--max-minutes must be positive, got {self.max_minutes}")
         LossWeights.from_dict(self.weights)

@@ -7,6 +7,9 @@ Each row is one image; the columns are
 3. the textured mesh rendered from the *predicted* camera, over white;
 4. and 5. the textured mesh, lightly shaded, from two novel views: the predicted camera
    turned by +90 and 180 degrees about the image's vertical axis, centred.
+
+Cells are at least :data:`MIN_CELL` pixels (small crops are drawn larger); a header row
+names the columns and a footer gives the colours of the mask overlay.
 """
 
 from __future__ import annotations
@@ -20,13 +23,20 @@ from torch import Tensor
 from ..render import Renderer, novel_view_cameras, resize_images, to_render_ndc
 from ..utils import atomic_path
 
-__all__ = ["render_grid", "save_grid"]
+__all__ = ["render_grid", "save_grid", "label_grid", "MIN_CELL", "COLUMNS", "OVERLAY_KEY"]
+
+MIN_CELL = 128
+"""The least side of a grid cell, in pixels."""
+COLUMNS = ("input", "masks (key below)", "predicted camera", "turned +90 deg", "turned 180 deg")
+OVERLAY_KEY = (((0, 255, 0), "both"), ((255, 0, 0), "rendered only"), ((0, 0, 255), "true only"))
+"""The mask overlay's colours: rendered and true mask, rendered only, true only."""
 
 
 @torch.no_grad()
 def render_grid(net, image: Tensor, mask: Tensor, renderer: Renderer, size: int | None = None) -> np.ndarray:
     """The grid ``(rows * size, 5 * size, 3)`` uint8 for ``image (B, 3, S, S)`` and
-    ``mask (B, S, S)`` (model in eval mode inside; the caller's mode is restored)."""
+    ``mask (B, S, S)`` (model in eval mode inside; the caller's mode is restored); ``size``
+    defaults to ``max(S, MIN_CELL)``. Unlabelled: :func:`label_grid` adds the labels."""
     was = net.training
     net.eval()
     try:
@@ -34,7 +44,7 @@ def render_grid(net, image: Tensor, mask: Tensor, renderer: Renderer, size: int 
     finally:
         net.train(was)
     B, _, S, _ = image.shape
-    size = size or S
+    size = size or max(S, MIN_CELL)
     faces = net.faces
     cols = [resize_images(image, size)]
     sil = renderer.silhouette(to_render_ndc(out.verts, out.cam, S), faces, size)
@@ -51,9 +61,33 @@ def render_grid(net, image: Tensor, mask: Tensor, renderer: Renderer, size: int 
     return (grid.permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
 
 
-def save_grid(path: str | os.PathLike, grid: np.ndarray) -> None:
-    """Write ``grid`` as a PNG atomically."""
-    from PIL import Image
+def label_grid(grid: np.ndarray, columns=COLUMNS, key=OVERLAY_KEY):
+    """``grid (H, W, 3)`` uint8 with a header naming its ``columns`` (equal widths) and a
+    footer with the mask overlay's colour ``key``; a ``PIL.Image``."""
+    from PIL import Image, ImageDraw
 
+    from ..sfm.preview import _font
+
+    H, W, _ = grid.shape
+    cell = W // len(columns)
+    font = _font(max(11, min(16, cell // 10)))
+    head = foot = 24
+    img = Image.new("RGB", (W, H + head + foot), (255, 255, 255))
+    img.paste(Image.fromarray(grid), (0, head))
+    d = ImageDraw.Draw(img)
+    for j, name in enumerate(columns):
+        d.text((j * cell + 4, 5), name, fill=(0, 0, 0), font=font)
+    x = 4
+    d.text((x, H + head + 5), "mask overlay:", fill=(0, 0, 0), font=font)
+    x += int(d.textlength("mask overlay: ", font=font)) + 4
+    for colour, label in key:
+        d.rectangle([x, H + head + 6, x + 12, H + head + 18], fill=colour, outline=(0, 0, 0))
+        d.text((x + 16, H + head + 5), label, fill=(0, 0, 0), font=font)
+        x += 16 + int(d.textlength(label, font=font)) + 14
+    return img
+
+
+def save_grid(path: str | os.PathLike, grid: np.ndarray) -> None:
+    """Write ``grid`` as a PNG atomically, labelled (:func:`label_grid`)."""
     with atomic_path(path) as tmp:
-        Image.fromarray(grid).save(tmp, format="PNG")
+        label_grid(grid).save(tmp, format="PNG")
