@@ -62,7 +62,7 @@ def progress(**kwargs) -> Progress:
     )
 
 
-def train_progress(**kwargs) -> Progress:
+def train_progress(console: Console | None = None, **kwargs) -> Progress:
     """The bar of ``cmr train``: ``epoch E/N step B/M``, the bar, elapsed time, ETA and
     the task's ``info`` field (rate and loss). At 80 columns all of it fits; the loss terms
     belong in the per-epoch summary lines, not here."""
@@ -73,7 +73,7 @@ def train_progress(**kwargs) -> Progress:
         TextColumn("eta", markup=False),
         TimeRemainingColumn(),
         TextColumn("{task.fields[info]}", markup=False),
-        console=err_console,
+        console=console or err_console,
         transient=False,
         expand=True,
         **kwargs,

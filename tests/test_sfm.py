@@ -172,7 +172,7 @@ def test_errors():
     kp[:, [CUB.index("Tail")]] = 0.0
     with pytest.raises(CmrError, match="Tail is never visible"):
         run_sfm(kp, col.bbox, CUB)
-    with pytest.raises(CmrError, match="min_visible"):
+    with pytest.raises(CmrError, match="--min-visible must be at least 3"):
         run_sfm(col.keypoints, col.bbox, CUB, min_visible=2)
 
 

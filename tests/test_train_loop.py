@@ -221,7 +221,7 @@ def test_run_folder(base_run):
     assert opts["texture_loss"] == "l1-ssim" and opts["backbone"] == "random"
     from PIL import Image
 
-    assert Image.open(base_run / "vis" / "epoch_0002.png").size == (5 * 48, 4 * 48)
+    assert Image.open(base_run / "vis" / "epoch_0002.png").size == (5 * 128, 4 * 128 + 48)  # 128 px cells, titles, key
 
 
 def test_resume_after_kill(collection, base_run, tmp_path):
@@ -353,7 +353,7 @@ def test_evaluate_checkpoint_on_test_split(collection, base_run, tmp_path):
     plot_curves(tmp_path / "curve.png", res["iou_thresholds"], {k: v["curve"] for k, v in res["grid"].items()})
     from PIL import Image
 
-    assert Image.open(tmp_path / "curve.png").size == (640, 480)
+    assert Image.open(tmp_path / "curve.png").size == (640, 480 + 30)  # axes, then one legend row
     # A split with SfM cameras adds the SfM-camera rows.
     _sfm_from_gt(collection, "test")
     f2 = resolve_files(collection, "test", None, None, None, None, None, False, False)

@@ -36,7 +36,7 @@ def test_atomic_path_failure_keeps_previous_file(tmp_path):
 def test_atomic_path_unwritable_folder_is_a_clear_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    with pytest.raises(CmrError, match="cannot"):
+    with pytest.raises(CmrError, match="is a file, in the way of the output folder"):
         with atomic_path(blocker / "sub" / "out.txt") as tmp:
             tmp.write_text("x")
 

@@ -76,7 +76,8 @@ def init_meanshape_cmd(
             names = [str(k) for k in range(K)]
         gaps = hull_gaps(m.verts, ms.kp_shape, ms.hull_faces)
         img = draw_mesh(m.verts, m.faces, ms.kp_shape, names,
-                        title=f"initial mean shape: icosphere level {subdivisions} on the keypoint hull ({sfm_file.name})",
+                        title=f"initial mean shape: icosphere level {subdivisions} on the keypoint hull "
+                              f"({sfm_file.name})",
                         note=gap_note(gaps, names, m.num_verts), rings=tuple(g.k for g in gaps))
         with atomic_path(preview) as tmp:
             img.save(tmp, format="PNG")

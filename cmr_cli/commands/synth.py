@@ -37,7 +37,7 @@ def synth(
                   f"({image_size} px, seed {seed}) to {summary.out} in {summary.seconds:.1f} s "
                   f"({rate:.1f} images/s, {plural(workers, 'worker')})", highlight=False)
     console.print(f"  {summary.mean_visible:.1f} visible keypoints per image on average, "
-                  f"{summary.truncated} birds cut by the border", highlight=False)
+                  f"{plural(summary.truncated, 'bird')} cut by the border", highlight=False)
     console.print(f"  annotations: {summary.out / 'train.mat'}, {summary.out / 'test.mat'}; "
                   f"ground truth: {summary.out / 'gt'}; look at {summary.out / 'preview.png'}",
                   highlight=False)

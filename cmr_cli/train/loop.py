@@ -7,7 +7,8 @@ One run lives in ``RUN_DIR``::
     RUN_DIR/options.json      the resolved options and input files
     RUN_DIR/latest.pt         the newest checkpoint (end of each epoch, and every
                               ``checkpoint_minutes`` / ``checkpoint_every_steps`` mid-epoch)
-    RUN_DIR/epoch_NNNN.pt     every ``save_every`` epochs, and the last one
+    RUN_DIR/epoch_NNNN.pt     every ``save_every`` epochs, and the last one (none for 0): a hard
+                              link to latest.pt, which the next save replaces by a new file
     RUN_DIR/metrics.jsonl     one JSON object per line: ``{"type": "step" | "epoch" | "val", ...}``
     RUN_DIR/vis/epoch_NNNN.png  every ``vis_every`` epochs (see :mod:`cmr_cli.train.vis`)
 
@@ -389,8 +390,8 @@ class Trainer:
                                      "yellow")))
                 self.metrics.write({"type": "nan", "step": step, "epoch": epoch + 1, "bad": list(res.bad_terms)})
                 if self.consecutive_nan >= opts.max_nan_steps:
-                    raise CmrError(f"training diverged: {plural(self.consecutive_nan, 'step')} in a row had a NaN or infinite "
-                                   f"loss ({', '.join(res.bad_terms)}); the last good checkpoint is "
+                    raise CmrError(f"training diverged: {plural(self.consecutive_nan, 'step')} in a row had a NaN or "
+                                   f"infinite loss ({', '.join(res.bad_terms)}); the last good checkpoint is "
                                    f"{run_dir / 'latest.pt'} (try a lower --lr)")
             else:
                 self.consecutive_nan = 0
