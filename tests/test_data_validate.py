@@ -135,11 +135,15 @@ def test_bad_input_cli(broken, capsys):
     assert lines[0].startswith("error:") and text in lines[0] and f"image {BAD} ({rel})" in lines[0]
     assert "Traceback" not in cap.err + cap.out
 
+    # --skip-bad reports every bad image but does not pass them: exit 1, one error line.
     code = main(["check", str(c.ann_path), "--images", str(c.images_dir), "--skip-bad"])
     cap = capsys.readouterr()
-    assert code == 0, cap.err
+    assert code == 1, cap.err
     assert REASONS[reason] in cap.out
     assert "3 of 4 images good" in cap.out
+    assert f"image {BAD} ({rel})" in cap.out
+    err = [ln for ln in cap.err.splitlines() if ln.strip()]
+    assert err == [f"error: {c.ann_path}: 1 of 4 images are bad (listed above)"], cap.err
 
 
 def test_first_problem_wins_and_all_counted(tmp_path):

@@ -30,19 +30,27 @@ def register(app: typer.Typer) -> None:
             None, "--category",
             help="cub | aeroplane | car | SPEC.json (default: cub when the file has 15 keypoints)."),
         skip_bad: bool = typer.Option(False, "--skip-bad",
-                                      help="Check every image and report the bad ones instead of stopping "
-                                           "at the first."),
+                                      help="Check every image and report all the bad ones instead of "
+                                           "stopping at the first (it does not ignore them: the exit status "
+                                           "is still 1 when any image is bad)."),
         min_visible: int = typer.Option(DEFAULT_MIN_VISIBLE, "--min-visible", min=0,
                                         help=f"Least visible keypoints per image (the release dropped CUB "
                                              f"images with fewer than {RELEASE_MIN_VISIBLE})."),
     ):
-        """Check annotations against their images: files, decoding, keypoints, bboxes, masks."""
-        run_check(annotations, images, category, skip_bad, min_visible)
+        """Check annotations against their images: files, decoding, keypoints, bboxes, masks.
+
+        The exit status is 0 only when every image is good.
+        """
+        result = run_check(annotations, images, category, skip_bad, min_visible)
+        if result.bad:  # --skip-bad lists them all; a script must still see the failure
+            raise CmrError(f"{result.num_bad} of {result.num_images} images are bad (listed above)", annotations)
+        return 0
 
 
 def run_check(annotations: Path, images: Path, category: str | None, skip_bad: bool, min_visible: int):
     """Validate and print the summary; raises CmrError (exit 1) on the first problem
-    without ``skip_bad``, or when no image is usable."""
+    without ``skip_bad``, or when no image is usable. With ``skip_bad`` every bad image is
+    listed and the caller exits 1 when there is any (:attr:`ValidationResult.bad`)."""
     import numpy as np
     from rich.table import Table
 
@@ -88,12 +96,8 @@ def run_check(annotations: Path, images: Path, category: str | None, skip_bad: b
         for name, c in zip(spec.keypoints, result.visible_per_keypoint.tolist()):
             kt.add_row(name, str(c), f"{100.0 * c / good.size:.1f}")
         console.print(kt)
-    if result.bad:
-        shown = result.bad[:10]
-        for b in shown:
-            console.print(styled(("skipped", "yellow"), f" {b.message}"), soft_wrap=True)
-        if len(result.bad) > len(shown):
-            console.print(styled((f"... and {len(result.bad) - len(shown)} more", "yellow")))
+    for b in result.bad:  # every one: --skip-bad promises the full list
+        console.print(styled(("bad", "yellow"), f" {b.message}"), soft_wrap=True)
     console.print(result.summary(), highlight=False)
     if not good.size:
         raise CmrError(f"no usable images: {result.summary()}", annotations)

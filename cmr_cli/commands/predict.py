@@ -3,7 +3,12 @@
 See :mod:`cmr_cli.predict`. One image: ``-o`` is the output file (``.glb``, ``.obj``,
 ``.ply`` or ``.npz``). Several images or a folder: ``-o`` is a folder (created) holding
 ``<stem>.<format>`` per image, and ``--preview`` / ``--json`` / ``--turntable`` name folders
-too (``<stem>.png`` / ``.json`` / ``.gif``). Images that cannot be read are skipped, listed
+too (``<stem>.png`` / ``.json`` / ``.gif``). With one image, a ``-o`` without an extension is
+refused (it is not taken for a folder unless it is one or ends with ``/``); ``--preview``
+and ``--turntable`` write the format their extension names (``.png`` / ``.jpg`` /
+``.webp``; ``.gif`` / ``.webp``) or are refused. Pictures cmr wrote (they carry a marker,
+:mod:`cmr_cli.export.images`) are left out of a folder input, and may be replaced by an
+OBJ's texture of the same name. Images that cannot be read are skipped, listed
 at the end, and make the exit status 1; the others are written.
 """
 
@@ -27,9 +32,14 @@ def _targets(flag: Optional[Path], stem: str, ext: str, many: bool) -> Optional[
     return flag / f"{stem}{ext}" if many else flag
 
 
+def _keep_slash(text: str) -> str:
+    """``-o`` as typed: a trailing ``/`` says "a folder", which ``Path`` would drop."""
+    return text
+
+
 def predict(
     images: List[Path] = typer.Argument(..., metavar="IMAGE...", help="Image files or folders of images."),
-    output: Path = typer.Option(..., "-o", "--output",
+    output: Path = typer.Option(..., "-o", "--output", parser=_keep_slash, metavar="PATH",
                                 help="Output file (.glb, .obj with .mtl and .png, .ply, or .npz: the prediction); "
                                      "with several images, a folder."),
     model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint (default: $CMR_MODEL, else "
@@ -38,10 +48,13 @@ def predict(
                                                             "pixels (one image only)."),
     mask: Optional[Path] = typer.Option(None, "--mask", help="The object's mask, the size of the image (one image "
                                                              "only): its box is used."),
-    preview: Optional[Path] = typer.Option(None, "--preview", help="PNG: input, shape and texture from the "
-                                                                   "predicted camera, three novel views."),
+    preview: Optional[Path] = typer.Option(None, "--preview", help="Picture (.png, .jpg, .webp): input, shape and "
+                                                                   "texture from the predicted camera, three novel "
+                                                                   "views."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="JSON: camera, 2D and 3D keypoints, file paths."),
-    turntable: Optional[Path] = typer.Option(None, "--turntable", help="GIF: a 360-degree turntable."),
+    turntable: Optional[Path] = typer.Option(None, "--turntable", help="Animation (.gif, .webp; .mp4 where an "
+                                                                       "H.264 encoder is installed): a 360-degree "
+                                                                       "turntable."),
     texture_mode: str = typer.Option("predicted", "--texture-mode", help=TEXTURE_MODE_HELP),
     output_format: str = typer.Option("glb", "--format", help="With several images: glb | obj | ply | npz."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
@@ -50,21 +63,29 @@ def predict(
                                                              "4 x the model's UV width, 256..1024)."),
     markers: bool = typer.Option(False, "--markers", help="GLB: show the keypoints as small red markers."),
     preview_size: int = typer.Option(256, "--preview-size", help="Panel size of --preview and --turntable."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing .mtl / .png beside an OBJ output that cmr "
+                                                      "did not write (never an input)."),
 ):
     """Predict a textured 3D mesh and a camera for each image.
 
     Without --bbox or --mask the whole image is the object's box (padded white to a square), as in the release's demo. The mesh gets an xatlas UV atlas with the predicted texture baked into it; glTF is +Y up with the object's head towards +Z. With several images (or a folder) -o, --preview, --json and --turntable are folders; images that cannot be read are skipped and listed at the end, and the exit status is then 1.
     """
+    import os
+
     from .. import ui
+    from ..export.images import check_animation_path, check_image_path
     from ..predict.preprocess import parse_bbox
-    from ..predict.run import OUTPUT_FORMATS, check_sizes, image_files, is_folder_target, unique_stems
+    from ..predict.run import OUTPUT_FORMATS, check_sizes, collect_images, single_output, unique_stems
 
     if texture_mode not in ("predicted", "sampled"):
         raise CmrError(f"--texture-mode must be predicted or sampled, got {texture_mode!r}")
     if batch_size < 1:
         raise CmrError(f"--batch-size must be at least 1, got {batch_size}")
     check_sizes(atlas_size, preview_size)
-    files = image_files(images)
+    raw = str(output)
+    output = Path(output)
+    folder = raw.endswith(("/", os.sep))  # -o out/: a folder, also with one image
+    files, skipped = collect_images(images)
     many = len(files) > 1 or any(Path(p).is_dir() for p in images)
     box = parse_bbox(bbox) if bbox is not None else None
     if many and (box is not None or mask is not None):
@@ -75,27 +96,30 @@ def predict(
     if fmt not in OUTPUT_FORMATS:
         raise CmrError(f"--format must be one of {', '.join(f[1:] for f in OUTPUT_FORMATS)}, got {output_format!r}")
     if not many:
-        if is_folder_target(output):
-            if output.suffix and not output.is_dir():
-                raise CmrError(f"unknown output format {output.suffix!r}: use " + ", ".join(OUTPUT_FORMATS), output)
-            many_out = [output / f"{unique_stems(files)[0]}{fmt}"]
-        else:
-            many_out = [output]
+        many_out = [single_output(output, unique_stems(files)[0], fmt, folder)]
     else:
         if output.is_file() or (not output.exists() and output.suffix.lower() in OUTPUT_FORMATS):
             raise CmrError(f"with several images ({len(files)}) -o must be a folder; --format picks the files' "
                            "format", output)
         many_out = [output / f"{s}{fmt}" for s in unique_stems(files)]
-    for flag, name, ext in ((preview, "--preview", ".png"), (turntable, "--turntable", ".gif"),
-                            (json_out, "--json", ".json")):
+    if not many:
+        if preview is not None:
+            check_image_path(preview, "--preview")  # the format its extension names, or a refusal
+        if turntable is not None:
+            check_animation_path(turntable, "--turntable")
+    for flag, name, exts in ((preview, "--preview", (".png", ".jpg", ".jpeg", ".webp")),
+                             (turntable, "--turntable", (".gif", ".webp", ".mp4")), (json_out, "--json", (".json",))):
         if flag is not None and not many and flag.is_dir():
-            raise CmrError(f"{name} names a folder; give a {ext} file", flag)
+            raise CmrError(f"{name} names a folder; give a {exts[0]} file", flag)
         if flag is not None and many and flag.exists() and not flag.is_dir():
             raise CmrError(f"with several images {name} must be a folder, and this is a file", flag)
+        if flag is not None and many and not flag.exists() and flag.suffix.lower() in exts:
+            raise CmrError(f"with several images {name} names a folder (of <stem>{exts[0]} files), not a "
+                           f"{flag.suffix} file", flag)
 
     from ..predict.batch import PredictJob, run_predictions
     from ..predict.predictor import Predictor
-    from ..predict.run import check_not_inputs, output_files_for
+    from ..predict.run import check_not_inputs, output_files_for, report_messages
 
     stems = unique_stems(files)
     jobs = [PredictJob(f, o, _targets(preview, s, ".png", many), _targets(turntable, s, ".gif", many),
@@ -115,18 +139,23 @@ def predict(
     check_not_inputs(all_outs, inputs)  # once: linear in the number of images
     from ..export.writers import foreign_companions
 
-    for job in jobs:
+    for job in jobs if not force else ():
         o = job.output
         foreign = foreign_companions(o) if o.suffix.lower() == ".obj" else []
         if foreign:
             raise CmrError(f"writing {o.name} would replace {foreign[0].name}, which cmr did not write; "
-                           "choose another output name or move that file", foreign[0])
+                           "choose another output name, move that file, or give --force", foreign[0])
+    if skipped:
+        names = ", ".join(p.name for p in skipped[:3]) + (f" and {len(skipped) - 3} more" if len(skipped) > 3 else "")
+        ui.err_console.print(ui.styled(("note:", "bold"), f" left out {len(skipped)} picture(s) cmr wrote "
+                                                         f"(previews, textures): {names}"), soft_wrap=True)
 
     pr = Predictor.load(model, device)
     atlas_size = atlas_size or pr.auto_atlas_size
     res = run_predictions(pr, jobs, box=box, mask=mask, texture_mode=texture_mode, batch_size=batch_size,
                           atlas_size=atlas_size, markers=markers, preview_size=preview_size, show_progress=many,
                           stop_on_error=not many)
+    report_messages(res.messages)
     if not many:
         for p in res.written:
             ui.console.print(f"wrote {p}")

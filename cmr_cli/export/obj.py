@@ -106,7 +106,10 @@ def write_obj(mesh: TexturedMesh, path: str | os.PathLike, *, frame: str = "gltf
     mtl = mtl_text(material, png_path.name if png_path else None)
     png_data = None
     if png_path is not None:
-        png_data = png if png is not None else encode_png(mesh.texture, png_compression)
+        from .images import mark_png
+
+        # Marked as cmr's, so a later export of this name may replace it.
+        png_data = mark_png(png if png is not None else encode_png(mesh.texture, png_compression), "OBJ texture")
     with contextlib.ExitStack() as stack:
         # Entered first, exited (renamed into place) last: the OBJ never points at
         # files that are not there yet.

@@ -11,6 +11,7 @@ from typing import Iterable, NamedTuple, Sequence
 
 from ..errors import CmrError
 from .frame import FRAMES
+from .images import written_by_cmr
 from .textured import TexturedMesh
 
 __all__ = ["EXPORT_FORMATS", "export_mesh", "output_files", "foreign_companions", "Overwrite", "overwritten_input",
@@ -58,7 +59,9 @@ def foreign_companions(path: str | os.PathLike, textured: bool = True) -> list[P
     """The files besides ``path`` itself that writing ``path`` would replace and that are
     not from an earlier export of the same name: for ``bird.obj``, an existing
     ``bird.mtl`` that cmr did not write (its first line is not ``# cmr``), and an existing
-    ``bird.png`` (textured) unless such a cmr ``bird.mtl`` names it (``map_Kd bird.png``).
+    ``bird.png`` (textured) unless such a cmr ``bird.mtl`` names it (``map_Kd bird.png``)
+    or cmr wrote it (:func:`cmr_cli.export.images.written_by_cmr`: e.g. ``cmr predict
+    --preview bird.png``).
     ``[]`` for ``.glb`` / ``.ply`` (one file) and when nothing would be replaced.
 
     The user names only ``path``; these are implied by it, so a caller should refuse to
@@ -76,7 +79,7 @@ def foreign_companions(path: str | os.PathLike, textured: bool = True) -> list[P
         out.append(mtl)
     if png is not None and png.exists():
         named = ours and any([t.strip() for t in ln.split(None, 1)] == ["map_Kd", png.name] for ln in lines)
-        if not (named and png.is_file()):
+        if not ((named and png.is_file()) or written_by_cmr(png)):
             out.append(png)
     return out
 

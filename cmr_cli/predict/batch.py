@@ -32,8 +32,8 @@ class PredictJob(NamedTuple):
     Attributes:
         image: the input image.
         output: the prediction (``.npz``) or mesh (``.glb`` / ``.obj`` / ``.ply``) file.
-        preview: the ``--preview`` PNG.
-        turntable: the ``--turntable`` GIF.
+        preview: the ``--preview`` picture (PNG, JPEG or WebP by its extension).
+        turntable: the ``--turntable`` animation (GIF, WebP; MP4 with an H.264 encoder).
         json: the ``--json`` file.
     """
 
@@ -52,6 +52,9 @@ class BatchResult:
         done: images predicted and written.
         written: every file written, in order.
         failed: ``(image, one-line message)`` per skipped image.
+        messages: ``(image, kind, text)`` per note (``kind`` ``note``: e.g. the alpha
+            channel gave the box) or warning (``warning``: the crop is far from the
+            training crops), in order (:attr:`InputCrop.notes` / ``.warnings``).
         seconds: wall time of the whole run.
         timings: seconds per stage: ``decode`` (decode + crop), ``network``, ``export``
             (atlas + bake + mesh file), ``views`` (preview / turntable), ``json``.
@@ -60,6 +63,7 @@ class BatchResult:
     done: int = 0
     written: list = field(default_factory=list)
     failed: list = field(default_factory=list)
+    messages: list = field(default_factory=list)
     seconds: float = 0.0
     timings: dict = field(default_factory=lambda: {"decode": 0.0, "network": 0.0, "export": 0.0, "views": 0.0,
                                                    "json": 0.0})
@@ -120,9 +124,12 @@ def _run_batch(predictor, chunk: Sequence[PredictJob], res: BatchResult, stop: b
     for job in chunk:
         need_view = job.preview is not None
         try:
-            crops.append(prepare_image(job.image, predictor.crop_size, bbox=box, mask=mask,
-                                       view_size=preview_size if need_view else None, detail_size=detail))
+            crop = prepare_image(job.image, predictor.crop_size, bbox=box, mask=mask,
+                                 view_size=preview_size if need_view else None, detail_size=detail)
+            crops.append(crop)
             ok.append(job)
+            res.messages += [(job.image, "note", t) for t in crop.notes]
+            res.messages += [(job.image, "warning", t) for t in crop.warnings]
         except CmrError as e:
             if stop:
                 raise
@@ -147,14 +154,15 @@ def _run_batch(predictor, chunk: Sequence[PredictJob], res: BatchResult, stop: b
             t3 = time.perf_counter()
             tm["export"] += t3 - t2
             if pv is not None or tt is not None:
-                from .views import preview_image, save_gif, save_png, turntable_frames
+                from ..export.images import save_animation, save_image
+                from .views import preview_image, turntable_frames
 
             if pv is not None:
-                save_png(preview_image(pred, crop.view, predictor.device), pv)
+                save_image(preview_image(pred, crop.view, predictor.device), pv, "--preview", "preview")
                 written.append(Path(pv))
                 files["preview"] = str(pv)
             if tt is not None:
-                save_gif(turntable_frames(pred, size=preview_size, device=predictor.device), tt)
+                save_animation(turntable_frames(pred, size=preview_size, device=predictor.device), tt)
                 written.append(Path(tt))
                 files["turntable"] = str(tt)
             t4 = time.perf_counter()

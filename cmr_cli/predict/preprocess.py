@@ -11,8 +11,16 @@ resized to the network's input) without its jitter or mirror:
   image; alpha, else gray > 127, as :func:`cmr_cli.data.images.load_mask` reads it),
   then as ``--bbox``; the mask only picks the box (the background is kept, as in
   training);
+- an image with transparency (RGBA, LA, a PNG palette with a transparent index) and
+  neither flag: its alpha is a mask the user already gave, used as ``--mask`` would be
+  (:attr:`InputCrop.notes` says so); a fully opaque alpha is no mask;
 - neither: the whole image is the box, with no growth (the release's demo): the
   square around it is the image padded with white on its short sides.
+
+Framing: an image or box smaller than :data:`MIN_SIDE` pixels on a side is refused; a
+crop far from what the model trained on (:func:`framing_warning`: a box much longer than
+wide, covering little of the square crop, or much smaller than the network's input) is
+cut anyway, with a one-line warning in :attr:`InputCrop.warnings`.
 
 Pixels outside the image are white. The box is ``(x0, y0, L)`` (top-left pixel and side,
 0-indexed, fractional); an original pixel ``x`` lands on crop pixel ``x' = (x - x0) S / L``.
@@ -33,11 +41,26 @@ import numpy as np
 from ..data.images import MAX_PIXELS, load_image, load_mask
 from ..errors import CmrError, DataError
 
-__all__ = ["PADDING", "CropBox", "InputCrop", "parse_bbox", "bbox_from_mask", "choose_box", "crop_square",
-           "prepare_image"]
+__all__ = ["PADDING", "MIN_SIDE", "MAX_ASPECT", "MIN_FILL", "CropBox", "InputCrop", "parse_bbox", "bbox_from_mask",
+           "choose_box", "framing_warning", "crop_square", "prepare_image"]
 
 PADDING = 0.05
 """Growth of a given bbox per side, as a fraction of its size (the release's)."""
+
+MIN_SIDE = 16
+"""The smallest image, and the smallest object box, cmr predicts from: this many pixels
+on each side (a box is counted inclusive: ``--bbox 5,5,6,6`` is 2 x 2 pixels)."""
+
+MAX_ASPECT = 2.5
+"""Box aspect ratio (long side / short side) past which the crop is far from the
+training crops (a bird's box, grown 5% per side and made square, fills 83% of the crop
+when square, 33% at this ratio)."""
+
+MIN_FILL = 1.0 / ((1.0 + 2.0 * PADDING) ** 2 * MAX_ASPECT)
+"""Fraction of the square crop's area the object's box should cover: a training box of
+:data:`MAX_ASPECT` covers this much (``1 / (1.21 aspect)``; 0.83 when square). The crop
+is always the square around the box, so this is the aspect ratio seen from the crop: a
+whole image (no 5% growth) of 3:1 covers 33%."""
 
 
 class CropBox(NamedTuple):
@@ -63,6 +86,9 @@ class InputCrop(NamedTuple):
         view: ``(P, P, 3)`` uint8 crop at the preview size, or None.
         detail: ``(T, T, 3)`` uint8 crop at a larger size for the ``sampled`` texture
             (the paper's baseline paints from the full-resolution input), or None.
+        notes: one-line notes for the user (e.g. that the alpha channel gave the box).
+        warnings: one-line warnings: the crop is far from what the model trained on
+            (:func:`framing_warning`).
     """
 
     image: np.ndarray
@@ -70,6 +96,8 @@ class InputCrop(NamedTuple):
     image_size: tuple[int, int]
     view: np.ndarray | None = None
     detail: np.ndarray | None = None
+    notes: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()
 
 
 def parse_bbox(text: str) -> np.ndarray:
@@ -83,6 +111,10 @@ def parse_bbox(text: str) -> np.ndarray:
         raise CmrError(f"--bbox must be four numbers x1,y1,x2,y2 (0-indexed pixels), got {text!r}")
     if vals[2] <= vals[0] or vals[3] <= vals[1]:
         raise CmrError(f"--bbox {text}: x2 must be greater than x1 and y2 greater than y1")
+    w, h = vals[2] - vals[0] + 1.0, vals[3] - vals[1] + 1.0
+    if min(w, h) < MIN_SIDE:
+        raise CmrError(f"--bbox {text} is {w:g} x {h:g} pixels (inclusive); cmr needs a box of at least "
+                       f"{MIN_SIDE} x {MIN_SIDE} pixels")
     return vals
 
 
@@ -103,20 +135,28 @@ def bbox_from_mask(mask: np.ndarray, path=None) -> np.ndarray:
     return np.array([xs.min(), ys.min(), xs.max(), ys.max()], np.float64)
 
 
-def choose_box(width: int, height: int, bbox0: np.ndarray | None = None, mask: np.ndarray | None = None,
-               padding: float = PADDING, image_path=None, mask_path=None) -> CropBox:
-    """The square crop box for a ``width x height`` image (see the module doc)."""
+def object_box(width: int, height: int, bbox0: np.ndarray | None = None, mask: np.ndarray | None = None,
+               image_path=None, mask_path=None) -> tuple[np.ndarray, str]:
+    """The object's 0-indexed inclusive box ``(4,)`` (the mask's tight box, the bbox, or the
+    whole image) and its source (``mask``, ``bbox``, ``image``), before any growth."""
     if mask is not None:
         if mask.shape != (height, width):
             raise CmrError(f"mask is {mask.shape[1]} x {mask.shape[0]} pixels but the image "
                            f"{'' if image_path is None else Path(image_path).name + ' '}is {width} x {height}",
                            mask_path)
-        b, src = bbox_from_mask(mask, mask_path), "mask"
-    elif bbox0 is not None:
+        return bbox_from_mask(mask, mask_path), "mask"
+    if bbox0 is not None:
         check_bbox(bbox0, width, height, image_path)
-        b, src = np.asarray(bbox0, np.float64), "bbox"
-    else:
-        b, src, padding = np.array([0.0, 0.0, width - 1.0, height - 1.0]), "image", 0.0
+        return np.asarray(bbox0, np.float64), "bbox"
+    return np.array([0.0, 0.0, width - 1.0, height - 1.0]), "image"
+
+
+def choose_box(width: int, height: int, bbox0: np.ndarray | None = None, mask: np.ndarray | None = None,
+               padding: float = PADDING, image_path=None, mask_path=None) -> CropBox:
+    """The square crop box for a ``width x height`` image (see the module doc)."""
+    b, src = object_box(width, height, bbox0, mask, image_path, mask_path)
+    if src == "image":
+        padding = 0.0
     x1, y1, x2, y2 = b
     bw, bh = x2 - x1 + 1.0, y2 - y1 + 1.0
     x1, x2 = x1 - padding * bw, x2 + padding * bw
@@ -124,6 +164,61 @@ def choose_box(width: int, height: int, bbox0: np.ndarray | None = None, mask: n
     side = max(x2 - x1 + 1.0, y2 - y1 + 1.0, 1.0)
     cx, cy = (x1 + x2) / 2.0, (y1 + y2) / 2.0
     return CropBox(cx - (side - 1.0) / 2.0, cy - (side - 1.0) / 2.0, side, src)
+
+
+_SOURCE_WORDS = {"image": "the whole image", "bbox": "--bbox", "mask": "the mask's box", "alpha": "the alpha's box"}
+
+
+def check_min_size(bw: float, bh: float, source: str, path=None) -> None:
+    """Refuse (CmrError) an object box (``source`` as :class:`CropBox`, or ``alpha``) of
+    ``bw x bh`` pixels smaller than :data:`MIN_SIDE` on a side."""
+    if min(bw, bh) < MIN_SIDE:
+        what = "the image" if source == "image" else f"the object's box ({_SOURCE_WORDS.get(source, source)})"
+        raise CmrError(f"{what} is {bw:g} x {bh:g} pixels; cmr needs at least {MIN_SIDE} x {MIN_SIDE} pixels",
+                       path)
+
+
+def framing_warning(bw: float, bh: float, box: CropBox, crop_size: int, source: str | None = None
+                    ) -> str | None:
+    """One line when the crop is far from the training crops, else None: the object's box
+    (``bw x bh`` pixels, inclusive) is more than :data:`MAX_ASPECT` times longer than wide,
+    covers less than :data:`MIN_FILL` of the square ``box``, or its long side is under half
+    the network's input ``crop_size`` (upsampled more than 2x)."""
+    src = source or box.source
+    fill = bw * bh / (box.size * box.size)
+    aspect = max(bw, bh) / min(bw, bh)
+    why = []
+    if aspect > MAX_ASPECT or fill < MIN_FILL:
+        why.append(f"is {aspect:.1f}:1 and fills {100 * fill:.0f}% of the square crop (about "
+                   f"{100 / (1 + 2 * PADDING) ** 2:.0f}% in training, for a square box)")
+    if max(bw, bh) < crop_size / 2:
+        why.append(f"is {max(bw, bh):g} pixels across, enlarged {crop_size / max(bw, bh):.1f}x to the "
+                   f"network's {crop_size}")
+    if not why:
+        return None
+    hint = "; pass --bbox or --mask" if src == "image" else ""
+    return (f"the crop is far from what the model was trained on (the result may be poor): the object's box "
+            f"({_SOURCE_WORDS.get(src, src)}, {bw:g} x {bh:g} pixels) " + " and ".join(why) + hint)
+
+
+def _alpha_mask(path, max_pixels: int) -> np.ndarray | None:
+    """The ``(H, W)`` 0/1 mask of an image's alpha channel (:func:`load_mask`), or None when
+    it has none or it is fully opaque. Refuses a fully transparent one."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            alpha = im.mode in ("RGBA", "LA", "PA", "RGBa", "La") or (im.mode == "P" and "transparency" in im.info)
+    except Exception:  # the header was read before: decoding errors come later, named
+        return None
+    if not alpha:
+        return None
+    m = load_mask(path, max_pixels=max_pixels)
+    if m.all():
+        return None
+    if not m.any():
+        raise CmrError("its alpha channel is fully transparent: there is no object to box (give --bbox)", path)
+    return m
 
 
 def crop_square(image: np.ndarray, box: CropBox | tuple, size: int) -> np.ndarray:
@@ -205,7 +300,7 @@ def _draft_factor(path, box_side: float, crop: int) -> int:
 
 def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray | None = None,
                   mask: str | os.PathLike | np.ndarray | None = None, view_size: int | None = None,
-                  detail_size: int | None = None, max_pixels: int = MAX_PIXELS) -> InputCrop:
+                  detail_size: int | None = None, max_pixels: int = MAX_PIXELS, use_alpha: bool = True) -> InputCrop:
     """Decode ``path`` (any mode, EXIF orientation applied, bomb limit) and crop it.
 
     A JPEG much larger than the crop is decoded at 1/2, 1/4 or 1/8 scale (libjpeg's DCT
@@ -219,23 +314,39 @@ def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray |
         mask: a mask file or ``(H, W)`` array the size of the image, or None.
         view_size: also cut the same box at this size (for previews).
         detail_size: also cut it at this size (for the ``sampled`` texture).
+        use_alpha: without ``bbox`` and ``mask``, box the object by the image's alpha
+            channel when it has a transparent part (see the module doc).
 
     Raises:
         DataError / CmrError naming the file: unreadable, truncated or too large image, a
-        box outside the image, a mask of the wrong size or empty.
+        box outside the image, a mask of the wrong size or empty, an image or a box
+        smaller than :data:`MIN_SIDE`, a fully transparent alpha.
     """
     from ..data.images import image_size
 
     W, H = image_size(path, max_pixels=max_pixels)  # header only: missing, unreadable, bomb
+    check_min_size(W, H, "image", path)
     m = None
     mask_path = None
+    source = None
+    notes: list[str] = []
     if mask is not None:
         if isinstance(mask, np.ndarray):
             m = mask
         else:
             mask_path = Path(mask)
             m = load_mask(mask_path, max_pixels=max_pixels)
+    elif bbox is None and use_alpha:
+        m = _alpha_mask(path, max_pixels)
+        if m is not None:
+            source = "alpha"
+            notes.append("its alpha channel is the object's mask: the crop is cut around its box, as --mask "
+                         "would (give --bbox to choose another box)")
+    b, src = object_box(W, H, bbox, m, image_path=path, mask_path=mask_path)
+    bw, bh = b[2] - b[0] + 1.0, b[3] - b[1] + 1.0
+    check_min_size(bw, bh, source or src, mask_path if src == "mask" and mask_path else path)
     box = choose_box(W, H, bbox, m, image_path=path, mask_path=mask_path)
+    warning = framing_warning(bw, bh, box, crop_size, source)
     k = _draft_factor(path, box.size, max(crop_size, view_size or 0, detail_size or 0))
     img = None
     if k > 1:
@@ -256,4 +367,4 @@ def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray |
     crop = crop_square(img, rbox, crop_size)
     view = crop_square(img, rbox, view_size) if view_size else None
     detail = crop_square(img, rbox, detail_size) if detail_size else None
-    return InputCrop(crop, box, (W, H), view, detail)
+    return InputCrop(crop, box, (W, H), view, detail, tuple(notes), (warning,) if warning else ())

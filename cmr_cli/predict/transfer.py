@@ -20,13 +20,15 @@ __all__ = ["TransferResult", "category_names", "check_compatible", "transfer_tex
 class TransferResult(NamedTuple):
     """``a``, ``b``: the two predictions; ``result``: B with A's texture
     (``texture_mode="transferred"``, ``texture_source`` = A); ``view_a``, ``view_b``: the two
-    crops at the preview size (or None)."""
+    crops at the preview size (or None); ``messages``: ``(image, kind, text)`` per note or
+    warning of the two crops (as :attr:`cmr_cli.predict.batch.BatchResult.messages`)."""
 
     a: Prediction
     b: Prediction
     result: Prediction
     view_a: np.ndarray | None
     view_b: np.ndarray | None
+    messages: tuple = ()
 
 
 def category_names(category: str) -> set[str]:
@@ -87,4 +89,6 @@ def transfer_texture(pa, pb, image_a: str | os.PathLike, image_b: str | os.PathL
         a, b = pa.predict([ca, cb], [str(image_a), str(image_b)])
     else:
         [a], [b] = pa.predict([ca], [str(image_a)]), pb.predict([cb], [str(image_b)])
-    return TransferResult(a, b, combine(a, b), ca.view, cb.view)
+    msgs = tuple((img, kind, t) for img, c in ((image_a, ca), (image_b, cb))
+                 for kind, ts in (("note", c.notes), ("warning", c.warnings)) for t in ts)
+    return TransferResult(a, b, combine(a, b), ca.view, cb.view, msgs)

@@ -1,5 +1,7 @@
 """What a person looks at: the ``--preview`` PNG, the texture-transfer preview and the
-``--turntable`` GIF of a :class:`~cmr_cli.predict.result.Prediction`.
+``--turntable`` animation of a :class:`~cmr_cli.predict.result.Prediction` (written by
+:func:`cmr_cli.export.images.save_image` / :func:`~cmr_cli.export.images.save_animation`,
+in the format the file's extension names).
 
 Renders use :mod:`cmr_cli.render` on the CPU or the GPU (whatever ``device`` says). A view
 is a camera: the predicted one, or the predicted one turned by an angle about the image's
@@ -21,11 +23,9 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
-from ..utils import atomic_path
 from .result import Prediction, image_to_crop
 
-__all__ = ["PREVIEW_VIEWS", "render_views", "preview_image", "transfer_preview", "turntable_frames",
-           "save_png", "save_gif"]
+__all__ = ["PREVIEW_VIEWS", "render_views", "preview_image", "transfer_preview", "turntable_frames"]
 
 PREVIEW_VIEWS = (60.0, 180.0, -60.0)
 """Novel-view angles (degrees about the vertical axis) of the preview, as in the paper."""
@@ -156,18 +156,3 @@ def turntable_frames(pred: Prediction, frames: int = 36, size: int = 256,
     axis from the predicted camera."""
     angles = [360.0 * k / frames for k in range(frames)]
     return render_views(pred, [(a, "lambert", True) for a in angles], size, device)
-
-
-def save_png(image: Image.Image | np.ndarray, path: str | os.PathLike) -> None:
-    """Write a PNG atomically."""
-    im = image if isinstance(image, Image.Image) else Image.fromarray(np.asarray(image))
-    with atomic_path(path) as tmp:
-        im.save(tmp, format="PNG")
-
-
-def save_gif(frames: Sequence[np.ndarray], path: str | os.PathLike, duration_ms: int = 80) -> None:
-    """Write an animated, looping GIF atomically (Pillow)."""
-    ims = [Image.fromarray(f).quantize(colors=255, method=Image.Quantize.MEDIANCUT) for f in frames]
-    with atomic_path(path) as tmp:
-        ims[0].save(tmp, format="GIF", save_all=True, append_images=ims[1:], duration=int(duration_ms), loop=0,
-                    disposal=2)
