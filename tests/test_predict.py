@@ -217,8 +217,12 @@ def test_any_image_mode_and_exif_orientation(tmp_path):
     rgba = np.dstack([base, np.full(g.shape, 255, np.uint8)])
     rgba[:, :32, 3] = 0  # left half transparent -> white
     Image.fromarray(rgba).save(tmp_path / "a.png")
-    c = prepare_image(tmp_path / "a.png", 64)
+    c = prepare_image(tmp_path / "a.png", 64, use_alpha=False)
     assert np.all(c.image[:, :31] == 255) and np.array_equal(c.image[8:56, 33:], base[:, 33:])
+    # By default the alpha is the object's mask: the crop is cut around its box (x 32..63).
+    ca = prepare_image(tmp_path / "a.png", 64)
+    assert ca.box == choose_box(64, 48, mask=(rgba[..., 3] > 127).astype(np.uint8)) and ca.box.source == "mask"
+    assert len(ca.notes) == 1 and "alpha" in ca.notes[0]
     Image.fromarray(g.astype(np.uint16) * 257).save(tmp_path / "g16.png")
     assert np.array_equal(prepare_image(tmp_path / "g16.png", 32).image, prepare_image(tmp_path / "g.png", 32).image)
     Image.fromarray(base).save(tmp_path / "w.webp", lossless=True)

@@ -68,9 +68,9 @@ def evaluate_command(
     from ..train.evaluation import evaluate_checkpoint
     from ..train.files import resolve_files
     from ..train.plot import plot_curves
+    from ..model.load import checkpoint_file
 
-    if not checkpoint.is_file():
-        raise CmrError("no such checkpoint file", checkpoint)
+    checkpoint = checkpoint_file(checkpoint)  # a run folder gives its latest.pt; says what a wrong file is
     files = resolve_files(collection, split, annotations, images, sfm, None, None, False, False)
     if max_3d == 0:
         files.gt_dir = None

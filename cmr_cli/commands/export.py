@@ -197,10 +197,18 @@ def export(
     if frame not in ("gltf", "canonical"):
         raise CmrError(f"unknown --frame {frame!r}: use gltf or canonical")
     if not source.exists():
-        raise CmrError("no such file", source)
-    if source.is_dir():
-        raise CmrError("is a folder; give a checkpoint file or a prediction .npz", source)
-    is_prediction = source.suffix.lower() in (".npz", ".json")
+        raise CmrError("no such file; expected a checkpoint written by `cmr train` or a prediction saved by "
+                       "`cmr predict` (.npz, or its --json file)", source)
+    is_prediction = source.suffix.lower() in (".npz", ".json") and not source.is_dir()
+    if not is_prediction:
+        from ..model.load import checkpoint_file, not_a_checkpoint
+
+        what = None if source.is_dir() else not_a_checkpoint(source)
+        if what is not None and what.startswith("an image"):
+            raise CmrError(f"is {what}, not a checkpoint or a saved prediction: cmr export reads a checkpoint "
+                           f"(--mean-shape, --shape-space) or a prediction .npz; for a mesh from a photo run "
+                           f"`cmr predict {source} -o {output}`", source)
+        source = checkpoint_file(source)  # a run folder gives its latest.pt; says what any other file is
     if is_prediction:
         if mean_shape or shape_space is not None:
             raise CmrError("--mean-shape and --shape-space export from a checkpoint, not from a prediction file",

@@ -27,7 +27,8 @@ def init_meanshape_cmd(
                                                "sfm_<x>.mat, else <name>_meanshape.npz, beside the SfM file)."),
     subdivisions: int = typer.Option(3, "--subdivisions", help="Icosphere level (3: 642 vertices, 1280 faces)."),
     obj: Optional[Path] = typer.Option(None, "--obj", help="Also write the mesh as an OBJ file."),
-    preview: Optional[Path] = typer.Option(None, "--preview", help="Draw the mesh and keypoints to this PNG."),
+    preview: Optional[Path] = typer.Option(None, "--preview", help="Draw the mesh and keypoints to this picture "
+                                                                    "(.png, .jpg, .webp)."),
 ):
     """Initial mean mesh: the icosphere's vertices moved along their rays onto the convex hull of the SfM keypoint shape.
 
@@ -43,11 +44,18 @@ def init_meanshape_cmd(
     if sfm_file.is_dir():
         raise CmrError(f"is a folder, not an SfM file: give the file `cmr sfm` wrote, e.g. "
                        f"{sfm_file / 'sfm_train.mat'}", sfm_file)
+    out = output or default_output(sfm_file)
+    for path, flag, ext in ((out, "-o", ".npz"), (obj, "--obj", ".obj")):
+        if path is not None and (path.suffix.lower() != ext or path.is_dir()):
+            raise CmrError(f"{flag} writes a {ext} file; give a name ending in {ext}", path)
+    if preview is not None:
+        from ..export.images import check_image_path
+
+        check_image_path(preview, "--preview")
     t0 = time.perf_counter()
     sf = read_sfm(sfm_file)
     if sf.S is None:
         raise CmrError("has no mean shape 'S' (run `cmr sfm` on the training annotations first)", sfm_file)
-    out = output or default_output(sfm_file)
     ms = init_meanshape(sf.S.T, subdivisions, sf.conv_tri)
     save_meanshape(out, ms)
     dt = time.perf_counter() - t0
@@ -76,8 +84,9 @@ def init_meanshape_cmd(
             names = [str(k) for k in range(K)]
         img = draw_mesh(m.verts, m.faces, ms.kp_shape, names,
                         title=f"initial mean shape: icosphere level {subdivisions} on the keypoint hull ({sfm_file.name})")
-        with atomic_path(preview) as tmp:
-            img.save(tmp, format="PNG")
+        from ..export.images import save_image
+
+        save_image(img, preview, "--preview", "initial mean shape")
         console.print(f"wrote {preview}", highlight=False)
     return 0
 

@@ -141,7 +141,7 @@ def _print_summary(d: dict, keypoint_names) -> None:
 def sfm(
     annotations: Path = typer.Argument(..., help="CUB-layout annotation file (struct array 'images')."),
     output: Optional[Path] = typer.Option(None, "-o", "--output",
-                                          help="SfM file to write (default: sfm_<name>.mat beside the input)."),
+                                          help="SfM .mat file to write (default: sfm_<name>.mat beside the input)."),
     category: Optional[str] = typer.Option(None, "--category",
                                            help="cub | aeroplane | car | SPEC.json (default: cub when the file has 15 keypoints)."),
     shape: Optional[Path] = typer.Option(None, "--shape",
@@ -149,7 +149,8 @@ def sfm(
                                               "(e.g. the train split's)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the summary figures to this JSON file."),
     preview: Optional[Path] = typer.Option(None, "--preview",
-                                           help="Draw the mean shape (three views, labelled keypoints, hull) to this PNG."),
+                                           help="Draw the mean shape (three views, labelled keypoints, hull) to this "
+                                                "picture (.png, .jpg, .webp)."),
     min_visible: int = typer.Option(3, "--min-visible",
                                     help="Images with fewer visible keypoints get valid = 0 (at least 3)."),
     skip_bad: bool = typer.Option(False, "--skip-bad",
@@ -169,6 +170,15 @@ def sfm(
         raise CmrError(f"is a folder, not an annotation file: give the file, e.g. {annotations / 'train.mat'}",
                        annotations)
     out = output or default_output(annotations)
+    if out.suffix.lower() != ".mat":
+        raise CmrError(f"-o: the SfM file is a MATLAB .mat file (the release's layout), not "
+                       f"{out.suffix or 'a name without an extension'}: give -o NAME.mat", out)
+    if out.is_dir():
+        raise CmrError("-o names a folder; give a .mat file", out)
+    if preview is not None:
+        from ..export.images import check_image_path
+
+        check_image_path(preview, "--preview")
     anns, spec, kp, bbox, bad = _load(annotations, category, skip_bad)
     if shape is not None:
         known = read_sfm(shape)
@@ -190,9 +200,9 @@ def sfm(
         atomic_write_text(json_out, json.dumps(d, indent=2) + "\n")
         console.print(f"wrote {json_out}", highlight=False)
     if preview is not None:
+        from ..export.images import save_image
         from ..sfm.meanshape import convex_hull
         from ..sfm.preview import draw_keypoint_shape
-        from ..utils import atomic_path
 
         try:
             hull = convex_hull(res.S).simplices
@@ -200,8 +210,7 @@ def sfm(
             hull = None
         img = draw_keypoint_shape(res.S, spec.keypoints, hull,
                                   title=f"SfM mean shape: {spec.name}, {d['num_valid']} images ({annotations.name})")
-        with atomic_path(preview) as tmp:
-            img.save(tmp, format="PNG")
+        save_image(img, preview, "--preview", "SfM mean shape")
         console.print(f"wrote {preview}", highlight=False)
     return 0
 

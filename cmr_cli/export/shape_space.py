@@ -28,6 +28,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..errors import CmrError
+from .images import IMAGE_FORMATS, save_image
 from .shapes import ShapeSpace, mode_steps, render_shape_grid, shape_pca
 from .textured import TexturedMesh
 from .writers import EXPORT_FORMATS, check_outputs, export_mesh
@@ -42,6 +43,9 @@ MAX_STEPS = 50
 MAX_RANGE = 10.0
 MAX_GRID_SIZE = 2048
 MAX_FIGURE_PIXELS = 64_000_000
+
+#: Extensions that name a file, not the output folder (``-o e.glb`` is refused).
+FILE_EXTENSIONS = (*EXPORT_FORMATS, *IMAGE_FORMATS, ".npz", ".json", ".gif", ".mat", ".pt")
 
 
 def check_shape_space_options(modes: int, steps: int, extent: float, grid_size: int, batch_size: int = 1,
@@ -147,6 +151,10 @@ def plan_shape_space(outdir: Path, settings: ShapeSpaceSettings, inputs: Sequenc
     outdir = Path(outdir)
     if outdir.exists() and not outdir.is_dir():
         raise CmrError("is a file; the shape space needs an output folder", outdir)
+    if not outdir.exists() and outdir.suffix.lower() in FILE_EXTENSIONS:
+        raise CmrError(f"--shape-space writes a folder (meshes, shape_space.png, .json, .npz), and -o names a "
+                       f"{outdir.suffix} file: give a folder, e.g. -o {outdir.with_suffix('')}/ (--format picks the "
+                       "meshes' format)", outdir)
     paths = [outdir / name for name in settings.mesh_names()]
     for p in paths:
         check_outputs(p, inputs, textured=False, force=force)
@@ -234,9 +242,7 @@ def export_shape_space(net, deltas: np.ndarray, outdir: Path, settings: ShapeSpa
     title = (f"shape space of {source.checkpoint.name}: {n} images of {source.annotations.name}, "
              f"{100 * float(space.explained.sum()):.1f}% of the variance in {modes} modes")
     img = render_shape_grid(space, faces, ks, size=settings.grid_size, title=title, device=device)
-    png = outdir / "shape_space.png"
-    with atomic_path(png) as tmp:
-        img.save(tmp, format="PNG")
+    png = save_image(img, outdir / "shape_space.png", what="shape space")
     npz = outdir / "shape_space.npz"
     with atomic_path(npz) as tmp:
         with open(tmp, "wb") as f:

@@ -4,11 +4,17 @@
 The network is built on the ``meta`` device (no memory, no random initialisation) and the
 checkpoint's tensors are then assigned to it (``load_state_dict(..., assign=True)``), so
 every weight is the checkpoint's and nothing about ``torch.nn.init`` changes.
+
+Before a file is read, :func:`checkpoint_file` says plainly what it is when it is not a
+checkpoint (a text file, an image, a prediction ``.npz``, a torch file of something
+else), and takes a ``cmr train`` run folder's ``latest.pt``.
 """
 
 from __future__ import annotations
 
 import os
+import zipfile
+from pathlib import Path
 from typing import NamedTuple
 
 import torch
@@ -18,7 +24,92 @@ from ..checkpoint import Checkpoint, load_checkpoint
 from ..errors import CmrError
 from .net import CMRNet, MeshTopology, ModelConfig
 
-__all__ = ["LoadedModel", "load_model", "first_non_finite"]
+__all__ = ["LoadedModel", "load_model", "first_non_finite", "checkpoint_file", "not_a_checkpoint"]
+
+EXPECTED = "a checkpoint written by `cmr train` (RUN/latest.pt, or the run folder RUN)"
+"""What a checkpoint argument takes, for the error messages."""
+
+_IMAGE_MAGIC = ((b"\xff\xd8\xff", "JPEG"), (b"\x89PNG\r\n\x1a\n", "PNG"), (b"GIF8", "GIF"), (b"BM", "BMP"),
+                (b"II*\0", "TIFF"), (b"MM\0*", "TIFF"))
+_MAX_PICKLE = 64 << 20  # a torch file's data.pkl read to look for the cmr format tag (tensors are stored apart)
+
+
+def not_a_checkpoint(path: str | os.PathLike) -> str | None:
+    """What ``path`` is when it is plainly not a cmr checkpoint (e.g. ``a text file``,
+    ``an image (JPEG)``, ``a torch file of something else``), from its first
+    bytes and, for a torch zip file, its pickled structure (a cmr checkpoint's names its
+    format, ``cmr-checkpoint``; the tensors are not read). None when it may be one (a
+    truncated or damaged file is left to :func:`~cmr_cli.checkpoint.load_checkpoint` to
+    name)."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return None
+    if not head:
+        return "an empty file"
+    for magic, name in _IMAGE_MAGIC:
+        if head.startswith(magic):
+            return f"an image ({name})"
+    if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
+        return "an image (WebP)"
+    if head.startswith(b"MATLAB"):
+        return "a MATLAB .mat file"
+    if head.startswith(b"glTF"):
+        return "a glTF mesh (.glb)"
+    if head.startswith(b"PK\x03\x04"):
+        try:
+            with zipfile.ZipFile(p) as z:
+                names = z.namelist()
+                pkl = [n for n in names if n == "data.pkl" or n.endswith("/data.pkl")]
+                if not pkl:
+                    if names and all(n.endswith(".npy") for n in names):
+                        return "a NumPy .npz archive (a saved prediction is one: `cmr export` reads it)"
+                    return "a zip archive"
+                info = z.getinfo(pkl[0])
+                if info.file_size > _MAX_PICKLE:
+                    return None
+                data = z.read(pkl[0])
+        except (zipfile.BadZipFile, OSError, RuntimeError, ValueError):
+            return None  # truncated: load_checkpoint says so
+        if b"cmr-checkpoint" not in data:
+            return "a torch file of something else (its content has no 'format': 'cmr-checkpoint')"
+        return None
+    if head[:1] == b"\x80":  # a legacy (non-zip) torch pickle: load_checkpoint reads it
+        return None
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    if "\0" not in text:
+        return "a text file"
+    return None
+
+
+def checkpoint_file(path: str | os.PathLike, flag: str | None = None) -> Path:
+    """The checkpoint file that ``path`` names: the file itself, or in a ``cmr train`` run
+    folder its ``latest.pt``. ``flag`` (e.g. ``--model``, ``$CMR_MODEL``) is named in the
+    errors.
+
+    Raises:
+        CmrError: ``path`` is missing, a folder without ``latest.pt``, or a file that is
+            plainly not a checkpoint (:func:`not_a_checkpoint`: said what it is and what
+            was expected).
+    """
+    p = Path(path)
+    via = f" ({flag})" if flag else ""
+    if p.is_dir():
+        latest = p / "latest.pt"
+        if latest.is_file():
+            return latest
+        raise CmrError(f"is a folder without latest.pt{via}; expected {EXPECTED}", p)
+    if not p.exists():
+        raise CmrError(f"no such checkpoint file{via}; expected {EXPECTED}", p)
+    what = not_a_checkpoint(p)
+    if what is not None:
+        raise CmrError(f"is {what}, not a cmr checkpoint{via}; expected {EXPECTED}", p)
+    return p
 
 
 class LoadedModel(NamedTuple):
@@ -56,13 +147,15 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "auto") -> 
     float32; the optimiser state is not needed.
 
     Raises:
-        CmrError: missing / corrupt / foreign checkpoint, one this cmr cannot build, or one
-            holding a NaN or infinite weight or mesh value (named).
+        CmrError: missing / corrupt / foreign checkpoint (:func:`checkpoint_file`: a run
+            folder gives its ``latest.pt``), one this cmr cannot build, or one holding a
+            NaN or infinite weight or mesh value (named).
     """
     if not isinstance(device, torch.device):
         from ..utils import resolve_device
 
         device = resolve_device(device)
+    path = checkpoint_file(path)
     ck = load_checkpoint(path)
     state = _float32(ck.model)
     # After the cast: a float64 weight past float32's range is infinite too.

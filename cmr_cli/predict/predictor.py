@@ -62,11 +62,14 @@ def default_model_path() -> Path:
 
 def resolve_model_path(model: str | os.PathLike | None) -> Path:
     """``model``, else ``$CMR_MODEL``, else :func:`default_model_path`; a clear error when
-    none exists."""
+    none exists (naming ``$CMR_MODEL`` when that is where the path came from)."""
     if model is not None:
         return Path(model)
     env = os.environ.get(MODEL_ENV)
     if env:
+        if not os.path.exists(env):
+            raise CmrError(f"${MODEL_ENV} names this checkpoint, which does not exist: set ${MODEL_ENV} to a "
+                           "checkpoint written by `cmr train`, unset it for the demo model, or pass --model", env)
         return Path(env)
     p = default_model_path()
     if not p.is_file():
@@ -229,10 +232,12 @@ class Predictor:
             CmrError: missing / corrupt / foreign checkpoint, one this cmr cannot build, or one
                 holding a NaN or infinite weight (named).
         """
-        from ..model.load import load_model
+        from ..model.load import checkpoint_file, load_model
         from ..utils import resolve_device
 
-        path = resolve_model_path(checkpoint)
+        path = checkpoint_file(resolve_model_path(checkpoint),
+                               "--model" if checkpoint is not None else f"${MODEL_ENV}" if os.environ.get(MODEL_ENV)
+                               else None)
         dev = resolve_device(device)
         net, ck = load_model(path, dev)
         if not net.cfg.texture:
