@@ -62,12 +62,12 @@ def check_image_path(path: str | os.PathLike, flag: str = "the output") -> str:
     """The Pillow format ``path``'s extension names (:data:`IMAGE_FORMATS`); a CmrError
     naming ``flag`` and the accepted extensions otherwise, or when ``path`` is a folder."""
     p = Path(path)
+    if p.is_dir():
+        raise CmrError(f"{flag} names a folder; give a file ({_names(IMAGE_FORMATS)})", p)
     fmt = IMAGE_FORMATS.get(p.suffix.lower())
     if fmt is None:
         raise CmrError(f"{flag} writes a picture; {p.suffix or 'no extension'!s} is not one: use "
                        + _names(IMAGE_FORMATS), p)
-    if p.is_dir():
-        raise CmrError(f"{flag} names a folder; give a file ({_names(IMAGE_FORMATS)})", p)
     return fmt
 
 
@@ -150,6 +150,8 @@ def check_animation_path(path: str | os.PathLike, flag: str = "--turntable") -> 
     :func:`animation_extensions`); a CmrError naming ``flag`` and the accepted extensions
     otherwise, or when ``path`` is a folder."""
     p = Path(path)
+    if p.is_dir():
+        raise CmrError(f"{flag} names a folder; give a file (.gif or .webp)", p)
     ext = p.suffix.lower()
     if ext == ".mp4":
         if not _h264_available():
@@ -159,8 +161,6 @@ def check_animation_path(path: str | os.PathLike, flag: str = "--turntable") -> 
         raise CmrError(f"{flag} writes an animation; {p.suffix or 'no extension'!s} is not one: use "
                        + _names(animation_extensions(probe_mp4=False)) + " (.mp4 where an H.264 encoder is "
                        "installed)", p)
-    if p.is_dir():
-        raise CmrError(f"{flag} names a folder; give a file (.gif or .webp)", p)
     return ext
 
 
