@@ -162,9 +162,7 @@ def test_ctrl_c_mid_folder_leaves_only_complete_files(tmp_path, model):
     p = _start(["predict", src, "-o", out, "--model", model, "--batch-size", "2"])
     t0 = time.monotonic()
     while p.poll() is None and time.monotonic() - t0 < 240:
-        # Complete files only: a temporary ".im002.glb.*.tmp.glb" also ends with .glb.
-        if out.is_dir() and len([q for q in out.iterdir() if q.name.endswith(".glb")
-                                 and not q.name.startswith(".")]) >= 3:
+        if out.is_dir() and len([q for q in out.iterdir() if q.name.endswith(".glb")]) >= 3:
             break
         time.sleep(0.01)
     assert p.poll() is None, f"ended before it could be interrupted: {p.communicate()}"

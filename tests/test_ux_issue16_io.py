@@ -1,5 +1,11 @@
-"""What a new user trips on (issue 16, items 1, 2, 4, 5, 6 and 7): exit codes, badly framed
-inputs, outputs cmr wrote, output formats by extension, folder inputs, checkpoint errors.
+"""What a new user trips on (issue 16, items 1, 2, 4, 5, 6 and 7; items 3 and 8-12 are in
+test_ux_issue16.py): exit codes, badly framed inputs, outputs cmr wrote, output formats by
+extension, folder inputs, checkpoint errors.
+
+Each test runs the command line (``cmr_cli.cli.main``) on the tiny model of test_predict.py
+and asserts the exit status, the one line said (naming the file or flag), and the files
+written (their format by magic bytes).
+"""
 
 Each test runs the command line (``cmr_cli.cli.main``) on the tiny model of test_predict.py
 and asserts the exit status, the one line said (naming the file or flag), and the files
