@@ -407,7 +407,7 @@ def test_bad_input_is_one_line_and_exit_1(tmp_path, assets, capsys, monkeypatch)
     _huge_png(tmp_path / "bomb.png", 20000, 20000)
     assert main(["predict", str(tmp_path / "bomb.png"), "-o", str(tmp_path / "x.glb")] + ck) == 1
     _one_line_error(capsys, "bomb.png", "too large")
-    assert main(["predict", a, "-o", str(tmp_path / "x.glb"), "--bbox", "10,10,200,40"] + ck) == 1
+    assert main(["predict", a, "-o", str(tmp_path / "x.glb"), "--bbox", "100,10,200,40"] + ck) == 1  # wholly outside
     _one_line_error(capsys, "outside the image", "70 x 50")
     assert main(["predict", a, "-o", str(tmp_path / "x.glb"), "--bbox", "10,10,5"] + ck) == 1
     _one_line_error(capsys, "--bbox")

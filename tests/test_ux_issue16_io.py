@@ -7,11 +7,6 @@ and asserts the exit status, the one line said (naming the file or flag), and th
 written (their format by magic bytes).
 """
 
-Each test runs the command line (``cmr_cli.cli.main``) on the tiny model of test_predict.py
-and asserts the exit status, the one line said (naming the file or flag), and the files
-written (their format by magic bytes).
-"""
-
 from __future__ import annotations
 
 import json
@@ -113,6 +108,13 @@ def test_tiny_images_and_boxes_are_refused(tmp_path, model, photo, capsys):
     assert main(["predict", str(photo), "--mask", str(tmp_path / "m.png"), "-o", str(tmp_path / "m.glb"),
                  "--model", str(model)]) == 1
     _one_error(capsys, "m.png", "20 x 4")
+
+
+def test_a_partly_outside_box_is_clipped_and_said_once(tmp_path, model, photo, capsys):
+    assert main(["predict", str(photo), "--bbox", "10,10,200,50", "-o", str(tmp_path / "c.glb"), "--model",
+                 str(model)]) == 0
+    err = _lines(capsys.readouterr().err)
+    assert len(err) == 1 and "clipped to 10,10,63,50" in err[0], err
 
 
 def test_small_box_warns_that_it_is_enlarged():

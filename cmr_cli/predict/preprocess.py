@@ -42,7 +42,7 @@ from ..data.images import MAX_PIXELS, load_image, load_mask
 from ..errors import CmrError, DataError
 
 __all__ = ["PADDING", "MIN_SIDE", "MAX_ASPECT", "MIN_FILL", "CropBox", "InputCrop", "parse_bbox", "bbox_from_mask",
-           "choose_box", "framing_warning", "crop_square", "prepare_image"]
+           "object_box", "choose_box", "square_box", "framing_warning", "crop_square", "prepare_image"]
 
 PADDING = 0.05
 """Growth of a given bbox per side, as a fraction of its size (the release's)."""
@@ -118,13 +118,24 @@ def parse_bbox(text: str) -> np.ndarray:
     return vals
 
 
-def check_bbox(bbox0: np.ndarray, width: int, height: int, path=None) -> None:
-    """Refuse a box that leaves the ``width x height`` image (one pixel of slack for
-    boxes written with exclusive ends)."""
+def check_bbox(bbox0: np.ndarray, width: int, height: int, path=None) -> np.ndarray:
+    """The box clipped to the ``width x height`` image (one pixel of slack for boxes
+    written with exclusive ends): a box wholly outside is refused, one partly outside is
+    clipped, with a one-line warning that says so."""
     x1, y1, x2, y2 = (float(v) for v in bbox0)
+    where = (f"the image, which is {width} x {height} pixels (0-indexed: x in 0..{width - 1}, "
+             f"y in 0..{height - 1})")
+    if x2 < 0 or y2 < 0 or x1 > width - 1 or y1 > height - 1:
+        raise CmrError(f"--bbox {x1:g},{y1:g},{x2:g},{y2:g} is wholly outside {where}", path)
     if x1 < -0.5 or y1 < -0.5 or x2 > width or y2 > height:
-        raise CmrError(f"--bbox {x1:g},{y1:g},{x2:g},{y2:g} is outside the image, which is {width} x {height} "
-                       f"pixels (0-indexed: x in 0..{width - 1}, y in 0..{height - 1})", path)
+        c = np.clip(np.array([x1, y1, x2, y2]), 0.0, [width - 1.0, height - 1.0, width - 1.0, height - 1.0])
+        from ..ui import err_console, styled
+
+        err_console.print(styled(("warning:", "bold yellow"), f" {'' if path is None else str(path) + ': '}--bbox "
+                                 f"{x1:g},{y1:g},{x2:g},{y2:g} reaches outside {where}; clipped to "
+                                 f"{c[0]:g},{c[1]:g},{c[2]:g},{c[3]:g}"), soft_wrap=True)
+        return c
+    return np.array([x1, y1, x2, y2], np.float64)
 
 
 def bbox_from_mask(mask: np.ndarray, path=None) -> np.ndarray:
@@ -146,15 +157,20 @@ def object_box(width: int, height: int, bbox0: np.ndarray | None = None, mask: n
                            mask_path)
         return bbox_from_mask(mask, mask_path), "mask"
     if bbox0 is not None:
-        check_bbox(bbox0, width, height, image_path)
-        return np.asarray(bbox0, np.float64), "bbox"
+        return check_bbox(bbox0, width, height, image_path), "bbox"  # clipped (and said so) when partly outside
     return np.array([0.0, 0.0, width - 1.0, height - 1.0]), "image"
 
 
 def choose_box(width: int, height: int, bbox0: np.ndarray | None = None, mask: np.ndarray | None = None,
                padding: float = PADDING, image_path=None, mask_path=None) -> CropBox:
     """The square crop box for a ``width x height`` image (see the module doc)."""
-    b, src = object_box(width, height, bbox0, mask, image_path, mask_path)
+    return square_box(*object_box(width, height, bbox0, mask, image_path, mask_path), padding)
+
+
+def square_box(b: np.ndarray, src: str, padding: float = PADDING) -> CropBox:
+    """The square crop box around the object's box ``b`` (``(4,)`` 0-indexed inclusive,
+    from :func:`object_box` with its source ``src``): each side grown by ``padding`` of the
+    box size (none for the whole image), made square around its centre."""
     if src == "image":
         padding = 0.0
     x1, y1, x2, y2 = b
@@ -345,7 +361,7 @@ def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray |
     b, src = object_box(W, H, bbox, m, image_path=path, mask_path=mask_path)
     bw, bh = b[2] - b[0] + 1.0, b[3] - b[1] + 1.0
     check_min_size(bw, bh, source or src, mask_path if src == "mask" and mask_path else path)
-    box = choose_box(W, H, bbox, m, image_path=path, mask_path=mask_path)
+    box = square_box(b, src)
     warning = framing_warning(bw, bh, box, crop_size, source)
     k = _draft_factor(path, box.size, max(crop_size, view_size or 0, detail_size or 0))
     img = None
