@@ -41,8 +41,9 @@ def predict(
     images: List[Path] = typer.Argument(..., metavar="IMAGE...", help="Image files or folders of images."),
     output: Path = typer.Option(..., "-o", "--output", parser=_keep_slash, metavar="PATH",
                                 help="Output file (.glb, .obj with .mtl and .png, .ply, or .npz: the prediction); "
-                                     "with several images, a folder."),
-    model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint (default: $CMR_MODEL, else "
+                                     "with several images, a folder (with one, end it with / for a folder)."),
+    model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint, or a run folder (its latest.pt) "
+                                                               "(default: $CMR_MODEL, else "
                                                                "models/synth-birds-cpu.pt)."),
     bbox: Optional[str] = typer.Option(None, "--bbox", help="x1,y1,x2,y2: the object's box, 0-indexed inclusive "
                                                             "pixels (one image only)."),
