@@ -40,9 +40,19 @@ def test_train_then_evaluate(folder, tmp_path, capsys):
                  "--max-3d", "2", "--device", "cpu"]) == 0
     res = json.loads(js.read_text())
     assert res["num_images"] == 4 and "full/pred" in res["grid"] and "shape3d" in res and "rotation" in res
-    assert png.stat().st_size > 1000
+    assert png.stat().st_size > 1000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     out = capsys.readouterr().out
     assert "mask IoU" in out and "voxel IoU" in out
+    # --plot writes the format its extension names, and refuses others before any work
+    jpg = tmp_path / "e.jpg"
+    assert main(["evaluate", str(run / "latest.pt"), str(folder), "--plot", str(jpg), "--max-3d", "0",
+                 "--device", "cpu"]) == 0
+    assert jpg.read_bytes()[:3] == b"\xff\xd8\xff"
+    capsys.readouterr()
+    assert main(["evaluate", str(run / "latest.pt"), str(folder), "--plot", str(tmp_path / "e.bmp"),
+                 "--device", "cpu"]) == 1
+    err = capsys.readouterr().err
+    assert "--plot" in err and ".png" in err and not (tmp_path / "e.bmp").exists()
 
 
 def test_bad_input(folder, tmp_path, capsys):

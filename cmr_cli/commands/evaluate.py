@@ -64,7 +64,7 @@ def evaluate_command(
                                                            "rows)."),
     split: str = typer.Option("test", "--split", help="Split of the collection folder to score."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the figures to this JSON file."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Write the IoU-threshold curve to this PNG."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write the IoU-threshold curve to this picture (.png, .jpg or .webp)."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
     batch_size: int = typer.Option(16, "--batch-size", help="Images per batch."),
     mask_size: int = typer.Option(256, "--mask-size", help="Silhouette size for the IoU (the release's 256; "
@@ -81,6 +81,10 @@ def evaluate_command(
     from ..model.load import checkpoint_file
 
     checkpoint = checkpoint_file(checkpoint)  # a run folder gives its latest.pt; says what a wrong file is
+    if plot is not None:
+        from ..export.images import check_image_path
+
+        check_image_path(plot, "--plot")  # before any work: .png, .jpg or .webp
     files = resolve_files(collection, split, annotations, images, sfm, None, None, False, False)
     if max_3d == 0:
         files.gt_dir = None

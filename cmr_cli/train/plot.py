@@ -13,7 +13,6 @@ from typing import Sequence
 
 import numpy as np
 
-from ..utils import atomic_path
 
 __all__ = ["plot_curves", "STYLES"]
 
@@ -100,5 +99,6 @@ def plot_curves(path: str | os.PathLike, x: Sequence[float], curves: dict[str, S
         _dashed(d, [(lx, ly + 6), (lx + 40, ly + 6)], c, pattern, width)
         _marker(d, lx + 20, ly + 6, marker, c)
         d.text((lx + 48, ly), label, fill="black")
-    with atomic_path(path) as tmp:
-        img.save(tmp, format="PNG")
+    from ..export.images import save_image
+
+    save_image(img, path, "--plot", "IoU-threshold curve")  # the format the extension names
