@@ -22,7 +22,7 @@ def synth(
 ):
     """Write an annotated synthetic collection (CUB layout) with 3D ground truth: birds by default."""
     from ..synth import check_args, generate
-    from ..ui import console, progress
+    from ..ui import console, plural, progress
 
     cat = check_args(out, n_train, n_test, image_size, workers, force, fmt, seed, category)   # before the bar
     total = n_train + n_test
@@ -37,9 +37,9 @@ def synth(
     rate = total / max(summary.seconds, 1e-9)
     console.print(f"wrote {summary.counts['train']} train + {summary.counts['test']} test {cat.noun} images "
                   f"({image_size} px, seed {seed}) to {summary.out} in {summary.seconds:.1f} s "
-                  f"({rate:.1f} images/s, {workers} workers)", highlight=False)
+                  f"({rate:.1f} images/s, {plural(workers, 'worker')})", highlight=False)
     console.print(f"  {summary.mean_visible:.1f} visible keypoints per image on average, "
-                  f"{summary.truncated} {cat.noun}s cut by the border", highlight=False)
+                  f"{plural(summary.truncated, cat.noun)} cut by the border", highlight=False)
     console.print(f"  annotations: {summary.out / 'train.mat'}, {summary.out / 'test.mat'}; "
                   f"ground truth: {summary.out / 'gt'}; look at {summary.out / 'preview.png'}",
                   highlight=False)
