@@ -73,8 +73,10 @@ def _files(d):
 
 
 def _opts(**kw):
+    # The paper's quaternion camera head: several tests here reach into its parameters
+    # (tests/test_camera_head.py and test_camera_learning.py cover the cpu preset's anchors).
     base = dict(epochs=2, batch_size=8, vis_every=1, save_every=1, log_every=1, image_size=48, mask_size=48,
-                tex_render_size=48, uv_height=16, uv_width=32, tex_upconv=2, tex_channels=16)
+                tex_render_size=48, uv_height=16, uv_width=32, tex_upconv=2, tex_channels=16, camera_head="quat")
     base.update(kw)
     return preset_options("cpu", **base)
 
@@ -84,7 +86,7 @@ def _model_and_batch(collection, seed=None, **opts):
     ``seed`` seeds the network's initialisation."""
     from cmr_cli.data.dataset import CropSettings, collate_crops
     from cmr_cli.train.data import load_meanshape_topology, load_training_data
-    from cmr_cli.train.loop import build_model
+    from cmr_cli.train.loop import build_model, fit_camera_anchors
 
     f = _files(collection)
     data = load_training_data(f)
@@ -93,6 +95,8 @@ def _model_and_batch(collection, seed=None, **opts):
     if seed is not None:
         torch.manual_seed(seed)
     net = build_model(o, topo, data.spec.num_keypoints)
+    if o.camera_head == "anchors":  # as a new run fits them
+        fit_camera_anchors(net, np.asarray(data.sfm.rot)[data.indices], seed=o.seed)
     ds = data.crops(f.images, CropSettings(48))
     return topo, o, net, collate_crops([ds[i] for i in range(4)])
 

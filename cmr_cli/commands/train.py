@@ -12,7 +12,7 @@ from ..errors import CmrError
 
 __all__ = ["train_command", "register"]
 
-_PRESET_HELP = ("cpu: 64 px crops, batch 16, Adam 1e-3 with a cosine decay, 60 epochs or 55 minutes, 32 x 64 UV "
+_PRESET_HELP = ("cpu: 64 px crops, batch 16, Adam 1e-3 with a cosine decay, 55 minutes whatever the collection's size (1,000 epochs at most), anchors camera head, 32 x 64 UV "
                 "texture, 64 px renders - sized for a 2-core machine; paper: the release's 256 px, batch 16, Adam 1e-4, 500 epochs, 128 x 256 UV.")
 
 
@@ -75,7 +75,7 @@ def train_command(
     meanshape: Optional[Path] = typer.Option(None, "--meanshape", help="Mean shape from `cmr init-meanshape`."),
     category: Optional[str] = typer.Option(None, "--category", help="cub | aeroplane | car | SPEC.json."),
     preset: str = typer.Option("cpu", "--preset", help=_PRESET_HELP),
-    epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs (default: cpu 60, paper 500)."),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs (default: cpu 1000, ended first by its 55-minute budget; paper 500)."),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Batch size (default: 16)."),
     image_size: Optional[int] = typer.Option(None, "--image-size", help="Crop size in pixels (default: cpu 64, paper 256)."),
     lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (default: cpu 1e-3, paper 1e-4)."),
@@ -95,7 +95,7 @@ def train_command(
                                                      "the predicted camera also fitted through the keypoint "
                                                      "and mask terms with the shape held fixed)."),
     camera_head: Optional[str] = typer.Option(None, "--camera-head",
-                                              help="Rotation of the camera head: quat (the paper's), 6d "
+                                              help="Rotation of the camera head (default: cpu anchors, paper quat): quat (the paper's), 6d "
                                                    "(continuous 6-D, geodesic loss) or anchors (scores over "
                                                    "anchor rotations fitted to the SfM cameras, plus a "
                                                    "residual each)."),
@@ -126,14 +126,14 @@ def train_command(
                                                      "(default: cpu 55, paper none)."),
     num_workers: Optional[int] = typer.Option(None, "--num-workers", help="DataLoader worker processes (default: 0)."),
     amp: bool = typer.Option(False, "--amp", help="Mixed precision for the network (CUDA only)."),
-    val_every: Optional[int] = typer.Option(None, "--val-every", help="Validate every N epochs, and after the last (default: cpu 5, paper 10)."),
+    val_every: Optional[int] = typer.Option(None, "--val-every", help="Validate every N epochs, and after the last (default: 10)."),
     val_max_images: Optional[int] = typer.Option(None, "--val-max-images", help="Validation images (default: 200)."),
-    vis_every: Optional[int] = typer.Option(None, "--vis-every", help="Write a vis/ grid every N epochs, and after the first and the last (default: cpu 5, paper 10)."),
+    vis_every: Optional[int] = typer.Option(None, "--vis-every", help="Write a vis/ grid every N epochs, and after the first and the last (default: 10)."),
     save_every: Optional[int] = typer.Option(None, "--save-every", help="Keep epoch_NNNN.pt every N epochs and after the last; 0: keep "
                                                       "none, only latest.pt. A checkpoint (weights and optimiser "
                                                       "state) is about 170 MB with the cpu preset; an epoch file "
                                                       "equal to latest.pt is a hard link to it, so it takes no more "
-                                                      "space until latest.pt moves on (default: cpu 10, paper 20)."),
+                                                      "space until latest.pt moves on (default: cpu 0, paper 20)."),
     checkpoint_minutes: Optional[float] = typer.Option(None, "--checkpoint-minutes",
                                                        help="Also refresh latest.pt every N minutes (default: 10)."),
     checkpoint_every_steps: Optional[int] = typer.Option(None, "--checkpoint-every-steps",

@@ -19,7 +19,7 @@ the camera term of the objective (:func:`camera_head_loss`):
     axes are assumed); the head scores every anchor and predicts a small residual rotation
     for each. The camera is the best-scoring anchor times its residual. Taught by a
     cross-entropy against a soft target over the anchors (a Gaussian of the geodesic
-    distance to the SfM rotation) plus the geodesic angle of the nearest anchor's
+    distance to the SfM rotation; as a KL divergence, so 0 at a perfect score) plus the geodesic angle of the nearest anchor's
     hypothesis. A front/back ambiguity stays two modes of the scores instead of being
     averaged into a rotation between them, which is what regression does.
 
@@ -283,7 +283,8 @@ class CameraLoss(NamedTuple):
         total: scalar, ``rot + cls + st``.
         rot: scalar, the rotation part (release: ``1 - |<q, q_sfm>|``; ``6d`` / ``anchors``:
             mean geodesic angle in radians, for ``anchors`` of the nearest anchor's hypothesis).
-        cls: scalar, the anchor cross-entropy (0 for the other heads).
+        cls: scalar, the anchor classification term (0 for the other heads): the KL
+            divergence from the soft target to the scores' softmax.
         st: scalar, squared error of ``[s, tx, ty]``.
     """
 
@@ -310,7 +311,9 @@ def camera_head_loss(out: CameraHeadOutput, cam_gt: Tensor) -> CameraLoss:
         ang = 2.0 * torch.acos((q_gt.detach() @ anchors.T).abs().clamp(max=1.0))  # (B, K)
         sigma = out.anchor_sigma.to(q_gt.dtype)
         target = torch.softmax(-(ang / sigma) ** 2 / 2.0, dim=1)
-        cls = -(target * F.log_softmax(out.logits, dim=1)).sum(1).mean()
+        # KL(target || softmax): the cross-entropy less the target's own entropy, so 0 when
+        # the scores match the target (same gradient as the cross-entropy)
+        cls = (target * (torch.log(target.clamp_min(1e-30)) - F.log_softmax(out.logits, dim=1))).sum(1).mean()
         near = ang.argmin(dim=1)
         hq = out.hyp_quats[torch.arange(q_gt.shape[0], device=q_gt.device), near]
         rot = geodesic_loss(hq, q_gt)

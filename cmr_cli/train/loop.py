@@ -51,7 +51,7 @@ from ..render import RasterRenderer, Renderer
 from .objective import Objective
 from .options import TrainOptions, lr_factor
 from .rundir import RUN_FILES, MetricsLog, check_run_dir, clear_run, remove_stale_temp_files, truncate_metrics
-from .step import StepOutcome, build_model, epoch_batches, make_optimizer, train_step  # noqa: F401 (re-exported)
+from .step import StepOutcome, build_model, epoch_batches, fit_camera_anchors, make_optimizer, train_step  # noqa: F401 (re-exported)
 
 __all__ = ["TrainData", "load_training_data", "load_meanshape_topology", "build_model", "make_optimizer",
            "StepOutcome",
@@ -199,14 +199,9 @@ class Trainer:
 
     def fit_camera_anchors(self) -> None:
         """A new run's ``anchors`` camera head: anchors fitted to the training images' SfM
-        rotations and their mirror images (:func:`cmr_cli.model.camera_head.fit_anchors`)."""
-        from ..camera import rotmat_to_quat
-        from ..model import fit_anchors
-
+        rotations and their mirror images (:func:`cmr_cli.train.step.fit_camera_anchors`)."""
         opts = self.opts
-        rot = torch.from_numpy(np.asarray(self.data.sfm.rot, np.float64)[self.data.indices])
-        anchors = fit_anchors(rotmat_to_quat(rot), opts.num_anchors, seed=opts.seed)
-        self.net.cam_predictor.set_anchors(anchors)
+        anchors = fit_camera_anchors(self.net, np.asarray(self.data.sfm.rot)[self.data.indices], seed=opts.seed)
         self.say(f"camera: {opts.num_anchors} anchor rotations from the training SfM cameras and their mirror "
                  f"images (spacing {math.degrees(anchors.sigma):.0f} deg)")
 

@@ -15,10 +15,17 @@ logit by about the learning rate per step, and a row must gain ~log(V) = 6.5 on 
 to become peaked, which takes the release ~10^4 steps; the cpu preset runs only a few
 thousand steps in all.
 
-The cpu preset also stops after 55 minutes of training (``max_minutes``) whatever the
-collection size; its cosine schedule is timed to end there. On a collection of a few
-thousand images the budget, not the 60 epochs, usually ends the run on the project's
-machine (the training pace is in benchmarks/README.md).
+The cpu preset is bounded by time, not epochs: it trains for 55 minutes (``max_minutes``;
+1,000 epochs at most), whatever the collection's size, and its cosine schedule is timed to
+end there. Because the number of epochs then follows the collection's size, it keeps only
+``latest.pt`` (``save_every`` 0; refreshed every epoch and every ``checkpoint_minutes``) and
+validates and draws its grid every 10 epochs.
+
+Its camera head is ``anchors`` (:mod:`cmr_cli.model.camera_head`): scores over rotations
+fitted to the SfM cameras plus a residual each. With the camera term alone on synthetic
+birds it fitted the SfM cameras to a 19 degree median after 1,000 steps where the paper's
+quaternion head stayed at 38-52 degrees (docs/learning.md). The paper preset keeps the
+paper's quaternion head.
 
 Every field can be overridden on the command line; the resolved options are stored in
 the checkpoint and in ``RUN_DIR/options.json``.
@@ -43,7 +50,7 @@ class TrainOptions:
     preset: str = "cpu"
     image_size: int = 64
     batch_size: int = 16
-    epochs: int = 60
+    epochs: int = 1000
     lr: float = 1e-3
     lr_schedule: str = "cosine"
     warmup: float = 0.03
@@ -64,7 +71,7 @@ class TrainOptions:
     faces_per_pixel: int = 4
     sigma: float = 1e-4
     render_camera: str = "sfm"
-    camera_head: str = "quat"
+    camera_head: str = "anchors"
     num_anchors: int = 32
     texture_loss: str = "l1-ssim"
     texture: bool = True
@@ -74,9 +81,9 @@ class TrainOptions:
     jitter: float = 0.05
     flip_prob: float = 0.5
     num_workers: int = 0
-    save_every: int = 10
-    vis_every: int = 5
-    val_every: int = 5
+    save_every: int = 0
+    vis_every: int = 10
+    val_every: int = 10
     val_max_images: int = 200
     log_every: int = 10
     checkpoint_minutes: float = 10.0
@@ -137,6 +144,7 @@ class TrainOptions:
         d = dict(d)
         d.setdefault("lr_schedule", "constant")  # runs written before schedules existed
         d.setdefault("max_minutes", None)
+        d.setdefault("camera_head", "quat")  # runs written before the camera heads existed
         return TrainOptions(**{k: v for k, v in d.items() if k in names})
 
     def model_config(self, num_keypoints: int):
@@ -174,7 +182,7 @@ PRESETS: dict[str, dict] = {
     "cpu": {},
     "paper": dict(image_size=256, batch_size=16, epochs=500, max_minutes=None, lr=1e-4, lr_schedule="constant", vert2kp_lr_mult=1.0, uv_height=128, uv_width=256, tex_upconv=5,
                   tex_channels=256, tex_fc_layers=2, tex_convs=2, mask_size=256, tex_render_size=256,
-                  faces_per_pixel=8, save_every=20, vis_every=10, val_every=10),
+                  faces_per_pixel=8, save_every=20, vis_every=10, val_every=10, camera_head="quat"),
 }
 
 

@@ -11,6 +11,7 @@ import math
 import time
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from ..model import CMRNet, MeshTopology, ModelOutput
@@ -119,6 +120,21 @@ def _all_finite(tensors: list) -> bool:
         if bool(found.item()):
             return False
     return True
+
+
+def fit_camera_anchors(net: CMRNet, sfm_rot, seed: int = 0):
+    """Fit an ``anchors`` camera head's anchors to training rotations ``sfm_rot (N, 3, 3)``
+    (the SfM cameras of the training images; their mirror images are added) and install
+    them (:func:`cmr_cli.model.camera_head.fit_anchors`). Returns the
+    :class:`~cmr_cli.model.camera_head.AnchorSet`."""
+    from ..camera import rotmat_to_quat
+    from ..model import fit_anchors
+
+    head = net.cam_predictor
+    anchors = fit_anchors(rotmat_to_quat(torch.as_tensor(np.asarray(sfm_rot, np.float64))), head.num_anchors,
+                          seed=seed)
+    head.set_anchors(anchors)
+    return anchors
 
 
 def make_optimizer(net: CMRNet, opts: TrainOptions, fused: bool | None = None) -> torch.optim.Optimizer:
