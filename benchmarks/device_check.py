@@ -396,7 +396,7 @@ def part_encoder(p: Part, plan: Plan, ctx: dict) -> None:
     x = torch.rand(B, 3, S, S, device=dev)
     torch.manual_seed(0)
     trunk = ResNet18Trunk().to(dev).train()
-    net = CMRNet(ModelConfig(**plan.model), MeshTopology.from_any(symmetric_icosphere(3), 3)).to(dev).train()
+    net = CMRNet(ModelConfig(**plan.model), MeshTopology.from_symmetric_mesh(symmetric_icosphere(3), 3)).to(dev).train()
 
     def fwd_bwd(module, amp):
         def f():

@@ -26,9 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cmr_cli.camera import quat_flip, quat_to_rotmat, rotation_error_deg  # noqa: E402
 from cmr_cli.data.dataset import CropDataset, collate_crops  # noqa: E402
-from cmr_cli.train.evaluation import load_model  # noqa: E402
+from cmr_cli.model.load import load_model  # noqa: E402
 from cmr_cli.train.files import resolve_files  # noqa: E402
-from cmr_cli.train.loop import load_training_data  # noqa: E402
+from cmr_cli.train.data import load_training_data  # noqa: E402
 
 
 def split_errors(net, files, max_images: int, batch: int = 32) -> tuple[np.ndarray, np.ndarray]:

@@ -197,7 +197,7 @@ def _model_pass(device, dtype, cfg_kw, state=None):
     from cmr_cli.model import CMRNet, MeshTopology, ModelConfig
 
     torch.manual_seed(0)
-    net = CMRNet(ModelConfig(**cfg_kw), MeshTopology.from_any(symmetric_icosphere(2), 2))
+    net = CMRNet(ModelConfig(**cfg_kw), MeshTopology.from_symmetric_mesh(symmetric_icosphere(2), 2))
     if state is not None:
         net.load_state_dict(state)
     state = {k: v.clone() for k, v in net.state_dict().items()}
@@ -239,7 +239,7 @@ def test_checkpoint_from_the_device_loads_on_the_cpu(tmp_path):
     from cmr_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
     from cmr_cli.model import CMRNet, MeshTopology, ModelConfig
 
-    topo = MeshTopology.from_any(symmetric_icosphere(1), 1)
+    topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(1), 1)
     net = CMRNet(ModelConfig(image_size=48, uv_height=8, uv_width=16, num_keypoints=3, tex_upconv=1,
                              tex_channels=8, tex_fc_layers=1, tex_convs=1), topo).to(dev())
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
