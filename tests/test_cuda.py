@@ -83,7 +83,8 @@ def _scene(dtype, level=3, batch=3, seed=0):
 
 def _render_all(pv, faces, uvs, tex, size, chunk_size, device):
     """Outputs and input gradients of the renderer's four paths on ``device`` (CPU copies)."""
-    from cmr_cli.render import RasterSettings, rasterize, render_silhouette, render_textured, soft_silhouette
+    from cmr_cli.render import (RasterSettings, ShadingSettings, rasterize, render_silhouette, render_textured,
+                                soft_silhouette)
 
     s = RasterSettings(size, faces_per_pixel=4, chunk_size=chunk_size)
     v = pv.to(device).requires_grad_(True)
@@ -94,7 +95,7 @@ def _render_all(pv, faces, uvs, tex, size, chunk_size, device):
     sil = render_silhouette(v, f, s)
     frags = rasterize(v, f, s)
     soft = soft_silhouette(frags, s.sigma)
-    r = render_textured(v, f, uv, t, s, shading="lambert")
+    r = render_textured(v, f, uv, t, s, shading=ShadingSettings("lambert"))
     out.update(sil=sil, soft=soft, image=r.image, alpha=r.alpha, depth=r.depth, normals=r.normals,
                hard=(frags.pix_to_face[..., 0] >= 0).to(pv.dtype))
     w = {k: torch.rand(x.shape, generator=g, dtype=torch.float64).to(device=device, dtype=x.dtype)
