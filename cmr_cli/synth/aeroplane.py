@@ -32,8 +32,9 @@ keypoints best (its ``posture``), as birds are.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from functools import lru_cache
+from typing import ClassVar
 
 import numpy as np
 
@@ -63,7 +64,7 @@ AROUND = 16
 
 
 @dataclass(frozen=True)
-class AeroShape:
+class AeroShape(L.ShapeParams):
     """Shape parameters (design units, fuselage length about 1; angles in degrees)."""
 
     kind: float = 0.0            # index into KINDS
@@ -100,20 +101,7 @@ class AeroShape:
     biplane: float = 0.0
     gear: float = 0.0            # 1: landing gear down
 
-    @staticmethod
-    def template() -> "AeroShape":
-        return AeroShape()
-
-    @staticmethod
-    def field_names() -> tuple[str, ...]:
-        return tuple(f.name for f in fields(AeroShape))
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
-    @property
-    def kind_name(self) -> str:
-        return KINDS[int(self.kind)]
+    KIND_NAMES: ClassVar[tuple[str, ...]] = KINDS
 
     @staticmethod
     def sample(rng: np.random.Generator) -> "AeroShape":

@@ -27,8 +27,9 @@ largest pairwise distance 2, and each car is turned about X to fit them best (``
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from functools import lru_cache
+from typing import ClassVar
 
 import numpy as np
 
@@ -49,7 +50,7 @@ _CAB_N = 16
 
 
 @dataclass(frozen=True)
-class CarShape:
+class CarShape(L.ShapeParams):
     """Shape parameters (design units: length about 1, heights above the ground)."""
 
     kind: float = 0.0
@@ -72,20 +73,7 @@ class CarShape:
     wheel_w: float = 0.055
     bed: float = 0.0              # pickup's open bed
 
-    @staticmethod
-    def template() -> "CarShape":
-        return CarShape()
-
-    @staticmethod
-    def field_names() -> tuple[str, ...]:
-        return tuple(f.name for f in fields(CarShape))
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
-    @property
-    def kind_name(self) -> str:
-        return KINDS[int(self.kind)]
+    KIND_NAMES: ClassVar[tuple[str, ...]] = KINDS
 
     @staticmethod
     def sample(rng: np.random.Generator) -> "CarShape":

@@ -26,8 +26,9 @@ speck is never seen.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from functools import lru_cache
+from typing import ClassVar
 
 import numpy as np
 
@@ -253,3 +254,26 @@ def finish(asm: Assembly, kp_design: np.ndarray, shape, frame: tuple[np.ndarray,
             kc = kc @ posture.T
     vc = exact.astype(np.float32).astype(np.float64)
     return Instance(vc, asm.faces, asm.face_part, asm.local, kc, shape, RayCaster(vc, asm.faces), posture, k)
+
+
+class ShapeParams:
+    """The methods a category's frozen shape-parameter dataclass shares: the template
+    (all defaults), the field names, the parameters as a dict, and the kind's name from the
+    subclass's ``KIND_NAMES`` (a class attribute, not a field) and its ``kind`` field."""
+
+    KIND_NAMES: ClassVar[tuple[str, ...]] = ()
+
+    @classmethod
+    def template(cls):
+        return cls()
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @property
+    def kind_name(self) -> str:
+        return self.KIND_NAMES[int(self.kind)]
