@@ -23,6 +23,9 @@ term                weight  definition
 ``vert2kp``         0.16    mean row entropy of the keypoint assignment
 ``tex``             0.5     texture distance of the GT-masked images
 ``tex_dt``          0.5     mean distance-transform barrier sampled at the flow
+``mask_chamfer``    0       (not in the release) 2D chamfer between the true mask's
+                            outline and the projected vertices
+                            (:func:`mask_chamfer_loss`)
 ==================  ======  =====================================================
 """
 
@@ -32,7 +35,7 @@ import math
 import os
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Mapping
+from typing import Mapping, NamedTuple
 
 import numpy as np
 import torch
@@ -46,15 +49,16 @@ from .mesh import Laplacian, smoothness_energy
 __all__ = ["LossWeights", "TERMS", "keypoint_loss", "mask_loss", "camera_loss", "deform_loss",
            "smoothness_loss", "vert2kp_entropy", "ssim", "ms_ssim", "l1_ssim_loss", "PerceptualLoss",
            "make_texture_loss", "texture_loss", "dt_barrier", "dt_barrier_batch", "texture_dt_loss",
-           "weighted_total", "TEXTURE_LOSSES"]
+           "weighted_total", "TEXTURE_LOSSES", "mask_outline", "mask_chamfer_loss"]
 
-TERMS = ("kp", "mask", "cam", "deform", "smooth", "vert2kp", "tex", "tex_dt")
+TERMS = ("kp", "mask", "cam", "deform", "smooth", "vert2kp", "tex", "tex_dt", "mask_chamfer")
 TEXTURE_LOSSES = ("perceptual", "l1-ssim")
 
 
 @dataclass
 class LossWeights:
-    """Weights of the eight terms; defaults are the release's."""
+    """Weights of the terms; defaults are the release's (``mask_chamfer``, not in the
+    release, is off)."""
 
     kp: float = 30.0
     mask: float = 2.0
@@ -64,6 +68,7 @@ class LossWeights:
     vert2kp: float = 0.16
     tex: float = 0.5
     tex_dt: float = 0.5
+    mask_chamfer: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -115,6 +120,86 @@ def mask_loss(mask_pred: Tensor, mask_gt: Tensor) -> Tensor:
     if mask_pred.shape != mask_gt.shape:
         raise ValueError(f"mask shapes differ: {tuple(mask_pred.shape)} vs {tuple(mask_gt.shape)}")
     return F.mse_loss(mask_pred, mask_gt.to(mask_pred.dtype))
+
+
+class MaskOutline(NamedTuple):
+    """The outline pixels of a batch of masks, padded to one length.
+
+    Attributes:
+        points: ``(B, P, 2)`` pixel positions in normalised crop coordinates
+            (``x_n = 2 x / S - 1`` of the pixel index, as keypoints), padding at 0.
+        valid: ``(B, P)`` bool, False on the padding.
+        inside: ``(B, S, S)`` bool, the binarised mask (``> 0.5``).
+    """
+
+    points: Tensor
+    valid: Tensor
+    inside: Tensor
+
+
+def mask_outline(mask: Tensor) -> MaskOutline:
+    """The outline of each ``(B, S, S)`` mask: its pixels (``> 0.5``) with at least one of
+    the 4 neighbours outside (the image border counts as outside)."""
+    m = mask > 0.5
+    B, H, W = m.shape
+    pad = F.pad(m[:, None].float(), (1, 1, 1, 1))  # outside the image is background
+    # all 4 neighbours inside: the product of the shifted masks
+    cross = pad[:, 0, :-2, 1:-1] * pad[:, 0, 2:, 1:-1] * pad[:, 0, 1:-1, :-2] * pad[:, 0, 1:-1, 2:]
+    edge = m & (cross < 0.5)
+    counts = edge.flatten(1).sum(1)
+    P = max(int(counts.max()) if B else 0, 1)
+    points = torch.zeros(B, P, 2, dtype=mask.dtype if mask.is_floating_point() else torch.float32,
+                         device=mask.device)
+    valid = torch.zeros(B, P, dtype=torch.bool, device=mask.device)
+    for b in range(B):
+        ij = edge[b].nonzero()  # (n, 2) row, column
+        n = ij.shape[0]
+        if n:
+            points[b, :n, 0] = 2.0 * ij[:, 1].to(points.dtype) / W - 1.0
+            points[b, :n, 1] = 2.0 * ij[:, 0].to(points.dtype) / H - 1.0
+            valid[b, :n] = True
+    return MaskOutline(points, valid, m)
+
+
+def mask_chamfer_loss(verts2d: Tensor, outline: MaskOutline) -> Tensor:
+    """A silhouette term whose pull reaches any distance (not in the release).
+
+    The soft silhouette of the mask term moves only the edges within its blur radius
+    (about a pixel), so a part the mesh lacks (a wing, a leg, a tail) pulls on nothing.
+    This term adds two squared 2D distances, in normalised crop units:
+
+    - every outline pixel of the true mask to its nearest projected vertex (mean over the
+      outline): a missing part pulls the vertices nearest to it out towards it;
+    - every projected vertex outside the true mask (nearest pixel) to its nearest outline
+      pixel (mean over all vertices): the mesh does not spill out of the mask.
+
+    Each is averaged per image, then over the batch. An image with an empty mask adds 0.
+
+    Args:
+        verts2d: ``(B, V, 2)`` projected vertices, normalised crop coordinates.
+        outline: :func:`mask_outline` of the ``(B, S, S)`` true masks.
+
+    Returns:
+        A scalar.
+    """
+    pts, valid, inside = outline
+    B, V, _ = verts2d.shape
+    if B == 0:
+        return verts2d.sum() * 0
+    d2 = torch.cdist(pts.to(verts2d.dtype), verts2d).square()  # (B, P, V)
+    big = torch.finfo(d2.dtype).max / 4
+    d2 = d2.masked_fill(~valid[..., None], big)
+    n_out = valid.sum(1).clamp_min(1).to(d2.dtype)
+    has = valid.any(1).to(d2.dtype)
+    to_vert = (d2.amin(2) * valid).sum(1) / n_out  # outline -> nearest vertex
+    H, W = inside.shape[-2:]
+    col = ((verts2d[..., 0].detach() + 1) * W / 2).round().long()
+    row = ((verts2d[..., 1].detach() + 1) * H / 2).round().long()
+    on = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    flat = (row.clamp(0, H - 1) * W + col.clamp(0, W - 1))
+    ins = inside.flatten(1).gather(1, flat) & on
+    to_mask = (d2.amin(1) * (~ins)).mean(1)  # vertices outside -> nearest outline pixel
+    return ((to_vert + to_mask) * has).mean()
 
 
 def camera_loss(cam_pred: Tensor, cam_gt: Tensor, margin: float = 0.0) -> Tensor:

@@ -1,4 +1,4 @@
-"""The training objective: renders the prediction and evaluates the eight loss terms.
+"""The training objective: renders the prediction and evaluates the loss terms.
 
 How the release applies the losses (its training code), and this project's addition:
 
@@ -11,6 +11,8 @@ How the release applies the losses (its training code), and this project's addit
   the current shape onto the annotations, which it does far faster than through the
   camera term alone, while the shape never bends to make up for camera errors (the
   paper's reason to prefer the SfM camera, section 3.3);
+- ``mask_chamfer`` (not in the release; weight 0 in the release's weights) sees the same
+  camera as the mask term;
 - the texture terms reach only the texture head: shape and camera are detached before
   the textured render, and the distance-transform term only sees the flow.
 
@@ -28,8 +30,8 @@ from torch import Tensor, nn
 
 from ..camera import project
 from ..losses import (LossWeights, camera_loss, deform_loss, dt_barrier_batch, keypoint_loss,
-                      make_texture_loss, mask_loss, smoothness_loss, texture_dt_loss, vert2kp_entropy,
-                      weighted_total)
+                      make_texture_loss, mask_chamfer_loss, mask_loss, mask_outline, smoothness_loss,
+                      texture_dt_loss, vert2kp_entropy, weighted_total)
 from ..mesh import Laplacian
 from ..model import MeshTopology, ModelOutput
 from ..render.renderer import RasterRenderer, Renderer, resize_images, resize_masks, to_render_ndc
@@ -106,6 +108,8 @@ class Objective(nn.Module):
         mask_pred = self.renderer.silhouette(verts_ndc, self.faces, self.mask_size)
         mask_true = resize_masks(mask, self.mask_size)
         terms["mask"] = mask_loss(mask_pred, mask_true)
+        if w.mask_chamfer > 0:  # the same camera as the mask term, on the crop-size mask
+            terms["mask_chamfer"] = mask_chamfer_loss(project(out.verts, cam), mask_outline(mask))
         if self.render_camera == "both":  # the predicted camera against the detached shape
             terms["kp"] = terms["kp"] + keypoint_loss(project(out.kp3d.detach(), out.cam), keypoints)
             cam_sil = self.renderer.silhouette(to_render_ndc(out.verts.detach(), out.cam, S), self.faces,
