@@ -57,10 +57,10 @@ def prepare(work: Path, category: str, n_train: int, n_test: int, data_seed: int
         cat = CATEGORY_SYNTH.get(category, category)
         if cat != "bird":
             synth += ["--category", cat]
-        run(*synth, log=work / "synth.log")
-        run("sfm", str(data / "train.mat"), log=work / "sfm_train.log")
-        run("sfm", str(data / "test.mat"), "--shape", str(data / "sfm_train.mat"), log=work / "sfm_test.log")
-        run("init-meanshape", str(data / "sfm_train.mat"), log=work / "meanshape.log")
+        run(*synth, log=work / f"{data.name}_synth.log")
+        run("sfm", str(data / "train.mat"), log=work / f"{data.name}_sfm_train.log")
+        run("sfm", str(data / "test.mat"), "--shape", str(data / "sfm_train.mat"), log=work / f"{data.name}_sfm_test.log")
+        run("init-meanshape", str(data / "sfm_train.mat"), log=work / f"{data.name}_meanshape.log")
     return data
 
 
@@ -127,7 +127,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     extra = [x for x in a.train_args if x != "--"]
     data = prepare(a.work, a.category, a.n_train, a.n_test, a.data_seed)
-    runs = {s: a.work / f"run_{a.tag}_seed{s}" for s in a.seeds}
+    name = f"{a.category}_{a.tag}"  # one work folder can hold several categories' runs
+    runs = {s: a.work / f"run_{name}_seed{s}" for s in a.seeds}
     pending = list(a.seeds)
     active: dict[int, subprocess.Popen] = {}
     t0 = time.time()
@@ -138,15 +139,15 @@ def main(argv=None) -> int:
                 continue
             args = ["train", str(data), "--out", str(runs[s]), "--preset", "cpu", "--seed", str(s),
                     "--max-minutes", str(a.minutes), "--overwrite", *extra]
-            active[s] = cmr(*args, log=a.work / f"train_{a.tag}_seed{s}.log", threads=1)
+            active[s] = cmr(*args, log=a.work / f"train_{name}_seed{s}.log", threads=1)
         for s, p in list(active.items()):
             if p.poll() is not None:
                 del active[s]
                 if p.returncode != 0:
-                    print(f"seed {s}: training failed (see {a.work}/train_{a.tag}_seed{s}.log)", file=sys.stderr)
+                    print(f"seed {s}: training failed (see {a.work}/train_{name}_seed{s}.log)", file=sys.stderr)
                     continue
                 run("evaluate", str(runs[s] / "latest.pt"), str(data), "--json", str(runs[s] / "eval.json"),
-                    log=a.work / f"eval_{a.tag}_seed{s}.log", threads=1)
+                    log=a.work / f"eval_{name}_seed{s}.log", threads=1)
         time.sleep(5)
     rows = []
     for s in a.seeds:

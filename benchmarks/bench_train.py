@@ -10,12 +10,20 @@ and renderer settings and prints images per second, then a breakdown of one step
 - renderer: the silhouette and textured renders of the objective (forward);
 - losses: the rest of the objective;
 - backward: autograd through all of it;
-- optimiser: the Adam step.
+- optimiser: the Adam step;
+- encoder-only: measured in the same run on the same batches, the forward and backward
+  of the network's encoder alone (the ResNet-18 trunk and its fully connected layers),
+  the bound a training step can approach; ``ratio`` is the step's throughput over it.
+
+``--processes N`` runs each step data-parallel in N local processes (gloo, ``threads``
+split between them, batch norm over the whole batch, as ``cmr train --processes N``); the
+breakdown is rank 0's.
 
 Usage::
 
     python benchmarks/bench_train.py                 # cpu and paper presets, 5 steps each
     python benchmarks/bench_train.py --presets cpu --steps 20 --device cuda
+    python benchmarks/bench_train.py --presets cpu --steps 10 --processes 2
 
 The machine's other load is printed next to the figures (timings on a shared machine are
 noisy; compare runs made at the same time).
@@ -105,25 +113,58 @@ def make_batches(opts, n_batches: int, use_data: bool, device):
     return out, statistics.median(times)
 
 
-def bench(preset: str, steps: int, device, use_data: bool) -> dict:
+def encoder_only(net, batches, steps: int, device) -> float:
+    """Median seconds of the encoder's forward + backward on ``batches`` (whole batches)."""
+    enc = net.encoder
+    enc.train()
+    times = []
+    for k in range(steps + 1):
+        x = batches[k % len(batches)].image
+        t = time.perf_counter()
+        enc.zero_grad(set_to_none=True)
+        enc(x).square().mean().backward()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        if k:  # the first is a warm-up
+            times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def bench(preset: str, steps: int, device, use_data: bool, rank: int = 0, world: int = 1) -> dict:
     opts = preset_options(preset)
     m = symmetric_icosphere(3)
     topo = MeshTopology.from_symmetric_mesh(m, 3)
     torch.manual_seed(0)
     net = build_model(opts, topo, 15).to(device)
+    forward = None
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        from cmr_cli.train import distributed as D
+
+        import warnings
+
+        D.sync_batchnorm(net)
+        with warnings.catch_warnings():  # broadcast_buffers: deprecated in torch 2.13, still what is meant
+            warnings.simplefilter("ignore", FutureWarning)
+            forward = DistributedDataParallel(net, broadcast_buffers=False)
     rend = TimedRenderer(opts.faces_per_pixel, opts.sigma)
     obj = Objective(topo, opts.loss_weights, opts.texture_loss, opts.render_camera, opts.mask_size,
                     opts.tex_render_size, rend).to(device)
     optim = make_optimizer(net, opts)
     batches, data_s = make_batches(opts, min(steps, 4), use_data, device)
+    enc_s = None if world > 1 else encoder_only(net, batches, steps, device)
+    if world > 1:  # this rank's contiguous part of each batch
+        per = opts.batch_size // world
+        batches = [b.__class__(*[f[rank * per:(rank + 1) * per] for f in b]) for b in batches]
     scaler = torch.amp.GradScaler("cuda") if (opts.amp and device.type == "cuda") else None
-    train_step(net, obj, optim, batches[0], opts, scaler)  # warm-up
+    train_step(net, obj, optim, batches[0], opts, scaler, forward=forward)  # warm-up
     rows = []
     for k in range(steps):
         tm: dict = {}
         rend.seconds = 0.0
         t = time.perf_counter()
-        train_step(net, obj, optim, batches[k % len(batches)], opts, scaler, timings=tm)
+        train_step(net, obj, optim, batches[k % len(batches)], opts, scaler, timings=tm, forward=forward)
         if device.type == "cuda":
             torch.cuda.synchronize()
         total = time.perf_counter() - t
@@ -134,8 +175,45 @@ def bench(preset: str, steps: int, device, use_data: bool) -> dict:
     med = {k: statistics.median(r.get(k, 0.0) for r in rows) for k in rows[0]}
     med["data"] = data_s
     B = opts.batch_size
-    return {"preset": preset, "size": opts.image_size, "batch": B, "images_per_s": B / (med["total"] + data_s),
-            **med}
+    r = {"preset": preset, "size": opts.image_size, "batch": B, "images_per_s": B / (med["total"] + data_s), **med}
+    if enc_s is not None:
+        r["encoder_only"] = enc_s
+    return r
+
+
+def encoder_bound(preset: str, steps: int, device, use_data: bool) -> float:
+    """:func:`encoder_only` of the preset's network in this process (all its threads)."""
+    opts = preset_options(preset)
+    torch.manual_seed(0)
+    net = build_model(opts, MeshTopology.from_symmetric_mesh(symmetric_icosphere(3), 3), 15).to(device)
+    batches, _ = make_batches(opts, min(steps, 4), use_data, device)
+    return encoder_only(net, batches, steps, device)
+
+
+def _rank_main(rank: int, world: int, store: str, threads: int, preset: str, steps: int, use_data: bool, q):
+    import torch.distributed as dist
+
+    torch.set_num_threads(threads)
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=world)
+    try:
+        r = bench(preset, steps, torch.device("cpu"), use_data, rank, world)
+        if rank == 0:
+            q.put(r)
+    finally:
+        dist.destroy_process_group()
+
+
+def bench_processes(preset: str, steps: int, use_data: bool, world: int) -> dict:
+    """:func:`bench` data-parallel in ``world`` CPU processes (rank 0's figures)."""
+    import torch.multiprocessing as mp
+
+    threads = max(torch.get_num_threads() // world, 1)
+    store = tempfile.mktemp(prefix="bench_train_store_")
+    ctx = mp.get_context("spawn")
+    q = ctx.SimpleQueue()
+    mp.start_processes(_rank_main, args=(world, store, threads, preset, steps, use_data, q), nprocs=world,
+                       start_method="spawn")
+    return q.get()
 
 
 def main():
@@ -144,6 +222,7 @@ def main():
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--device", default="auto")
     ap.add_argument("--no-data", action="store_true", help="random tensors instead of real crops")
+    ap.add_argument("--processes", type=int, default=1, help="data-parallel CPU processes (gloo)")
     a = ap.parse_args()
     from cmr_cli.utils import resolve_device
 
@@ -156,11 +235,22 @@ def main():
     print(f"device {dev}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"load average {load:.2f} on {os.cpu_count()} cores")
     cols = ("data", "encoder", "renderer", "losses", "backward", "optimiser", "total")
-    print(f"{'preset':8} {'px':>4} {'B':>3} {'img/s':>7} " + " ".join(f"{c:>9}" for c in cols) + "   (seconds per step)")
+    if a.processes > 1:
+        print(f"{a.processes} processes, {max(torch.get_num_threads() // a.processes, 1)} thread(s) each")
+    print(f"{'preset':8} {'px':>4} {'B':>3} {'img/s':>7} " + " ".join(f"{c:>9}" for c in cols)
+          + f" {'enc-only':>9} {'enc img/s':>9} {'ratio':>6}   (seconds per step)")
     for p in a.presets.split(","):
-        r = bench(p.strip(), a.steps, dev, not a.no_data)
+        if a.processes > 1:
+            r = bench_processes(p.strip(), a.steps, not a.no_data, a.processes)
+            r["encoder_only"] = encoder_bound(p.strip(), a.steps, dev, not a.no_data)
+        else:
+            r = bench(p.strip(), a.steps, dev, not a.no_data)
+        enc = r.get("encoder_only")
+        enc_ips = r["batch"] / enc if enc else None
+        tail = (f" {enc:9.3f} {enc_ips:9.1f} {r['images_per_s'] / enc_ips:6.0%}" if enc
+                else f" {'-':>9} {'-':>9} {'-':>6}")
         print(f"{r['preset']:8} {r['size']:4d} {r['batch']:3d} {r['images_per_s']:7.1f} "
-              + " ".join(f"{r.get(c, 0.0):9.3f}" for c in cols))
+              + " ".join(f"{r.get(c, 0.0):9.3f}" for c in cols) + tail)
     load2 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average at the end {load2:.2f}")
 

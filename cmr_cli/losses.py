@@ -186,19 +186,27 @@ def mask_chamfer_loss(verts2d: Tensor, outline: MaskOutline) -> Tensor:
     B, V, _ = verts2d.shape
     if B == 0:
         return verts2d.sum() * 0
-    d2 = torch.cdist(pts.to(verts2d.dtype), verts2d).square()  # (B, P, V)
-    big = torch.finfo(d2.dtype).max / 4
-    d2 = d2.masked_fill(~valid[..., None], big)
-    n_out = valid.sum(1).clamp_min(1).to(d2.dtype)
-    has = valid.any(1).to(d2.dtype)
-    to_vert = (d2.amin(2) * valid).sum(1) / n_out  # outline -> nearest vertex
-    H, W = inside.shape[-2:]
-    col = ((verts2d[..., 0].detach() + 1) * W / 2).round().long()
-    row = ((verts2d[..., 1].detach() + 1) * H / 2).round().long()
-    on = (col >= 0) & (col < W) & (row >= 0) & (row < H)
-    flat = (row.clamp(0, H - 1) * W + col.clamp(0, W - 1))
-    ins = inside.flatten(1).gather(1, flat) & on
-    to_mask = (d2.amin(1) * (~ins)).mean(1)  # vertices outside -> nearest outline pixel
+    pts = pts.to(verts2d.dtype)
+    with torch.no_grad():  # which pairs are nearest; the distances are recomputed with a gradient
+        far = torch.where(valid[..., None], pts, torch.full_like(pts, 1e4))  # padding: never nearest
+        vd = verts2d.detach()
+        # (B, P, V) squared distances up to the per-pixel constant |p|^2, which no argmin over V needs
+        d2 = torch.baddbmm((vd * vd).sum(-1)[:, None, :], far, vd.transpose(1, 2), alpha=-2.0)
+        near_vert = d2.min(2).indices  # (B, P) each outline pixel's nearest vertex
+        d2.add_((far * far).sum(-1)[..., None])
+        near_pix = d2.min(1).indices  # (B, V) each vertex's nearest outline pixel
+        H, W = inside.shape[-2:]
+        col = ((verts2d[..., 0].detach() + 1) * W / 2).round().long()
+        row = ((verts2d[..., 1].detach() + 1) * H / 2).round().long()
+        on = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+        flat = row.clamp(0, H - 1) * W + col.clamp(0, W - 1)
+        outside = ~(inside.flatten(1).gather(1, flat) & on)  # (B, V)
+    n_out = valid.sum(1).clamp_min(1).to(verts2d.dtype)
+    has = valid.any(1).to(verts2d.dtype)
+    v_near = verts2d.gather(1, near_vert[..., None].expand(-1, -1, 2))  # (B, P, 2)
+    to_vert = (((pts - v_near) ** 2).sum(-1) * valid).sum(1) / n_out  # outline -> nearest vertex
+    p_near = pts.gather(1, near_pix[..., None].expand(-1, -1, 2))  # (B, V, 2)
+    to_mask = (((verts2d - p_near) ** 2).sum(-1) * outside).mean(1)  # vertices outside -> outline
     return ((to_vert + to_mask) * has).mean()
 
 

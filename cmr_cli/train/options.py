@@ -40,7 +40,11 @@ from typing import Any, Mapping
 from ..errors import CmrError
 from ..losses import TEXTURE_LOSSES, LossWeights
 
-__all__ = ["TrainOptions", "PRESETS", "preset_options", "LR_SCHEDULES", "lr_factor"]
+__all__ = ["TrainOptions", "PRESETS", "preset_options", "LR_SCHEDULES", "lr_factor", "CPU_WEIGHTS"]
+
+CPU_WEIGHTS = LossWeights(deform=0.3, smooth=3.0, mask_chamfer=10.0).to_dict()
+"""The cpu preset's loss weights: the release's, with the deformation and smoothness terms
+10 times weaker and the outline chamfer on (docs/learning.md, section 3)."""
 
 
 @dataclass
@@ -70,12 +74,12 @@ class TrainOptions:
     tex_render_size: int = 64
     faces_per_pixel: int = 4
     sigma: float = 1e-4
-    render_camera: str = "sfm"
+    render_camera: str = "pred"
     camera_head: str = "anchors"
     num_anchors: int = 32
     texture_loss: str = "l1-ssim"
     texture: bool = True
-    weights: dict = field(default_factory=lambda: LossWeights().to_dict())
+    weights: dict = field(default_factory=lambda: dict(CPU_WEIGHTS))
     seed: int = 0
     padding: float = 0.05
     jitter: float = 0.05
@@ -182,7 +186,8 @@ PRESETS: dict[str, dict] = {
     "cpu": {},
     "paper": dict(image_size=256, batch_size=16, epochs=500, max_minutes=None, lr=1e-4, lr_schedule="constant", vert2kp_lr_mult=1.0, uv_height=128, uv_width=256, tex_upconv=5,
                   tex_channels=256, tex_fc_layers=2, tex_convs=2, mask_size=256, tex_render_size=256,
-                  faces_per_pixel=8, save_every=20, vis_every=10, val_every=10, camera_head="quat"),
+                  faces_per_pixel=8, save_every=20, vis_every=10, val_every=10, camera_head="quat",
+                  render_camera="sfm", weights=LossWeights().to_dict()),
 }
 
 
