@@ -130,8 +130,10 @@ def encoder_only(net, batches, steps: int, device) -> float:
     return statistics.median(times)
 
 
-def bench(preset: str, steps: int, device, use_data: bool, rank: int = 0, world: int = 1) -> dict:
-    opts = preset_options(preset)
+def bench(preset: str, steps: int, device, use_data: bool, rank: int = 0, world: int = 1,
+          weights: dict | None = None) -> dict:
+    """One preset's step breakdown; ``weights``: overrides of its loss weights."""
+    opts = preset_options(preset, weights=weights or None)
     m = symmetric_icosphere(3)
     topo = MeshTopology.from_symmetric_mesh(m, 3)
     torch.manual_seed(0)
@@ -149,7 +151,9 @@ def bench(preset: str, steps: int, device, use_data: bool, rank: int = 0, world:
             warnings.simplefilter("ignore", FutureWarning)
             forward = DistributedDataParallel(net, broadcast_buffers=False)
     rend = TimedRenderer(opts.faces_per_pixel, opts.sigma)
-    obj = Objective(topo, opts.loss_weights, opts.texture_loss, opts.render_camera, opts.mask_size,
+    # The renders go through the batch's camera whatever the preset's render_camera: an untrained
+    # network's camera does not frame the mesh, and the renderer's cost follows what it covers.
+    obj = Objective(topo, opts.loss_weights, opts.texture_loss, "sfm", opts.mask_size,
                     opts.tex_render_size, rend).to(device)
     optim = make_optimizer(net, opts)
     batches, data_s = make_batches(opts, min(steps, 4), use_data, device)
@@ -190,20 +194,21 @@ def encoder_bound(preset: str, steps: int, device, use_data: bool) -> float:
     return encoder_only(net, batches, steps, device)
 
 
-def _rank_main(rank: int, world: int, store: str, threads: int, preset: str, steps: int, use_data: bool, q):
+def _rank_main(rank: int, world: int, store: str, threads: int, preset: str, steps: int, use_data: bool,
+               weights: dict, q):
     import torch.distributed as dist
 
     torch.set_num_threads(threads)
     dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=world)
     try:
-        r = bench(preset, steps, torch.device("cpu"), use_data, rank, world)
+        r = bench(preset, steps, torch.device("cpu"), use_data, rank, world, weights)
         if rank == 0:
             q.put(r)
     finally:
         dist.destroy_process_group()
 
 
-def bench_processes(preset: str, steps: int, use_data: bool, world: int) -> dict:
+def bench_processes(preset: str, steps: int, use_data: bool, world: int, weights: dict | None = None) -> dict:
     """:func:`bench` data-parallel in ``world`` CPU processes (rank 0's figures)."""
     import torch.multiprocessing as mp
 
@@ -211,7 +216,7 @@ def bench_processes(preset: str, steps: int, use_data: bool, world: int) -> dict
     store = tempfile.mktemp(prefix="bench_train_store_")
     ctx = mp.get_context("spawn")
     q = ctx.SimpleQueue()
-    mp.start_processes(_rank_main, args=(world, store, threads, preset, steps, use_data, q), nprocs=world,
+    mp.start_processes(_rank_main, args=(world, store, threads, preset, steps, use_data, dict(weights or {}), q), nprocs=world,
                        start_method="spawn")
     return q.get()
 
@@ -223,7 +228,12 @@ def main():
     ap.add_argument("--device", default="auto")
     ap.add_argument("--no-data", action="store_true", help="random tensors instead of real crops")
     ap.add_argument("--processes", type=int, default=1, help="data-parallel CPU processes (gloo)")
+    ap.add_argument("--weight", action="append", default=[], help="TERM=VALUE: a loss weight (0 drops the term)")
     a = ap.parse_args()
+    weights = {}
+    for kv in a.weight:
+        k, v = kv.split("=", 1)
+        weights[k.strip()] = float(v)
     from cmr_cli.utils import resolve_device
 
     dev = resolve_device(a.device)
@@ -241,10 +251,10 @@ def main():
           + f" {'enc-only':>9} {'enc img/s':>9} {'ratio':>6}   (seconds per step)")
     for p in a.presets.split(","):
         if a.processes > 1:
-            r = bench_processes(p.strip(), a.steps, not a.no_data, a.processes)
+            r = bench_processes(p.strip(), a.steps, not a.no_data, a.processes, weights)
             r["encoder_only"] = encoder_bound(p.strip(), a.steps, dev, not a.no_data)
         else:
-            r = bench(p.strip(), a.steps, dev, not a.no_data)
+            r = bench(p.strip(), a.steps, dev, not a.no_data, weights=weights)
         enc = r.get("encoder_only")
         enc_ips = r["batch"] / enc if enc else None
         tail = (f" {enc:9.3f} {enc_ips:9.1f} {r['images_per_s'] / enc_ips:6.0%}" if enc

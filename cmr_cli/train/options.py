@@ -24,8 +24,13 @@ validates and draws its grid every 10 epochs.
 Its camera head is ``anchors`` (:mod:`cmr_cli.model.camera_head`): scores over rotations
 fitted to the SfM cameras plus a residual each. With the camera term alone on synthetic
 birds it fitted the SfM cameras to a 19 degree median after 1,000 steps where the paper's
-quaternion head stayed at 38-52 degrees (docs/learning.md). The paper preset keeps the
-paper's quaternion head.
+quaternion head stayed at 38-52 degrees (docs/learning.md). Its keypoint, mask and
+texture terms see the *predicted* camera (``render_camera="pred"``), and its loss weights
+are :data:`CPU_WEIGHTS`: the release's with the deformation and smoothness terms 10 times
+weaker (0.3 and 3) and the outline chamfer ``mask_chamfer`` at 10, which on birds made the
+full model beat the mean shape by 16% in Chamfer distance where the release's weights gave
+1% (docs/learning.md, section 3). The paper preset keeps the paper's quaternion head, the
+SfM camera and the release's weights.
 
 Every field can be overridden on the command line; the resolved options are stored in
 the checkpoint and in ``RUN_DIR/options.json``.
