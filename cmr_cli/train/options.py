@@ -26,11 +26,11 @@ fitted to the SfM cameras plus a residual each. With the camera term alone on sy
 birds it fitted the SfM cameras to a 19 degree median after 1,000 steps where the paper's
 quaternion head stayed at 38-52 degrees (docs/learning.md). Its keypoint, mask and
 texture terms see the *predicted* camera (``render_camera="pred"``), and its loss weights
-are :data:`CPU_WEIGHTS`: the release's with the deformation and smoothness terms 10 times
-weaker (0.3 and 3) and the outline chamfer ``mask_chamfer`` at 10, which on birds made the
-full model beat the mean shape by 16% in Chamfer distance where the release's weights gave
-1% (docs/learning.md, section 3). The paper preset keeps the paper's quaternion head, the
-SfM camera and the release's weights.
+are :data:`CPU_WEIGHTS`: the release's with the deformation and smoothness terms weaker
+(1 and 10 instead of 10 and 30), which on birds gave +0.03 mask IoU and 8% less Chamfer
+distance than the release's weights (docs/learning.md, section 3). The outline chamfer
+``mask_chamfer`` stays off: from a random start it grows spikes. The paper preset keeps
+the paper's quaternion head, the SfM camera and the release's weights.
 
 Every field can be overridden on the command line; the resolved options are stored in
 the checkpoint and in ``RUN_DIR/options.json``.
@@ -47,9 +47,9 @@ from ..losses import TEXTURE_LOSSES, LossWeights
 
 __all__ = ["TrainOptions", "PRESETS", "preset_options", "LR_SCHEDULES", "lr_factor", "CPU_WEIGHTS"]
 
-CPU_WEIGHTS = LossWeights(deform=0.3, smooth=3.0, mask_chamfer=10.0).to_dict()
-"""The cpu preset's loss weights: the release's, with the deformation and smoothness terms
-10 times weaker and the outline chamfer on (docs/learning.md, section 3)."""
+CPU_WEIGHTS = LossWeights(deform=1.0, smooth=10.0).to_dict()
+"""The cpu preset's loss weights: the release's, with the deformation term 10 and the
+smoothness term 3 times weaker (docs/learning.md, section 3)."""
 
 
 @dataclass
