@@ -423,11 +423,13 @@ def part_breakdown(p: Part, plan: Plan, ctx: dict) -> None:
     head = next((ln for ln in lines if ln.startswith("preset")), None)
     if head is None:
         raise Failure("bench_train.py printed no table")
-    cols = head.split()[4:-3]  # preset px B img/s <stages...> (seconds per step)
+    # preset px B img/s <stages ... total> enc-only "enc img/s" ratio (seconds per step)
+    cols = head.split()[4:]
+    cols = cols[:cols.index("total") + 1] if "total" in cols else cols[:-3]
     for ln in lines[lines.index(head) + 1:]:
         parts = ln.split()
-        if len(parts) == 4 + len(cols) and parts[1].isdigit():
-            vals = dict(zip(cols, map(float, parts[4:])))
+        if len(parts) >= 4 + len(cols) and parts[1].isdigit():
+            vals = dict(zip(cols, map(float, parts[4:4 + len(cols)])))
             p.figures[parts[0]] = {"px": int(parts[1]), "batch": int(parts[2]), "ips": float(parts[3]), **vals}
             p.row(f"{parts[0]} preset, {parts[1]} px: seconds per step",
                   ", ".join(f"{k} {v:.3f}" for k, v in vals.items()))

@@ -257,7 +257,7 @@ def test_resume_after_kill(collection, base_run, tmp_path):
     ds.set_epoch(1)
     pos = epoch_batches(len(ds), 8, opts.seed, 1)[1]
     b = collate_crops([ds[i] for i in pos])
-    obj = Objective(net.mesh, opts.loss_weights, "l1-ssim", "sfm", 48, 48, SoftRaster())
+    obj = Objective(net.mesh, opts.loss_weights, "l1-ssim", opts.render_camera, 48, 48, SoftRaster())
     with torch.no_grad():
         want = float(obj(net.train()(b.image), b.image, b.mask, b.keypoints, b.camera).total)
 
