@@ -27,8 +27,10 @@ birds it fitted the SfM cameras to a 19 degree median after 1,000 steps where th
 quaternion head stayed at 38-52 degrees (docs/learning.md). Its keypoint, mask and
 texture terms see the *predicted* camera (``render_camera="pred"``), and its loss weights
 are :data:`CPU_WEIGHTS`: the release's with the deformation and smoothness terms weaker
-(1 and 10 instead of 10 and 30), which on birds gave +0.03 mask IoU and 8% less Chamfer
-distance than the release's weights (docs/learning.md, section 3). The outline chamfer
+(1 and 10 instead of 10 and 30). On birds, from scratch over the whole budget, that gave
+mask IoU 0.767 against 0.749 and PCK@0.1 0.964 against 0.944, and a full model 5.5% better
+than its mean shape in Chamfer distance (1% with the release's weights), at an absolute
+Chamfer 6% higher (docs/learning.md, sections 3 and 4). The outline chamfer
 ``mask_chamfer`` stays off: from a random start it grows spikes. The paper preset keeps
 the paper's quaternion head, the SfM camera and the release's weights.
 
