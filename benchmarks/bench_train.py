@@ -16,8 +16,8 @@ and renderer settings and prints images per second, then a breakdown of one step
   the bound a training step can approach; ``ratio`` is the step's throughput over it.
 
 ``--processes N`` runs each step data-parallel in N local processes (gloo, ``threads``
-split between them, batch norm over the whole batch, as ``cmr train --processes N``); the
-breakdown is rank 0's.
+split between them, batch norm over the whole batch, as ``cmr train`` under ``torchrun``);
+the breakdown is rank 0's.
 
 Usage::
 
@@ -37,6 +37,7 @@ import statistics
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import torch
@@ -130,21 +131,25 @@ def encoder_only(net, batches, steps: int, device) -> float:
     return statistics.median(times)
 
 
+def _network(preset: str, steps: int, device, use_data: bool, weights: dict | None = None):
+    """``(options, topology, network, batches, seconds per batch)`` of a preset (seeded)."""
+    opts = preset_options(preset, weights=weights or None)
+    topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(3), 3)
+    torch.manual_seed(0)
+    net = build_model(opts, topo, 15).to(device)
+    batches, data_s = make_batches(opts, min(steps, 4), use_data, device)
+    return opts, topo, net, batches, data_s
+
+
 def bench(preset: str, steps: int, device, use_data: bool, rank: int = 0, world: int = 1,
           weights: dict | None = None) -> dict:
     """One preset's step breakdown; ``weights``: overrides of its loss weights."""
-    opts = preset_options(preset, weights=weights or None)
-    m = symmetric_icosphere(3)
-    topo = MeshTopology.from_symmetric_mesh(m, 3)
-    torch.manual_seed(0)
-    net = build_model(opts, topo, 15).to(device)
+    opts, topo, net, batches, data_s = _network(preset, steps, device, use_data, weights)
     forward = None
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel
 
         from cmr_cli.train import distributed as D
-
-        import warnings
 
         D.sync_batchnorm(net)
         with warnings.catch_warnings():  # broadcast_buffers: deprecated in torch 2.13, still what is meant
@@ -156,7 +161,6 @@ def bench(preset: str, steps: int, device, use_data: bool, rank: int = 0, world:
     obj = Objective(topo, opts.loss_weights, opts.texture_loss, "sfm", opts.mask_size,
                     opts.tex_render_size, rend).to(device)
     optim = make_optimizer(net, opts)
-    batches, data_s = make_batches(opts, min(steps, 4), use_data, device)
     enc_s = None if world > 1 else encoder_only(net, batches, steps, device)
     if world > 1:  # this rank's contiguous part of each batch
         per = opts.batch_size // world
@@ -187,10 +191,7 @@ def bench(preset: str, steps: int, device, use_data: bool, rank: int = 0, world:
 
 def encoder_bound(preset: str, steps: int, device, use_data: bool) -> float:
     """:func:`encoder_only` of the preset's network in this process (all its threads)."""
-    opts = preset_options(preset)
-    torch.manual_seed(0)
-    net = build_model(opts, MeshTopology.from_symmetric_mesh(symmetric_icosphere(3), 3), 15).to(device)
-    batches, _ = make_batches(opts, min(steps, 4), use_data, device)
+    _, _, net, batches, _ = _network(preset, steps, device, use_data)
     return encoder_only(net, batches, steps, device)
 
 
@@ -213,7 +214,7 @@ def bench_processes(preset: str, steps: int, use_data: bool, world: int, weights
     import torch.multiprocessing as mp
 
     threads = max(torch.get_num_threads() // world, 1)
-    store = tempfile.mktemp(prefix="bench_train_store_")
+    store = Path(tempfile.mkdtemp(prefix="bench_train_")) / "store"  # the gloo rendezvous file
     ctx = mp.get_context("spawn")
     q = ctx.SimpleQueue()
     mp.start_processes(_rank_main, args=(world, store, threads, preset, steps, use_data, dict(weights or {}), q), nprocs=world,
@@ -230,10 +231,13 @@ def main():
     ap.add_argument("--processes", type=int, default=1, help="data-parallel CPU processes (gloo)")
     ap.add_argument("--weight", action="append", default=[], help="TERM=VALUE: a loss weight (0 drops the term)")
     a = ap.parse_args()
-    weights = {}
-    for kv in a.weight:
-        k, v = kv.split("=", 1)
-        weights[k.strip()] = float(v)
+    from cmr_cli.commands.train import _weights
+    from cmr_cli.errors import CmrError
+
+    try:
+        weights = _weights(a.weight)  # as `cmr train --weight`
+    except CmrError as e:
+        sys.exit(f"bench_train.py: {e}")
     from cmr_cli.utils import resolve_device
 
     dev = resolve_device(a.device)

@@ -425,7 +425,9 @@ def part_breakdown(p: Part, plan: Plan, ctx: dict) -> None:
         raise Failure("bench_train.py printed no table")
     # preset px B img/s <stages ... total> enc-only "enc img/s" ratio (seconds per step)
     cols = head.split()[4:]
-    cols = cols[:cols.index("total") + 1] if "total" in cols else cols[:-3]
+    if "total" not in cols:
+        raise Failure("bench_train.py's table has no total column")
+    cols = cols[:cols.index("total") + 1]
     for ln in lines[lines.index(head) + 1:]:
         parts = ln.split()
         if len(parts) >= 4 + len(cols) and parts[1].isdigit():

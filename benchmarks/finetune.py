@@ -22,6 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cmr_cli.checkpoint import load_checkpoint  # noqa: E402
+from cmr_cli.commands.train import _weights  # noqa: E402  (`cmr train --weight`'s parser)
 from cmr_cli.train.files import resolve_files  # noqa: E402
 from cmr_cli.train.loop import Trainer  # noqa: E402
 from cmr_cli.train.options import TrainOptions  # noqa: E402
@@ -41,12 +42,8 @@ def main(argv=None) -> int:
     for kv in a.set:
         k, v = kv.split("=", 1)
         d[k] = json.loads(v)
-    w = dict(d["weights"])
-    for kv in a.weight:
-        k, v = kv.split("=", 1)
-        w[k] = float(v)
-    d.update(weights=w, max_steps=a.steps, max_minutes=None, epochs=1000, save_every=0, vis_every=1000,
-             val_every=1000)
+    d.update(weights={**d["weights"], **_weights(a.weight)}, max_steps=a.steps, max_minutes=None, epochs=1000,
+             save_every=0, vis_every=1000, val_every=1000)
     opts = TrainOptions.from_dict(d).validate()
 
     class FromWeights(Trainer):

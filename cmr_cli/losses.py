@@ -146,18 +146,14 @@ def mask_outline(mask: Tensor) -> MaskOutline:
     # all 4 neighbours inside: the product of the shifted masks
     cross = pad[:, 0, :-2, 1:-1] * pad[:, 0, 2:, 1:-1] * pad[:, 0, 1:-1, :-2] * pad[:, 0, 1:-1, 2:]
     edge = m & (cross < 0.5)
-    counts = edge.flatten(1).sum(1)
-    P = max(int(counts.max()) if B else 0, 1)
-    points = torch.zeros(B, P, 2, dtype=mask.dtype if mask.is_floating_point() else torch.float32,
-                         device=mask.device)
-    valid = torch.zeros(B, P, dtype=torch.bool, device=mask.device)
-    for b in range(B):
-        ij = edge[b].nonzero()  # (n, 2) row, column
-        n = ij.shape[0]
-        if n:
-            points[b, :n, 0] = 2.0 * ij[:, 1].to(points.dtype) / W - 1.0
-            points[b, :n, 1] = 2.0 * ij[:, 0].to(points.dtype) / H - 1.0
-            valid[b, :n] = True
+    flat = edge.flatten(1)
+    P = max(int(flat.sum(1).max()) if B else 0, 1)
+    # each image's outline pixels first, in row-major order (a stable sort of the 0/1 flags)
+    idx = torch.sort(flat.to(torch.uint8), dim=1, descending=True, stable=True).indices[:, :P]
+    valid = flat.gather(1, idx)
+    dtype = mask.dtype if mask.is_floating_point() else torch.float32
+    xy = torch.stack([2.0 * (idx % W).to(dtype) / W - 1.0, 2.0 * (idx // W).to(dtype) / H - 1.0], -1)
+    points = xy * valid[..., None]  # padding at 0
     return MaskOutline(points, valid, m)
 
 
