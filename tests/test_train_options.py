@@ -41,3 +41,26 @@ def test_old_runs_keep_a_constant_rate_and_no_budget():
 def test_bad_schedule_options(kw):
     with pytest.raises(CmrError):
         preset_options("cpu", **kw)
+
+
+def test_mask_chamfer_ramp():
+    o = preset_options("cpu", weights={"mask_chamfer": 10.0}, mask_chamfer_from=0.5)
+    at = lambda p: o.loss_weights_at(p)
+    assert at(0.0).mask_chamfer == 0.0 and at(0.5).mask_chamfer == 0.0
+    assert at(0.55).mask_chamfer == pytest.approx(5.0) and at(0.6).mask_chamfer == pytest.approx(10.0)
+    assert at(1.0).mask_chamfer == pytest.approx(10.0)
+    # every other weight is the run's at any point
+    for p in (0.0, 0.55, 1.0):
+        assert {k: v for k, v in at(p).to_dict().items() if k != "mask_chamfer"} == \
+            {k: v for k, v in o.loss_weights.to_dict().items() if k != "mask_chamfer"}
+    # no ramp: the weights as given, from the first step
+    plain = preset_options("cpu", weights={"mask_chamfer": 10.0})
+    assert plain.loss_weights_at(0.0).mask_chamfer == 10.0
+    assert preset_options("cpu").loss_weights_at(0.9).mask_chamfer == 0.0
+
+
+@pytest.mark.parametrize("kw", [dict(mask_chamfer_from=1.0), dict(mask_chamfer_from=-0.1),
+                                dict(roll=46.0), dict(roll=-1.0), dict(roll=math.nan)])
+def test_bad_augmentation_and_ramp_options(kw):
+    with pytest.raises(CmrError):
+        preset_options("cpu", **kw)

@@ -104,9 +104,16 @@ def train_command(
     texture_loss: Optional[str] = typer.Option(None, "--texture-loss",
                                                help="l1-ssim (needs nothing) or perceptual (LPIPS, the paper's; "
                                                     "needs the lpips package and local weights) (default: l1-ssim)."),
+    roll: Optional[float] = typer.Option(None, "--roll", help="Turn each training crop in its plane by up to this "
+                                         "many degrees, the SfM camera with it (not in the release; 0 to 45) "
+                                         "(default: 0)."),
     no_texture: bool = typer.Option(False, "--no-texture", help="Train shape and camera only."),
-    weight: list[str] = typer.Option([], "--weight", help="Loss weight TERM=VALUE (kp, mask, cam, deform, smooth, "
-                                                          "vert2kp, tex, tex_dt); repeatable."),
+    weight: list[str] = typer.Option([], "--weight", help="Loss weight TERM=VALUE (kp, mask, mask_chamfer, cam, "
+                                                          "deform, smooth, vert2kp, tex, tex_dt); repeatable."),
+    mask_chamfer_from: Optional[float] = typer.Option(None, "--mask-chamfer-from",
+                                                      help="Share of the run, 0 to 1, before which the "
+                                                           "mask_chamfer term is off; it then ramps up to its "
+                                                           "--weight over the next tenth (default: 0).", metavar="FRACTION"),
     backbone_weights: Optional[Path] = typer.Option(None, "--backbone-weights",
                                                     help="torchvision resnet18 state_dict file to start the "
                                                          "encoder from (nothing is downloaded)."),

@@ -18,7 +18,14 @@ Per image (the release's crop pipeline, step by step), at any crop size ``S``:
 7. when training, with probability ``flip_prob`` (0.5) the crop is mirrored:
    ``x -> S - x - 1``, keypoints permuted by the category's ``flip_permutation()``,
    ``R -> D R D`` with ``D = diag(-1, 1, 1)``, ``tx -> S - tx - 1``;
-8. normalisation: keypoints ``x_n = 2 x / S - 1`` (same for y); the SfM scale times
+8. when training with ``roll`` > 0 (not in the release; off by default), the crop turns
+   about its centre pixel ``c = (S - 1) / 2`` by an angle ``a ~ U(-roll, roll)`` degrees:
+   ``p -> Q (p - c) + c`` with ``Q = [[cos a, -sin a], [sin a, cos a]]`` (x right, y down),
+   for the image, the mask and the keypoints; the SfM camera follows exactly,
+   ``R -> blockdiag(Q, 1) R`` and ``t -> Q (t - c) + c``, since the weak-perspective
+   projection is linear in ``R`` and ``t``. The cached region is cut wide enough for the
+   turned box's corners, so they show the image, not the white fill;
+9. normalisation: keypoints ``x_n = 2 x / S - 1`` (same for y); the SfM scale times
    ``1/S + 1/S``; the translation ``2 t / S - 1``.
 
 **SfM convention.** An SfM file's ``trans`` and ``scale`` are in 0-indexed pixels of the
@@ -46,7 +53,7 @@ file with ``with_masks=True``). An image without one is an error unless
 ``require_masks=False``, in which case its sample has an all-zero mask and
 ``has_mask=False`` (losses must skip it).
 
-**Randomness.** Jitter and flip come from a generator seeded by ``(seed, epoch, index)``:
+**Randomness.** Jitter, flip and roll come from a generator seeded by ``(seed, epoch, index)``:
 the same seed and epoch give the same samples in any order and in any worker. Call
 :meth:`CropDataset.set_epoch` once per epoch to get new augmentations (as with
 ``DistributedSampler``). ``seed=None`` draws one from torch's generator at construction,
@@ -201,6 +208,22 @@ class _Entry(NamedTuple):
 _D = np.diag([-1.0, 1.0, 1.0])
 
 
+def _roll_reach(roll_deg: float) -> float:
+    """Half-extent of a square turned by up to ``roll_deg`` (<= 45) over half its side."""
+    a = math.radians(min(abs(roll_deg), 45.0))
+    return math.cos(a) + math.sin(a)
+
+
+def _roll_quat(q: np.ndarray, a: float) -> np.ndarray:
+    """The quaternion ``[w, x, y, z]`` of ``Rz(a) R(q)``: a turn by ``a`` radians about the
+    camera's z axis (x right, y down, so positive ``a`` turns the image clockwise on
+    screen) after ``q``."""
+    h = a / 2.0
+    w1, z1 = math.cos(h), math.sin(h)
+    w, x, y, z = (float(v) for v in q)
+    return np.array([w1 * w - z1 * z, w1 * x - z1 * y, w1 * y + z1 * x, w1 * z + z1 * w])
+
+
 @dataclass(frozen=True)
 class CropSettings:
     """How :class:`CropDataset` cuts its crops (steps 2, 5 and 7 of the module doc).
@@ -211,6 +234,8 @@ class CropSettings:
         padding, jitter, flip_prob: the pipeline's parameters (0.05, 0.05, 0.5).
         seed: base seed for jitter and flip (None: drawn from torch's generator when the
             dataset is built).
+        roll: largest in-plane turn of a training crop, in degrees (step 8; 0: none, the
+            release's pipeline; at most 45).
     """
 
     crop_size: int = 256
@@ -219,6 +244,7 @@ class CropSettings:
     jitter: float = 0.05
     flip_prob: float = 0.5
     seed: int | None = None
+    roll: float = 0.0
 
 
 _CROP_FIELDS = tuple(f.name for f in fields(CropSettings))
@@ -265,7 +291,7 @@ class CropDataset(torch.utils.data.Dataset):
                 raise TypeError("CropDataset() takes crop or its fields as keywords, not both")
             crop = CropSettings(**crop_fields)
         self.crop = crop = crop or CropSettings()
-        crop_size, train, padding, jitter, flip_prob, seed = (getattr(crop, k) for k in _CROP_FIELDS)
+        crop_size, train, padding, jitter, flip_prob, seed, roll = (getattr(crop, k) for k in _CROP_FIELDS)
         self.records = records
         src = annotation_path
         self.images_dir = Path(images_dir)
@@ -275,8 +301,11 @@ class CropDataset(torch.utils.data.Dataset):
             raise CmrError(f"crop size must be at least 2 pixels, got {crop_size}")
         self.train = bool(train)
         self.padding, self.jitter, self.flip_prob = float(padding), float(jitter), float(flip_prob)
-        if not (0 <= self.jitter < 0.5 and self.padding > -0.25 and 0 <= self.flip_prob <= 1):
-            raise CmrError(f"bad crop parameters: padding {padding}, jitter {jitter}, flip_prob {flip_prob}")
+        self.roll = float(roll)
+        if not (0 <= self.jitter < 0.5 and self.padding > -0.25 and 0 <= self.flip_prob <= 1
+                and 0 <= self.roll <= 45):
+            raise CmrError(f"bad crop parameters: padding {padding}, jitter {jitter}, flip_prob {flip_prob}, "
+                           f"roll {roll} (0 to 45 degrees)")
         self.seed = int(torch.randint(0, 2**31 - 1, (1,)).item()) if seed is None else int(seed)
         self.epoch = 0
         self.use_cache = bool(cache)
@@ -393,8 +422,9 @@ class CropDataset(torch.utils.data.Dataset):
         c = min(1.0, self.cache_oversample * S / side_nom)
         margin = 2.0 + 2.0 / c
         cx, cy = (x1 + x2) / 2.0, (y1 + y2) / 2.0
-        rx = side_max / 2.0 + jit * bw + margin
-        ry = side_max / 2.0 + jit * bh + margin
+        half = side_max / 2.0 * _roll_reach(self.roll if self.train else 0.0)
+        rx = half + jit * bw + margin
+        ry = half + jit * bh + margin
         ox, oy = math.floor(cx - rx), math.floor(cy - ry)
         w, h = math.ceil(cx + rx) + 1 - ox, math.ceil(cy + ry) + 1 - oy
         return ox, oy, w, h, c
@@ -443,11 +473,13 @@ class CropDataset(torch.utils.data.Dataset):
         return e
 
     @staticmethod
-    def _covers(e: _Entry, x0: float, y0: float, side: float, scale: float) -> bool:
-        """Whether the cached region holds every source pixel the crop box samples."""
+    def _covers(e: _Entry, x0: float, y0: float, side: float, reach: float = 1.0) -> bool:
+        """Whether the cached region holds every source pixel the crop box samples
+        (``reach``: the box's half-extent over half its side, > 1 when turned)."""
         pad = 1.0 + 1.0 / min(e.fx, e.fy)
-        return (x0 - pad >= e.ox and y0 - pad >= e.oy and x0 + side + pad <= e.ox + e.sw
-                and y0 + side + pad <= e.oy + e.sh)
+        grow = side * (reach - 1.0) / 2.0 + pad
+        return (x0 - grow >= e.ox and y0 - grow >= e.oy and x0 + side + grow <= e.ox + e.sw
+                and y0 + side + grow <= e.oy + e.sh)
 
     def __getstate__(self):
         state = self.__dict__.copy()
@@ -471,35 +503,45 @@ class CropDataset(torch.utils.data.Dataset):
             raise IndexError(f"position {pos} out of range for {len(self)} crops")
         return self.sample(int(self.indices[pos]))
 
-    def sample(self, index: int, *, flip: bool | None = None, jitter: np.ndarray | None = None) -> CropSample:
+    def sample(self, index: int, *, flip: bool | None = None, jitter: np.ndarray | None = None,
+               roll: float | None = None) -> CropSample:
         """The crop of image ``index`` (a file index, not a position).
 
         Args:
             flip: force the mirror on or off (None: random when training, off otherwise).
             jitter: ``(4,)`` uniforms in [-1, 1] for the sides ``[x1, y1, x2, y2]``, times
                 the dataset's ``jitter`` (None: random when training, zero otherwise).
+            roll: the in-plane turn in degrees (step 8; None: ``U(-roll, roll)`` of the
+                settings when training, 0 otherwise).
         """
         i = int(index)
         S = self.crop_size
-        if flip is None or jitter is None:
+        if flip is None or jitter is None or roll is None:
             rng = self._rng(i)
             u = rng.uniform(-1.0, 1.0, size=4)
             f = bool(rng.random() < self.flip_prob)
+            r = float(rng.uniform(-1.0, 1.0)) * self.roll  # drawn last: the earlier draws are unchanged
             if jitter is None:
                 jitter = u if self.train else None
             if flip is None:
                 flip = f if self.train else False
+            if roll is None:
+                roll = r if self.train else 0.0
+        roll = float(roll)
+        if abs(roll) > 45:
+            raise CmrError(f"roll must be within 45 degrees, got {roll}")
         x0, y0, side = crop_geometry(self._bbox0[i], self.padding, self.jitter, jitter)
         scale = S / side
+        reach = _roll_reach(abs(roll))
         e = self._entry(i)
-        if not self._covers(e, x0, y0, side, scale):
-            # An explicit jitter beyond what the cache was cut for: decode this box alone.
+        if not self._covers(e, x0, y0, side, reach):
+            # An explicit jitter or turn beyond what the cache was cut for: decode this box alone.
             c = min(1.0, max(e.fx, e.fy))
-            m = 2.0 + 2.0 / c
+            m = 2.0 + 2.0 / c + side * (reach - 1.0) / 2.0
             ox, oy = math.floor(x0 - m), math.floor(y0 - m)
             e = self._decode(i, (ox, oy, math.ceil(x0 + side + m) + 1 - ox, math.ceil(y0 + side + m) + 1 - oy, c))
 
-        # Affine from cache pixels to crop pixels (mirror folded in).
+        # Affine from cache pixels to crop pixels (mirror and turn folded in).
         ax, ay = scale / e.fx, scale / e.fy
         bx = scale * (e.ox + 0.5 / e.fx - 0.5 - x0)
         by = scale * (e.oy + 0.5 / e.fy - 0.5 - y0)
@@ -507,6 +549,12 @@ class CropDataset(torch.utils.data.Dataset):
             M = np.array([[-ax, 0.0, S - 1.0 - bx], [0.0, ay, by]])
         else:
             M = np.array([[ax, 0.0, bx], [0.0, ay, by]])
+        Q = None
+        if roll != 0.0:
+            a = math.radians(roll)
+            Q = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+            ctr = np.full(2, (S - 1.0) / 2.0)
+            M = np.concatenate([Q @ M[:, :2], (Q @ (M[:, 2] - ctr) + ctr)[:, None]], axis=1)
         img = cv2.warpAffine(e.image, M, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                              borderValue=(255, 255, 255))
         # uint8 -> float32 in numpy: single-threaded and predictable (torch's intra-op
@@ -528,6 +576,8 @@ class CropDataset(torch.utils.data.Dataset):
             kp[:, 0] = S - kp[:, 0] - 1.0
             kp = kp[self._perm]
             vis = vis[self._perm]
+        if Q is not None:
+            kp[:, :2] = (kp[:, :2] - (S - 1.0) / 2.0) @ Q.T + (S - 1.0) / 2.0
         kp[:, :2] = 2.0 * kp[:, :2] / S - 1.0
         kp[~vis] = 0.0
         kp[vis, 2] = 1.0
@@ -543,6 +593,9 @@ class CropDataset(torch.utils.data.Dataset):
             if flip:
                 tx = S - tx - 1.0
                 q = self._quat_flip[i]
+            if Q is not None:
+                tx, ty = Q @ (np.array([tx, ty]) - (S - 1.0) / 2.0) + (S - 1.0) / 2.0
+                q = _roll_quat(q, math.radians(roll))
             cam[0] = s * (1.0 / S + 1.0 / S)
             cam[1] = 2.0 * tx / S - 1.0
             cam[2] = 2.0 * ty / S - 1.0

@@ -265,7 +265,7 @@ class Trainer:
 
         opts, data = self.opts, self.data
         train_crop = CropSettings(opts.image_size, train=True, padding=opts.padding, jitter=opts.jitter,
-                                  flip_prob=opts.flip_prob, seed=opts.seed)
+                                  flip_prob=opts.flip_prob, seed=opts.seed, roll=opts.roll)
         # seed None: each evaluation-mode dataset draws one from torch's generator, in this order.
         view_crop = CropSettings(opts.image_size, padding=opts.padding)
         self.ds = ds = data.crops(self.files.images, train_crop)
@@ -373,7 +373,9 @@ class Trainer:
         for bi, batch in enumerate(loader, start=first):
             batch = batch.to(self.dev, non_blocking=True)
             t0 = time.perf_counter()
-            lr_f = lr_factor(opts, self.step / max(self.horizon, 1))
+            progress = self.step / max(self.horizon, 1)
+            lr_f = lr_factor(opts, progress)
+            self.objective.weights = opts.loss_weights_at(progress)
             for g, base in zip(self.optimizer.param_groups, self.base_lrs):
                 g["lr"] = base * lr_f
             res = train_step(self.net, self.objective, self.optimizer, batch, opts, self.scaler, forward=self.forward)

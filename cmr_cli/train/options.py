@@ -87,10 +87,12 @@ class TrainOptions:
     texture_loss: str = "l1-ssim"
     texture: bool = True
     weights: dict = field(default_factory=lambda: dict(CPU_WEIGHTS))
+    mask_chamfer_from: float = 0.0
     seed: int = 0
     padding: float = 0.05
     jitter: float = 0.05
     flip_prob: float = 0.5
+    roll: float = 0.0
     num_workers: int = 0
     save_every: int = 0
     vis_every: int = 10
@@ -136,15 +138,34 @@ class TrainOptions:
         for flag, v in (("--vis-every", self.vis_every), ("--val-every", self.val_every),
                         ("--val-max-images", self.val_max_images)):
             need(v >= 1, f"{flag} must be at least 1, got {v}")
+        need(math.isfinite(self.roll) and 0 <= self.roll <= 45,
+             f"--roll must be 0 to 45 degrees, got {self.roll}")
         need(self.num_workers >= 0, f"--num-workers must be 0 or more, got {self.num_workers}")
         need(self.max_minutes is None or (math.isfinite(self.max_minutes) and self.max_minutes > 0),
              f"--max-minutes must be positive, got {self.max_minutes}")
+        need(math.isfinite(self.mask_chamfer_from) and 0 <= self.mask_chamfer_from < 1,
+             f"--mask-chamfer-from must be in [0, 1), got {self.mask_chamfer_from}")
         LossWeights.from_dict(self.weights)
         return self
 
     @property
     def loss_weights(self) -> LossWeights:
         return LossWeights.from_dict(self.weights)
+
+    def loss_weights_at(self, progress: float) -> LossWeights:
+        """The loss weights at ``progress`` in [0, 1] of the run (as :func:`lr_factor`'s).
+
+        ``mask_chamfer`` is 0 before ``mask_chamfer_from``, then grows linearly to its
+        weight over the next tenth of the run (so it starts once the predicted camera
+        frames the mesh: from a random start it grows spikes, docs/learning.md section 3).
+        Every other weight is constant.
+        """
+        w = self.loss_weights
+        start = self.mask_chamfer_from
+        if start <= 0 or w.mask_chamfer == 0:
+            return w
+        ramp = min(max((float(progress) - start) / 0.1, 0.0), 1.0)
+        return replace(w, mask_chamfer=w.mask_chamfer * ramp)
 
     def to_dict(self) -> dict:
         return asdict(self)
