@@ -65,7 +65,7 @@ def prepare(work: Path, category: str, n_train: int, n_test: int, data_seed: int
 
 
 def last_step(run_dir: Path) -> tuple[int, float]:
-    """(steps, training minutes) from the run's metrics.jsonl."""
+    """(last logged step, training minutes at it) from the run's metrics.jsonl."""
     steps, secs = 0, 0.0
     with open(run_dir / "metrics.jsonl") as f:
         for line in f:
@@ -153,7 +153,9 @@ def main(argv=None) -> int:
     for s in a.seeds:
         if (runs[s] / "eval.json").exists():
             steps, minutes = last_step(runs[s])
-            rows.append(row_of(json.loads((runs[s] / "eval.json").read_text()), steps, minutes, s))
+            res = json.loads((runs[s] / "eval.json").read_text())
+            # the checkpoint's own step count (the log is written every 10 steps)
+            rows.append(row_of(res, int(res.get("train_steps") or steps), minutes, s))
     print_table(a.category, rows, extra)
     print(f"(wall {(time.time() - t0) / 60:.1f} min)")
     if a.json:

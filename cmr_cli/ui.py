@@ -62,16 +62,37 @@ def progress(**kwargs) -> Progress:
     )
 
 
+class BudgetRemainingColumn(TimeRemainingColumn):
+    """Time left: the sooner of rich's estimate from the rate and, where the task has a
+    ``deadline`` field (a ``time.monotonic()`` instant: a time budget's end), the time to
+    it. Rich restarts its rate estimate whenever a task's total changes; the deadline
+    keeps the column showing a time meanwhile."""
+
+    def render(self, task) -> Text:
+        deadline = task.fields.get("deadline")
+        if deadline is None:
+            return super().render(task)
+        import time
+
+        left = max(0.0, float(deadline) - time.monotonic())
+        est = task.time_remaining
+        secs = int(left if est is None else min(est, left))
+        m, s = divmod(secs, 60)
+        h, m = divmod(m, 60)
+        return Text(f"{h}:{m:02d}:{s:02d}", style="progress.remaining")
+
+
 def train_progress(console: Console | None = None, **kwargs) -> Progress:
     """The bar of ``cmr train``: ``epoch E/N step B/M``, the bar, elapsed time, ETA and
     the task's ``info`` field (rate and loss). At 80 columns all of it fits; the loss terms
-    belong in the per-epoch summary lines, not here."""
+    belong in the per-epoch summary lines, not here. A task's ``deadline`` field (see
+    :class:`BudgetRemainingColumn`) bounds the ETA by a time budget."""
     return Progress(
         TextColumn("{task.description}", markup=False),
         BarColumn(bar_width=None),
         TimeElapsedColumn(),
         TextColumn("eta", markup=False),
-        TimeRemainingColumn(),
+        BudgetRemainingColumn(),
         TextColumn("{task.fields[info]}", markup=False),
         console=console or err_console,
         transient=False,

@@ -133,6 +133,31 @@ def test_train_progress_keeps_rate_and_eta_with_large_counts():
     assert len(line) <= 80 and "epoch 500/500 step 1234/1234" in line and "123.4 img/s" in line and "eta" in line
 
 
+def test_train_progress_eta_is_bounded_by_a_time_budget():
+    """A time-budgeted run (the cpu preset's 55 minutes, 1,000 epochs at most) shows the
+    time to the budget's end, not to the epoch cap, even before rich has a rate."""
+    import time
+
+    from rich.console import Console
+
+    from cmr_cli.ui import train_progress
+
+    def eta(**task):
+        f = io.StringIO()
+        c = Console(file=f, width=80, force_terminal=False)
+        p = train_progress(console=c)
+        p.add_task("epoch 3/1000 step 10/37", info=" 20.0 img/s loss 1.2", **task)
+        c.print(p.get_renderable())
+        m = re.search(r"eta (\d+):(\d\d):(\d\d)", f.getvalue())
+        assert m, f.getvalue()
+        return int(m[1]) * 3600 + int(m[2]) * 60 + int(m[3])
+
+    left = eta(total=37000, completed=100, deadline=time.monotonic() + 50 * 60)
+    assert 50 * 60 - 5 <= left <= 50 * 60
+    # a finished budget reads 0, never a negative time
+    assert eta(total=37000, completed=100, deadline=time.monotonic() - 10) == 0
+
+
 def test_validation_line_follows_its_epoch_line(run):
     _, out, err = run
     lines = [ln for ln in (out + err).splitlines() if re.match(r"epoch \d+/\d+:", ln) or "validation:" in ln]

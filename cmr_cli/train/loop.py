@@ -446,6 +446,8 @@ class Trainer:
             left = opts.max_minutes * 60 - (self.elapsed0 + spent)
             self.horizon = max(self.step + 1, min(self.total_steps,
                                                   self.step + int(left * self.steps_this_call / max(spent, 1e-9))))
+            if self.bar:
+                self.bar.update(self.task, total=self.horizon)
         self.save(done, 0)
         if self.main_rank and opts.save_every and (done % opts.save_every == 0 or done == opts.epochs):
             keep_copy(run_dir / "latest.pt", run_dir / f"epoch_{done:04d}.pt")  # a hard link where it can
@@ -483,8 +485,12 @@ class Trainer:
         self.val_scores = None
         left = self.step < self.total_steps and self.start_epoch < opts.epochs  # a finished run: no bar
         self.bar = bar = train_progress() if (self.show_progress and self.main_rank and left) else None
+        # With a time budget the bar ends at the horizon (re-estimated every epoch) and its
+        # ETA at the budget's end, not at the epoch cap (1,000 epochs for the cpu preset).
+        deadline = (time.monotonic() + opts.max_minutes * 60 - self.elapsed0) if opts.max_minutes else None
         self.task = (bar.add_task(f"epoch {min(self.start_epoch + 1, opts.epochs)}/{opts.epochs}",
-                                  total=self.total_steps, completed=min(self.step, self.total_steps), info="")
+                                  total=self.horizon if deadline else self.total_steps,
+                                  completed=min(self.step, self.total_steps), info="", deadline=deadline)
                      if bar else None)
         self.out_say = (lambda s: bar.console.print(s, highlight=False)) if bar else self.say
         try:
