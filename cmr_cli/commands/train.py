@@ -107,6 +107,9 @@ def train_command(
     roll: Optional[float] = typer.Option(None, "--roll", help="Turn each training crop in its plane by up to this "
                                          "many degrees, the SfM camera with it (not in the release; 0 to 45) "
                                          "(default: 0)."),
+    color: Optional[float] = typer.Option(None, "--color", help="Scale each training crop's brightness, contrast "
+                                          "and saturation by up to 1 +- this (not in the release; 0 to below 1) "
+                                          "(default: 0)."),
     no_texture: bool = typer.Option(False, "--no-texture", help="Train shape and camera only."),
     weight: list[str] = typer.Option([], "--weight", help="Loss weight TERM=VALUE (kp, mask, mask_chamfer, cam, "
                                                           "deform, smooth, vert2kp, tex, tex_dt); repeatable."),

@@ -26,7 +26,12 @@ Per image (the release's crop pipeline, step by step), at any crop size ``S``:
    projection is linear in ``R`` and ``t``. The cached region is cut wide enough for the
    turned box's corners, so they show the image, not the white fill;
 9. normalisation: keypoints ``x_n = 2 x / S - 1`` (same for y); the SfM scale times
-   ``1/S + 1/S``; the translation ``2 t / S - 1``.
+   ``1/S + 1/S``; the translation ``2 t / S - 1``;
+10. when training with ``color`` > 0 (not in the release; off by default), the image's
+   brightness, contrast and saturation are each scaled by a factor ``U(1 - color,
+   1 + color)`` (in that order; contrast about the crop's mean grey, saturation about each
+   pixel's grey ``0.299 R + 0.587 G + 0.114 B``), then clipped to [0, 1]. Masks,
+   keypoints and cameras do not change.
 
 **SfM convention.** An SfM file's ``trans`` and ``scale`` are in 0-indexed pixels of the
 original image: ``x_pix0 = scale * (rot @ X)[:2] + trans`` where ``x_pix0 = parts[:2] - 1``.
@@ -53,7 +58,7 @@ file with ``with_masks=True``). An image without one is an error unless
 ``require_masks=False``, in which case its sample has an all-zero mask and
 ``has_mask=False`` (losses must skip it).
 
-**Randomness.** Jitter, flip and roll come from a generator seeded by ``(seed, epoch, index)``:
+**Randomness.** Jitter, flip, roll and colour come from a generator seeded by ``(seed, epoch, index)``:
 the same seed and epoch give the same samples in any order and in any worker. Call
 :meth:`CropDataset.set_epoch` once per epoch to get new augmentations (as with
 ``DistributedSampler``). ``seed=None`` draws one from torch's generator at construction,
@@ -214,6 +219,21 @@ def _roll_reach(roll_deg: float) -> float:
     return math.cos(a) + math.sin(a)
 
 
+def _color_jitter(image: np.ndarray, factors: np.ndarray) -> None:
+    """Scale ``image`` ``(3, S, S)`` float32 in [0, 1] in place by the brightness,
+    contrast and saturation ``factors`` ``(3,)`` (step 10 of the module doc)."""
+    b, c, s = (np.float32(f) for f in factors)
+    image *= b
+    image -= (mean := np.float32(image.mean()))
+    image *= c
+    image += mean
+    grey = np.tensordot(np.array([0.299, 0.587, 0.114], np.float32), image, axes=1)[None]
+    image -= grey
+    image *= s
+    image += grey
+    np.clip(image, 0.0, 1.0, out=image)
+
+
 def _roll_quat(q: np.ndarray, a: float) -> np.ndarray:
     """The quaternion ``[w, x, y, z]`` of ``Rz(a) R(q)``: a turn by ``a`` radians about the
     camera's z axis (x right, y down, so positive ``a`` turns the image clockwise on
@@ -236,6 +256,8 @@ class CropSettings:
             dataset is built).
         roll: largest in-plane turn of a training crop, in degrees (step 8; 0: none, the
             release's pipeline; at most 45).
+        color: largest relative change of a training crop's brightness, contrast and
+            saturation (step 10; 0: none, the release's pipeline; below 1).
     """
 
     crop_size: int = 256
@@ -245,6 +267,7 @@ class CropSettings:
     flip_prob: float = 0.5
     seed: int | None = None
     roll: float = 0.0
+    color: float = 0.0
 
 
 _CROP_FIELDS = tuple(f.name for f in fields(CropSettings))
@@ -291,7 +314,7 @@ class CropDataset(torch.utils.data.Dataset):
                 raise TypeError("CropDataset() takes crop or its fields as keywords, not both")
             crop = CropSettings(**crop_fields)
         self.crop = crop = crop or CropSettings()
-        crop_size, train, padding, jitter, flip_prob, seed, roll = (getattr(crop, k) for k in _CROP_FIELDS)
+        crop_size, train, padding, jitter, flip_prob, seed, roll, color = (getattr(crop, k) for k in _CROP_FIELDS)
         self.records = records
         src = annotation_path
         self.images_dir = Path(images_dir)
@@ -301,11 +324,11 @@ class CropDataset(torch.utils.data.Dataset):
             raise CmrError(f"crop size must be at least 2 pixels, got {crop_size}")
         self.train = bool(train)
         self.padding, self.jitter, self.flip_prob = float(padding), float(jitter), float(flip_prob)
-        self.roll = float(roll)
+        self.roll, self.color = float(roll), float(color)
         if not (0 <= self.jitter < 0.5 and self.padding > -0.25 and 0 <= self.flip_prob <= 1
-                and 0 <= self.roll <= 45):
+                and 0 <= self.roll <= 45 and 0 <= self.color < 1):
             raise CmrError(f"bad crop parameters: padding {padding}, jitter {jitter}, flip_prob {flip_prob}, "
-                           f"roll {roll} (0 to 45 degrees)")
+                           f"roll {roll} (0 to 45 degrees), color {color} (0 to below 1)")
         self.seed = int(torch.randint(0, 2**31 - 1, (1,)).item()) if seed is None else int(seed)
         self.epoch = 0
         self.use_cache = bool(cache)
@@ -516,11 +539,13 @@ class CropDataset(torch.utils.data.Dataset):
         """
         i = int(index)
         S = self.crop_size
+        col = None
         if flip is None or jitter is None or roll is None:
             rng = self._rng(i)
             u = rng.uniform(-1.0, 1.0, size=4)
             f = bool(rng.random() < self.flip_prob)
-            r = float(rng.uniform(-1.0, 1.0)) * self.roll  # drawn last: the earlier draws are unchanged
+            r = float(rng.uniform(-1.0, 1.0)) * self.roll  # drawn after: the earlier draws are unchanged
+            col = rng.uniform(1.0 - self.color, 1.0 + self.color, size=3) if (self.train and self.color > 0) else None
             if jitter is None:
                 jitter = u if self.train else None
             if flip is None:
@@ -561,6 +586,8 @@ class CropDataset(torch.utils.data.Dataset):
         # threads cost more than they save on tensors this small, worse on busy cores).
         image = np.empty((3, S, S), np.float32)
         np.divide(img.transpose(2, 0, 1), np.float32(255.0), out=image)
+        if col is not None:
+            _color_jitter(image, col)
         mask = np.zeros((S, S), np.float32)
         if e.mask is not None:
             m = cv2.warpAffine(e.mask, M, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,

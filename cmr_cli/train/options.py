@@ -93,6 +93,7 @@ class TrainOptions:
     jitter: float = 0.05
     flip_prob: float = 0.5
     roll: float = 0.0
+    color: float = 0.0
     num_workers: int = 0
     save_every: int = 0
     vis_every: int = 10
@@ -140,6 +141,7 @@ class TrainOptions:
             need(v >= 1, f"{flag} must be at least 1, got {v}")
         need(math.isfinite(self.roll) and 0 <= self.roll <= 45,
              f"--roll must be 0 to 45 degrees, got {self.roll}")
+        need(math.isfinite(self.color) and 0 <= self.color < 1, f"--color must be 0 to below 1, got {self.color}")
         need(self.num_workers >= 0, f"--num-workers must be 0 or more, got {self.num_workers}")
         need(self.max_minutes is None or (math.isfinite(self.max_minutes) and self.max_minutes > 0),
              f"--max-minutes must be positive, got {self.max_minutes}")

@@ -1,7 +1,8 @@
-"""The in-plane turn of training crops (``CropSettings.roll``): the SfM camera follows the
-image exactly, the keypoints and the image agree, the turned corners come from the image
-(not the white fill), and roll 0 leaves the release's pipeline and its random draws as
-they were."""
+"""Augmentations beyond the release's. The in-plane turn of training crops
+(``CropSettings.roll``): the SfM camera follows the image exactly, the keypoints and the
+image agree, the turned corners come from the image (not the white fill), and roll 0
+leaves the release's pipeline and its random draws as they were. The colour jitter
+(``CropSettings.color``): known factors by hand, only the image changes."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from PIL import Image
 from cmr_cli.camera import project, quat_to_rotmat, rotmat_to_quat
 from cmr_cli.data.annotations import ImageAnnotation, SfmAnnotations
 from cmr_cli.data.category import load_category
-from cmr_cli.data.dataset import CropDataset, _roll_quat
+from cmr_cli.data.dataset import CropDataset, _color_jitter, _roll_quat
 from cmr_cli.errors import CmrError
 
 PERM = load_category("cub").flip_permutation()
@@ -153,3 +154,43 @@ def test_bad_roll_is_an_error(tmp_path):
     ds = CropDataset([rec], images, "cub", crop_size=32)
     with pytest.raises(CmrError, match="roll"):
         ds.sample(0, roll=50.0)
+
+
+def test_color_jitter_by_hand():
+    img = np.empty((3, 4, 4), np.float32)
+    img[0], img[1], img[2] = 0.2, 0.4, 0.6
+    img[:, 0, 0] = 0.0
+    a = img.copy()
+    _color_jitter(a, np.array([1.5, 1.0, 1.0]))  # brightness only
+    np.testing.assert_allclose(a, np.clip(img * 1.5, 0, 1), atol=1e-6)
+    a = img.copy()
+    _color_jitter(a, np.array([1.0, 0.5, 1.0]))  # contrast about the mean
+    np.testing.assert_allclose(a, (img - img.mean()) * 0.5 + img.mean(), atol=1e-6)
+    a = img.copy()
+    _color_jitter(a, np.array([1.0, 1.0, 0.0]))  # no saturation: every channel its grey
+    grey = 0.299 * img[0] + 0.587 * img[1] + 0.114 * img[2]
+    np.testing.assert_allclose(a, np.broadcast_to(grey, img.shape), atol=1e-6)
+    a = img.copy()
+    _color_jitter(a, np.array([1.0, 1.0, 1.0]))
+    np.testing.assert_allclose(a, img, atol=1e-6)
+
+
+def test_color_jitter_changes_only_the_image(tmp_path):
+    rng = np.random.default_rng(0)
+    X, R, rec, sfm, images = _scene(tmp_path, image=rng.integers(0, 255, (160, 200, 3), dtype=np.uint8))
+    kw = dict(sfm=sfm, crop_size=48, train=True, seed=5, roll=10.0)
+    plain, col = CropDataset([rec], images, "cub", **kw), CropDataset([rec], images, "cub", color=0.4, **kw)
+    ratios = []
+    for e in range(20):
+        plain.set_epoch(e)
+        col.set_epoch(e)
+        a, b = plain[0], col[0]
+        for f in ("mask", "keypoints", "camera", "box"):
+            assert torch.equal(getattr(a, f), getattr(b, f)), f
+        assert not torch.equal(a.image, b.image) and 0 <= float(b.image.min()) and float(b.image.max()) <= 1
+        ratios.append(float(b.image.mean() / a.image.mean()))
+    assert 0.5 < min(ratios) < 0.95 and 1.05 < max(ratios) < 1.5
+    ev = CropDataset([rec], images, "cub", sfm=sfm, crop_size=48, color=0.4)  # evaluation: no jitter
+    assert torch.equal(ev[0].image, CropDataset([rec], images, "cub", sfm=sfm, crop_size=48)[0].image)
+    with pytest.raises(CmrError, match="color"):
+        CropDataset([rec], images, "cub", crop_size=32, color=1.0)
