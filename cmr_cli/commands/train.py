@@ -104,6 +104,9 @@ def train_command(
     texture_loss: Optional[str] = typer.Option(None, "--texture-loss",
                                                help="l1-ssim (needs nothing) or perceptual (LPIPS, the paper's; "
                                                     "needs the lpips package and local weights) (default: l1-ssim)."),
+    jitter: Optional[float] = typer.Option(None, "--jitter", help="Move each side of a training crop's box by up "
+                                           "to this share of the box's size (0 to below 0.5) (default: 0.05, the "
+                                           "release's)."),
     roll: Optional[float] = typer.Option(None, "--roll", help="Turn each training crop in its plane by up to this "
                                          "many degrees, the SfM camera with it (not in the release; 0 to 45) "
                                          "(default: 0)."),

@@ -139,6 +139,8 @@ class TrainOptions:
         for flag, v in (("--vis-every", self.vis_every), ("--val-every", self.val_every),
                         ("--val-max-images", self.val_max_images)):
             need(v >= 1, f"{flag} must be at least 1, got {v}")
+        need(math.isfinite(self.jitter) and 0 <= self.jitter < 0.5,
+             f"--jitter must be 0 to below 0.5, got {self.jitter}")
         need(math.isfinite(self.roll) and 0 <= self.roll <= 45,
              f"--roll must be 0 to 45 degrees, got {self.roll}")
         need(math.isfinite(self.color) and 0 <= self.color < 1, f"--color must be 0 to below 1, got {self.color}")
