@@ -131,9 +131,10 @@ def encoder_only(net, batches, steps: int, device) -> float:
     return statistics.median(times)
 
 
-def _network(preset: str, steps: int, device, use_data: bool, weights: dict | None = None):
-    """``(options, topology, network, batches, seconds per batch)`` of a preset (seeded)."""
-    opts = preset_options(preset, weights=weights or None)
+def _network(preset: str, steps: int, device, use_data: bool, weights: dict | None = None, **over):
+    """``(options, topology, network, batches, seconds per batch)`` of a preset (seeded);
+    ``over``: other training options."""
+    opts = preset_options(preset, weights=weights or None, **over)
     topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(3), 3)
     torch.manual_seed(0)
     net = build_model(opts, topo, 15).to(device)
@@ -142,9 +143,10 @@ def _network(preset: str, steps: int, device, use_data: bool, weights: dict | No
 
 
 def bench(preset: str, steps: int, device, use_data: bool, rank: int = 0, world: int = 1,
-          weights: dict | None = None) -> dict:
-    """One preset's step breakdown; ``weights``: overrides of its loss weights."""
-    opts, topo, net, batches, data_s = _network(preset, steps, device, use_data, weights)
+          weights: dict | None = None, **over) -> dict:
+    """One preset's step breakdown; ``weights``: overrides of its loss weights; ``over``:
+    of other options (``objective_threads``)."""
+    opts, topo, net, batches, data_s = _network(preset, steps, device, use_data, weights, **over)
     forward = None
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel
@@ -183,7 +185,8 @@ def bench(preset: str, steps: int, device, use_data: bool, rank: int = 0, world:
     med = {k: statistics.median(r.get(k, 0.0) for r in rows) for k in rows[0]}
     med["data"] = data_s
     B = opts.batch_size
-    r = {"preset": preset, "size": opts.image_size, "batch": B, "images_per_s": B / (med["total"] + data_s), **med}
+    label = preset if not over else preset + "," + ",".join(f"{k[:3]}={v}" for k, v in over.items())
+    r = {"preset": label, "size": opts.image_size, "batch": B, "images_per_s": B / (med["total"] + data_s), **med}
     if enc_s is not None:
         r["encoder_only"] = enc_s
     return r
@@ -230,6 +233,9 @@ def main():
     ap.add_argument("--no-data", action="store_true", help="random tensors instead of real crops")
     ap.add_argument("--processes", type=int, default=1, help="data-parallel CPU processes (gloo)")
     ap.add_argument("--weight", action="append", default=[], help="TERM=VALUE: a loss weight (0 drops the term)")
+    ap.add_argument("--objective-threads", default="",
+                    help="comma list of objective_threads values to compare, one row each (1: the objective "
+                         "on one intra-op thread, its chunks split; 0: on all threads) (default: the preset's)")
     a = ap.parse_args()
     from cmr_cli.commands.train import _weights
     from cmr_cli.errors import CmrError
@@ -251,19 +257,21 @@ def main():
     cols = ("data", "encoder", "renderer", "losses", "backward", "optimiser", "total")
     if a.processes > 1:
         print(f"{a.processes} processes, {max(torch.get_num_threads() // a.processes, 1)} thread(s) each")
-    print(f"{'preset':8} {'px':>4} {'B':>3} {'img/s':>7} " + " ".join(f"{c:>9}" for c in cols)
+    print(f"{'preset':12} {'px':>4} {'B':>3} {'img/s':>7} " + " ".join(f"{c:>9}" for c in cols)
           + f" {'enc-only':>9} {'enc img/s':>9} {'ratio':>6}   (seconds per step)")
-    for p in a.presets.split(","):
+    variants = [{}] if not a.objective_threads else [{"objective_threads": int(v)}
+                                                      for v in a.objective_threads.split(",")]
+    for p, over in ((p, o) for p in a.presets.split(",") for o in variants):
         if a.processes > 1:
             r = bench_processes(p.strip(), a.steps, not a.no_data, a.processes, weights)
             r["encoder_only"] = encoder_bound(p.strip(), a.steps, dev, not a.no_data)
         else:
-            r = bench(p.strip(), a.steps, dev, not a.no_data, weights=weights)
+            r = bench(p.strip(), a.steps, dev, not a.no_data, weights=weights, **over)
         enc = r.get("encoder_only")
         enc_ips = r["batch"] / enc if enc else None
         tail = (f" {enc:9.3f} {enc_ips:9.1f} {r['images_per_s'] / enc_ips:6.0%}" if enc
                 else f" {'-':>9} {'-':>9} {'-':>6}")
-        print(f"{r['preset']:8} {r['size']:4d} {r['batch']:3d} {r['images_per_s']:7.1f} "
+        print(f"{r['preset']:12} {r['size']:4d} {r['batch']:3d} {r['images_per_s']:7.1f} "
               + " ".join(f"{r.get(c, 0.0):9.3f}" for c in cols) + tail)
     load2 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average at the end {load2:.2f}")

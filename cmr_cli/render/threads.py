@@ -7,6 +7,7 @@ The rasterisers call ``threads._map_chunks`` through this module, so that a test
 from __future__ import annotations
 
 import threading
+from contextlib import contextmanager
 
 import torch
 
@@ -17,6 +18,25 @@ MAX_SPLIT = 8
 
 
 _POOL_LOCK = threading.Lock()
+_SPLIT_THREADS: int | None = None  # set by one_thread_ops: the split when ops run on one thread
+
+
+@contextmanager
+def one_thread_ops(split: int | None = None):
+    """Run torch's ops on one intra-op thread inside the block, while the rasterisers
+    still share their chunks between ``split`` Python threads (default: the thread count
+    outside the block). Small elementwise ops gain nothing from a second OpenMP thread and
+    lose its wake-ups; whole chunks per thread use both cores (``cmr train`` runs its
+    objective this way, :func:`cmr_cli.train.step.train_step`)."""
+    global _SPLIT_THREADS
+    before, saved = torch.get_num_threads(), _SPLIT_THREADS
+    _SPLIT_THREADS = int(split or before)
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+        _SPLIT_THREADS = saved
 
 
 def _helpers(n: int):
@@ -39,7 +59,7 @@ def _split(n_items: int, device: torch.device) -> int:
     loop)."""
     if device.type != "cpu" or torch.is_inference_mode_enabled():
         return 1
-    return max(1, min(torch.get_num_threads(), MAX_SPLIT, n_items))
+    return max(1, min(_SPLIT_THREADS or torch.get_num_threads(), MAX_SPLIT, n_items))
 
 
 def _map_chunks(fn, items: list, device: torch.device) -> list:

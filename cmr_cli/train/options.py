@@ -105,6 +105,7 @@ class TrainOptions:
     max_nan_steps: int = 5
     grad_clip: float = 0.0
     amp: bool = False
+    objective_threads: int = 1
     backbone_weights: str | None = None
     max_steps: int | None = None
     max_minutes: float | None = 55.0
@@ -144,6 +145,7 @@ class TrainOptions:
         need(math.isfinite(self.roll) and 0 <= self.roll <= 45,
              f"--roll must be 0 to 45 degrees, got {self.roll}")
         need(math.isfinite(self.color) and 0 <= self.color < 1, f"--color must be 0 to below 1, got {self.color}")
+        need(self.objective_threads in (0, 1), f"objective_threads must be 0 (all) or 1, got {self.objective_threads}")
         need(self.num_workers >= 0, f"--num-workers must be 0 or more, got {self.num_workers}")
         need(self.max_minutes is None or (math.isfinite(self.max_minutes) and self.max_minutes > 0),
              f"--max-minutes must be positive, got {self.max_minutes}")

@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from ..model import CMRNet, MeshTopology, ModelOutput
 from .objective import Objective
@@ -38,11 +39,48 @@ def _float_output(out: ModelOutput) -> ModelOutput:
     return ModelOutput(*(t.float() if torch.is_tensor(t) and t.is_floating_point() else t for t in out))
 
 
+def _cut_outputs(out: ModelOutput) -> tuple[ModelOutput, list, list]:
+    """``(leaves, outputs, leaf_list)``: ``out`` with every differentiable tensor (the
+    camera head's too) replaced by a detached leaf that requires grad, the original
+    tensors and their leaves in the same order. The objective's gradients with respect to
+    the leaves, sent back through the outputs, are its gradients through the network
+    (each leaf stands for one output's direct uses; a tensor that appears twice has one
+    leaf)."""
+    leaves: dict[int, Tensor] = {}
+    orig: list = []
+
+    def cut(t):
+        if not (torch.is_tensor(t) and t.requires_grad):
+            return t
+        if id(t) not in leaves:
+            leaves[id(t)] = t.detach().requires_grad_(True)
+            orig.append(t)
+        return leaves[id(t)]
+
+    head = out.cam_head
+    cut_head = None if head is None else head.__class__(*(cut(t) for t in head))
+    cut_out = out._replace(**{k: cut(v) for k, v in out._asdict().items() if k != "cam_head"}, cam_head=cut_head)
+    return cut_out, orig, [leaves[id(t)] for t in orig]
+
+
+def split_objective(opts: TrainOptions, device: torch.device) -> bool:
+    """Whether :func:`train_step` runs the objective on one intra-op thread (see there)."""
+    return opts.objective_threads == 1 and device.type == "cpu" and torch.get_num_threads() > 1
+
+
 def train_step(net: CMRNet, objective: Objective, optimizer: torch.optim.Optimizer, batch, opts: TrainOptions,
                scaler=None, dt=None, timings: dict | None = None, forward=None) -> StepOutcome:
     """Forward, loss, backward and (if everything is finite on every rank) the optimiser
     step. ``forward`` is the module to call (a DistributedDataParallel wrapper of ``net``);
-    ``terms`` and ``total`` are averaged over ranks."""
+    ``terms`` and ``total`` are averaged over ranks.
+
+    On a CPU with several threads and ``opts.objective_threads == 1`` the objective (its
+    forward and its part of the backward pass, down to the network's outputs) runs on one
+    intra-op thread, the rasterisers sharing their chunks between the step's threads
+    (:func:`cmr_cli.render.threads.one_thread_ops`), and then the network's backward pass
+    runs on all of them: the same gradients by the chain rule, in two calls of autograd.
+    """
+    from ..render.threads import one_thread_ops
     from .distributed import all_mean, all_true
 
     fwd = forward or net
@@ -63,7 +101,13 @@ def train_step(net: CMRNet, objective: Objective, optimizer: torch.optim.Optimiz
     else:
         out = fwd(batch.image, texture=opts.texture)
     t = tick("encoder", t)
-    res = objective(out, batch.image, batch.mask, batch.keypoints, batch.camera, dt)
+    split = scaler is None and split_objective(opts, batch.image.device)
+    if split:
+        cut_out, outputs, leaves = _cut_outputs(out)
+        with one_thread_ops():
+            res = objective(cut_out, batch.image, batch.mask, batch.keypoints, batch.camera, dt)
+    else:
+        res = objective(out, batch.image, batch.mask, batch.keypoints, batch.camera, dt)
     t = tick("losses", t)
     names = list(res.terms)
     vals = all_mean(torch.stack([res.terms[k].detach() for k in names] + [res.total.detach()]).float()).tolist()
@@ -76,6 +120,11 @@ def train_step(net: CMRNet, objective: Objective, optimizer: torch.optim.Optimiz
     if scaler is not None:
         scaler.scale(res.total).backward()
         scaler.unscale_(optimizer)
+    elif split:
+        with one_thread_ops():
+            g_out = torch.autograd.grad(res.total, leaves, allow_unused=True)
+        used = [(t, g) for t, g in zip(outputs, g_out) if g is not None]
+        torch.autograd.backward([t for t, _ in used], [g for _, g in used])
     else:
         res.total.backward()
     t = tick("backward", t)
