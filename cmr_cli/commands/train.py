@@ -139,6 +139,11 @@ def train_command(
                                                      "(default: cpu 55, paper none)."),
     num_workers: Optional[int] = typer.Option(None, "--num-workers", help="DataLoader worker processes (default: 0)."),
     amp: bool = typer.Option(False, "--amp", help="Mixed precision for the network (CUDA only)."),
+    objective_threads: Optional[int] = typer.Option(None, "--objective-threads",
+                                                    help="1: run the renderer and losses on one intra-op thread "
+                                                         "(their chunks still split between the threads); faster "
+                                                         "when other work keeps the cores busy; 0: all threads "
+                                                         "(default: 0)."),
     val_every: Optional[int] = typer.Option(None, "--val-every", help="Validate every N epochs, and after the last (default: 10)."),
     val_max_images: Optional[int] = typer.Option(None, "--val-max-images", help="Validation images (default: 200)."),
     vis_every: Optional[int] = typer.Option(None, "--vis-every", help="Write a vis/ grid every N epochs, and after the first and the last (default: 10)."),

@@ -27,7 +27,7 @@ def one_thread_ops(split: int | None = None):
     still share their chunks between ``split`` Python threads (default: the thread count
     outside the block). Small elementwise ops gain nothing from a second OpenMP thread and
     lose its wake-ups; whole chunks per thread use both cores (``cmr train`` runs its
-    objective this way, :func:`cmr_cli.train.step.train_step`)."""
+    objective this way with ``objective_threads=1``, :func:`cmr_cli.train.step.train_step`)."""
     global _SPLIT_THREADS
     before, saved = torch.get_num_threads(), _SPLIT_THREADS
     _SPLIT_THREADS = int(split or before)

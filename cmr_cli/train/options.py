@@ -105,7 +105,7 @@ class TrainOptions:
     max_nan_steps: int = 5
     grad_clip: float = 0.0
     amp: bool = False
-    objective_threads: int = 1
+    objective_threads: int = 0
     backbone_weights: str | None = None
     max_steps: int | None = None
     max_minutes: float | None = 55.0

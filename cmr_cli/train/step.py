@@ -74,11 +74,14 @@ def train_step(net: CMRNet, objective: Objective, optimizer: torch.optim.Optimiz
     step. ``forward`` is the module to call (a DistributedDataParallel wrapper of ``net``);
     ``terms`` and ``total`` are averaged over ranks.
 
-    On a CPU with several threads and ``opts.objective_threads == 1`` the objective (its
-    forward and its part of the backward pass, down to the network's outputs) runs on one
-    intra-op thread, the rasterisers sharing their chunks between the step's threads
-    (:func:`cmr_cli.render.threads.one_thread_ops`), and then the network's backward pass
-    runs on all of them: the same gradients by the chain rule, in two calls of autograd.
+    On a CPU with several threads and ``opts.objective_threads == 1`` (default 0: off) the
+    objective (its forward and its part of the backward pass, down to the network's
+    outputs) runs on one intra-op thread, the rasterisers sharing their chunks between the
+    step's threads (:func:`cmr_cli.render.threads.one_thread_ops`), and then the network's
+    backward pass runs on all of them: the same gradients by the chain rule, in two calls
+    of autograd. On a quiet 2-core machine it is no faster (27-28 against 29-30 img/s);
+    with the cores busy with other work it was (3.7 against 5.4 s a step), because
+    OpenMP's second thread then waits for a core on every small op (benchmarks/README.md).
     """
     from ..render.threads import one_thread_ops
     from .distributed import all_mean, all_true
