@@ -536,6 +536,9 @@ class CropDataset(torch.utils.data.Dataset):
                 the dataset's ``jitter`` (None: random when training, zero otherwise).
             roll: the in-plane turn in degrees (step 8; None: ``U(-roll, roll)`` of the
                 settings when training, 0 otherwise).
+
+        The colour jitter (step 10) is drawn only when one of the three is left random:
+        a sample with all three given is fully determined by them.
         """
         i = int(index)
         S = self.crop_size
@@ -557,7 +560,7 @@ class CropDataset(torch.utils.data.Dataset):
             raise CmrError(f"roll must be within 45 degrees, got {roll}")
         x0, y0, side = crop_geometry(self._bbox0[i], self.padding, self.jitter, jitter)
         scale = S / side
-        reach = _roll_reach(abs(roll))
+        reach = _roll_reach(roll)
         e = self._entry(i)
         if not self._covers(e, x0, y0, side, reach):
             # An explicit jitter or turn beyond what the cache was cut for: decode this box alone.
@@ -574,12 +577,13 @@ class CropDataset(torch.utils.data.Dataset):
             M = np.array([[-ax, 0.0, S - 1.0 - bx], [0.0, ay, by]])
         else:
             M = np.array([[ax, 0.0, bx], [0.0, ay, by]])
-        Q = None
+        turn = None  # crop pixels (..., 2) -> turned about the centre pixel (step 8)
         if roll != 0.0:
             a = math.radians(roll)
             Q = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
-            ctr = np.full(2, (S - 1.0) / 2.0)
-            M = np.concatenate([Q @ M[:, :2], (Q @ (M[:, 2] - ctr) + ctr)[:, None]], axis=1)
+            ctr = (S - 1.0) / 2.0
+            turn = lambda p: (p - ctr) @ Q.T + ctr  # noqa: E731
+            M = np.concatenate([Q @ M[:, :2], turn(M[:, 2])[:, None]], axis=1)
         img = cv2.warpAffine(e.image, M, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                              borderValue=(255, 255, 255))
         # uint8 -> float32 in numpy: single-threaded and predictable (torch's intra-op
@@ -603,8 +607,8 @@ class CropDataset(torch.utils.data.Dataset):
             kp[:, 0] = S - kp[:, 0] - 1.0
             kp = kp[self._perm]
             vis = vis[self._perm]
-        if Q is not None:
-            kp[:, :2] = (kp[:, :2] - (S - 1.0) / 2.0) @ Q.T + (S - 1.0) / 2.0
+        if turn is not None:
+            kp[:, :2] = turn(kp[:, :2])
         kp[:, :2] = 2.0 * kp[:, :2] / S - 1.0
         kp[~vis] = 0.0
         kp[vis, 2] = 1.0
@@ -620,8 +624,8 @@ class CropDataset(torch.utils.data.Dataset):
             if flip:
                 tx = S - tx - 1.0
                 q = self._quat_flip[i]
-            if Q is not None:
-                tx, ty = Q @ (np.array([tx, ty]) - (S - 1.0) / 2.0) + (S - 1.0) / 2.0
+            if turn is not None:
+                tx, ty = turn(np.array([tx, ty]))
                 q = _roll_quat(q, math.radians(roll))
             cam[0] = s * (1.0 / S + 1.0 / S)
             cam[1] = 2.0 * tx / S - 1.0
