@@ -54,9 +54,26 @@ def test_mask_chamfer_ramp():
         assert {k: v for k, v in at(p).to_dict().items() if k != "mask_chamfer"} == \
             {k: v for k, v in o.loss_weights.to_dict().items() if k != "mask_chamfer"}
     # no ramp: the weights as given, from the first step
-    plain = preset_options("cpu", weights={"mask_chamfer": 10.0})
+    plain = preset_options("cpu", weights={"mask_chamfer": 10.0}, mask_chamfer_from=0.0)
     assert plain.loss_weights_at(0.0).mask_chamfer == 10.0
-    assert preset_options("cpu").loss_weights_at(0.9).mask_chamfer == 0.0
+    # off by weight: off throughout, whatever the ramp
+    assert preset_options("cpu", weights={"mask_chamfer": 0.0}).loss_weights_at(0.9).mask_chamfer == 0.0
+
+
+def test_cpu_preset_ramps_the_outline_chamfer_in_from_half_way():
+    o = preset_options("cpu")
+    assert o.weights["mask_chamfer"] == 10.0 and o.mask_chamfer_from == 0.5
+    assert o.loss_weights_at(0.0).mask_chamfer == 0.0 and o.loss_weights_at(0.49).mask_chamfer == 0.0
+    assert o.loss_weights_at(0.6).mask_chamfer == pytest.approx(10.0)
+    # the paper preset: the release's weights, no outline chamfer at any point
+    p = preset_options("paper")
+    assert p.mask_chamfer_from == 0.0 and p.loss_weights_at(1.0).mask_chamfer == 0.0
+
+
+def test_old_runs_keep_no_ramp():
+    d = preset_options("cpu", weights={"mask_chamfer": 10.0}).to_dict()
+    del d["mask_chamfer_from"]  # a run written before the ramp existed
+    assert TrainOptions.from_dict(d).loss_weights_at(0.0).mask_chamfer == 10.0
 
 
 @pytest.mark.parametrize("kw", [dict(mask_chamfer_from=1.0), dict(mask_chamfer_from=-0.1),

@@ -119,7 +119,7 @@ def train_command(
     mask_chamfer_from: Optional[float] = typer.Option(None, "--mask-chamfer-from",
                                                       help="Share of the run, 0 to 1, before which the "
                                                            "mask_chamfer term is off; it then ramps up to its "
-                                                           "--weight over the next tenth (default: 0).", metavar="FRACTION"),
+                                                           "--weight over the next tenth (cpu preset 0.5, paper 0).", metavar="FRACTION"),
     backbone_weights: Optional[Path] = typer.Option(None, "--backbone-weights",
                                                     help="torchvision resnet18 state_dict file to start the "
                                                          "encoder from (nothing is downloaded)."),

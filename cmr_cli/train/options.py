@@ -31,8 +31,12 @@ are :data:`CPU_WEIGHTS`: the release's with the deformation and smoothness terms
 mask IoU 0.767 against 0.749 and PCK@0.1 0.964 against 0.944, and a full model 5.5% better
 than its mean shape in Chamfer distance (1% with the release's weights), at an absolute
 Chamfer 6% higher (docs/learning.md, sections 3 and 4). The outline chamfer
-``mask_chamfer`` stays off: from a random start it grows spikes. The paper preset keeps
-the paper's quaternion head, the SfM camera and the release's weights.
+``mask_chamfer`` (weight 10) is off for the first half of the run and ramps in over the
+next tenth (``mask_chamfer_from`` 0.5, :meth:`TrainOptions.loss_weights_at`): from a
+random start it grows spikes, and once the predicted camera frames the mesh it sharpens
+the shape (docs/learning.md, section 7: on birds, aeroplanes and cars). The paper preset
+keeps the paper's quaternion head, the SfM camera and the release's weights, with no
+outline chamfer.
 
 Every field can be overridden on the command line; the resolved options are stored in
 the checkpoint and in ``RUN_DIR/options.json``.
@@ -49,9 +53,10 @@ from ..losses import TEXTURE_LOSSES, LossWeights
 
 __all__ = ["TrainOptions", "PRESETS", "preset_options", "LR_SCHEDULES", "lr_factor", "CPU_WEIGHTS"]
 
-CPU_WEIGHTS = LossWeights(deform=1.0, smooth=10.0).to_dict()
+CPU_WEIGHTS = LossWeights(deform=1.0, smooth=10.0, mask_chamfer=10.0).to_dict()
 """The cpu preset's loss weights: the release's, with the deformation term 10 and the
-smoothness term 3 times weaker (docs/learning.md, section 3)."""
+smoothness term 3 times weaker (docs/learning.md, section 3), plus the outline chamfer
+(weight 10, ramped in from half-way: ``TrainOptions.mask_chamfer_from``, section 7)."""
 
 
 @dataclass
@@ -87,7 +92,7 @@ class TrainOptions:
     texture_loss: str = "l1-ssim"
     texture: bool = True
     weights: dict = field(default_factory=lambda: dict(CPU_WEIGHTS))
-    mask_chamfer_from: float = 0.0
+    mask_chamfer_from: float = 0.5
     seed: int = 0
     padding: float = 0.05
     jitter: float = 0.05
@@ -183,6 +188,7 @@ class TrainOptions:
         d.setdefault("lr_schedule", "constant")  # runs written before schedules existed
         d.setdefault("max_minutes", None)
         d.setdefault("camera_head", "quat")  # runs written before the camera heads existed
+        d.setdefault("mask_chamfer_from", 0.0)  # runs written before the ramp existed
         return TrainOptions(**{k: v for k, v in d.items() if k in names})
 
     def model_config(self, num_keypoints: int):
@@ -221,7 +227,7 @@ PRESETS: dict[str, dict] = {
     "paper": dict(image_size=256, batch_size=16, epochs=500, max_minutes=None, lr=1e-4, lr_schedule="constant", vert2kp_lr_mult=1.0, uv_height=128, uv_width=256, tex_upconv=5,
                   tex_channels=256, tex_fc_layers=2, tex_convs=2, mask_size=256, tex_render_size=256,
                   faces_per_pixel=8, save_every=20, vis_every=10, val_every=10, camera_head="quat",
-                  render_camera="sfm", weights=LossWeights().to_dict()),
+                  render_camera="sfm", weights=LossWeights().to_dict(), mask_chamfer_from=0.0),
 }
 
 
