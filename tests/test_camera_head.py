@@ -71,7 +71,7 @@ def test_anchor_head_at_truth_when_hypothesis_is_exact():
     out = head(torch.randn(3, 4, dtype=torch.float64))
     assert torch.allclose(quat_canonical(out.cam[:, 3:]), A.quats[2].double().expand(3, 4), atol=1e-7)
     loss = camera_head_loss(out, out.cam.detach())
-    assert float(loss.rot) == pytest.approx(0.0, abs=1e-6)
+    assert float(loss.rot.detach()) == pytest.approx(0.0, abs=1e-6)
 
 
 def test_fit_anchors_finds_known_clusters_and_mirror_pairs():
@@ -113,7 +113,7 @@ def test_anchor_soft_target_prefers_nearest_anchor():
         with torch.no_grad():
             head.logits.weight.zero_(); head.logits.bias.zero_(); head.logits.bias[k] = 8.0
         out = head(torch.zeros(1, 2, dtype=torch.float64))
-        losses.append(float(camera_head_loss(out, gt).cls))
+        losses.append(float(camera_head_loss(out, gt).cls.detach()))
     assert losses[0] < losses[1]
 
 

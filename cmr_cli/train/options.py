@@ -34,7 +34,7 @@ Chamfer 6% higher (docs/learning.md, sections 3 and 4). The outline chamfer
 ``mask_chamfer`` (weight 10) is off for the first half of the run and ramps in over the
 next tenth (``mask_chamfer_from`` 0.5, :meth:`TrainOptions.loss_weights_at`): from a
 random start it grows spikes, and once the predicted camera frames the mesh it sharpens
-the shape (docs/learning.md, section 7: on birds, aeroplanes and cars). The paper preset
+the shape (docs/learning.md, sections 7 and 8: on birds, aeroplanes and cars). The paper preset
 keeps the paper's quaternion head, the SfM camera and the release's weights, with no
 outline chamfer.
 
