@@ -229,6 +229,22 @@ def test_run_folder(base_run):
     assert Image.open(base_run / "vis" / "epoch_0002.png").size == (5 * 128, 4 * 128 + 48)  # 128 px cells, titles, key
 
 
+@pytest.mark.parametrize("epochs,max_steps,grids", [
+    (2, 3, ["epoch_0001.png", "step_0000003.png"]),  # stopped inside epoch 2
+    (4, 4, ["epoch_0001.png", "step_0000004.png"]),  # stopped at the end of epoch 2, which drew no grid
+    (4, 6, ["epoch_0001.png", "epoch_0003.png"]),  # stopped at the end of epoch 3, which drew one
+    (3, 6, ["epoch_0001.png", "epoch_0003.png"]),  # the whole run: its last epoch's grid only
+])
+def test_a_step_budget_stop_draws_the_final_grid(collection, tmp_path, epochs, max_steps, grids):
+    """Stopped by --max-steps where no epoch grid was drawn: the final model's grid is
+    vis/step_NNNNNNN.png, once (2 steps per epoch; grids after epoch 1, every 3 and the last)."""
+    run = tmp_path / "run"
+    r = run_training(_files(collection), _opts(epochs=epochs, max_steps=max_steps, vis_every=3, save_every=0),
+                     run, renderer=SoftRaster(), show_progress=False, log=lambda s: None)
+    assert r.steps == max_steps
+    assert sorted(p.name for p in (run / "vis").iterdir()) == grids
+
+
 def test_resume_after_kill(collection, base_run, tmp_path):
     """Killed in the middle of epoch 2 (just after a mid-epoch checkpoint), then resumed: the
     remaining batches are the uninterrupted run's, and the first resumed step starts from

@@ -14,7 +14,9 @@ One run lives in ``RUN_DIR``::
     RUN_DIR/epoch_NNNN.pt     every ``save_every`` epochs, and the last one (none for 0): a hard
                               link to latest.pt, which the next save replaces by a new file
     RUN_DIR/metrics.jsonl     one JSON object per line: ``{"type": "step" | "epoch" | "val", ...}``
-    RUN_DIR/vis/epoch_NNNN.png  every ``vis_every`` epochs (see :mod:`cmr_cli.train.vis`)
+    RUN_DIR/vis/epoch_NNNN.png  every ``vis_every`` epochs (see :mod:`cmr_cli.train.vis`), and
+                              vis/step_NNNNNNN.png at a --max-steps / --max-minutes stop
+                              that drew no epoch grid
 
 Data order: epoch ``e`` visits the training crops in ``randperm(n)`` drawn from a generator
 seeded with ``(seed, e)``, in batches of ``batch_size`` (the last partial batch is
@@ -341,6 +343,7 @@ class Trainer:
 
         vb = collate_crops([self.vis_ds[i] for i in range(len(self.vis_ds))]).to(self.dev)
         save_grid(self.run_dir / "vis" / name, render_grid(self.net, vb.image, vb.mask, self.rend))
+        self.vis_step = self.step
 
     def validate(self, done: int) -> None:
         """Mask IoU and PCK on the validation crops after epoch ``done`` (a ``val`` record)."""
@@ -480,6 +483,7 @@ class Trainer:
         saved_horizon = self.ckpt.train_state.get("horizon") if self.ckpt is not None else None
         self.horizon = min(self.total_steps, int(saved_horizon or self.total_steps))
         self.budget_hit = False
+        self.vis_step = -1  # the step of the last vis grid
         self.steps_this_call = 0
         self.images_seen = 0
         self.epoch_terms: dict = {}
@@ -504,12 +508,15 @@ class Trainer:
                 part = self.train_epoch(epoch)
                 self.epoch_terms = {k: v / max(part.count, 1) for k, v in part.sums.items()}
                 if part.stopped:
-                    if self.main_rank and self.budget_hit:
-                        self.visualise(f"step_{self.step:07d}.png")
                     break
                 self.end_epoch(epoch, time.perf_counter() - t_ep, part.count)
                 if self.budget_hit:
                     break
+            # Stopped by --max-steps / --max-minutes where no epoch grid was drawn: the
+            # final model's grid as vis/step_NNNNNNN.png.
+            if self.main_rank and self.steps_this_call > 0 and self.vis_step != self.step and \
+                    (self.budget_hit or self.step >= self.total_steps):
+                self.visualise(f"step_{self.step:07d}.png")
         finally:
             if bar:
                 bar.stop()
