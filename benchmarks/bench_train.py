@@ -160,7 +160,10 @@ def bench(preset: str, steps: int, device, use_data: bool, rank: int = 0, world:
     rend = TimedRenderer(opts.faces_per_pixel, opts.sigma)
     # The renders go through the batch's camera whatever the preset's render_camera: an untrained
     # network's camera does not frame the mesh, and the renderer's cost follows what it covers.
-    obj = Objective(topo, opts.loss_weights, opts.texture_loss, "sfm", opts.mask_size,
+    # The weights at the run's start: the cpu preset's outline chamfer ramps in only from
+    # half-way (its cost then adds to the losses' column), so the rows stay comparable with
+    # the earlier ones, which had no chamfer.
+    obj = Objective(topo, opts.loss_weights_at(0.0), opts.texture_loss, "sfm", opts.mask_size,
                     opts.tex_render_size, rend).to(device)
     optim = make_optimizer(net, opts)
     enc_s = None if world > 1 else encoder_only(net, batches, steps, device)

@@ -39,6 +39,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     ck = load_checkpoint(a.init)
     d = dict(ck.options["train"])
+    d["mask_chamfer_from"] = 0.0  # every weight from the first step (the source run's ramp is not copied)
     for kv in a.set:
         k, v = kv.split("=", 1)
         d[k] = json.loads(v)

@@ -146,7 +146,7 @@ def train_command(
                                                          "(default: 0)."),
     val_every: Optional[int] = typer.Option(None, "--val-every", help="Validate every N epochs, and after the last (default: 10)."),
     val_max_images: Optional[int] = typer.Option(None, "--val-max-images", help="Validation images (default: 200)."),
-    vis_every: Optional[int] = typer.Option(None, "--vis-every", help="Write a vis/ grid every N epochs, and after the first and the last (default: 10)."),
+    vis_every: Optional[int] = typer.Option(None, "--vis-every", help="Write a vis/ grid every N epochs, after the first and the last, and at a --max-steps / --max-minutes stop (default: 10)."),
     save_every: Optional[int] = typer.Option(None, "--save-every", help="Keep epoch_NNNN.pt every N epochs and after the last; 0: keep "
                                                       "none, only latest.pt. A checkpoint (weights and optimiser "
                                                       "state) is about 170 MB with the cpu preset; an epoch file "

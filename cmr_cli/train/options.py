@@ -27,7 +27,8 @@ birds it fitted the SfM cameras to a 19 degree median after 1,000 steps where th
 quaternion head stayed at 38-52 degrees (docs/learning.md). Its keypoint, mask and
 texture terms see the *predicted* camera (``render_camera="pred"``), and its loss weights
 are :data:`CPU_WEIGHTS`: the release's with the deformation and smoothness terms weaker
-(1 and 10 instead of 10 and 30). On birds, from scratch over the whole budget, that gave
+(1 and 10 instead of 10 and 30). On birds, from scratch over the whole budget, that alone
+(without the outline chamfer below) gave
 mask IoU 0.767 against 0.749 and PCK@0.1 0.964 against 0.944, and a full model 5.5% better
 than its mean shape in Chamfer distance (1% with the release's weights), at an absolute
 Chamfer 6% higher (docs/learning.md, sections 3 and 4). The outline chamfer
@@ -210,8 +211,9 @@ def lr_factor(opts: TrainOptions, progress: float) -> float:
 
     ``constant``: 1 (the release). ``cosine``: a linear warm-up from 0.1 to 1 over the
     first ``warmup`` of the run, then a cosine from 1 down to ``lr_final`` at the end.
-    Progress is steps done over the run's steps, or, with ``max_minutes``, the larger of
-    that and the time used over the time budget, so the schedule ends when the run does.
+    Progress is the step over the run's horizon: its last step, or with ``max_minutes``
+    the step the budget is expected to end at, re-estimated after every epoch from the
+    run's pace (:mod:`cmr_cli.train.loop`), so the schedule ends when the run does.
     """
     if opts.lr_schedule == "constant":
         return 1.0
