@@ -512,10 +512,10 @@ class Trainer:
                 self.end_epoch(epoch, time.perf_counter() - t_ep, part.count)
                 if self.budget_hit:
                     break
-            # Stopped by --max-steps / --max-minutes where no epoch grid was drawn: the
-            # final model's grid as vis/step_NNNNNNN.png.
-            if self.main_rank and self.steps_this_call > 0 and self.vis_step != self.step and \
-                    (self.budget_hit or self.step >= self.total_steps):
+            # The loop ends only at the run's last step or at a --max-minutes stop (an error
+            # or an interrupt skips this): where that drew no epoch grid, the final model's
+            # grid as vis/step_NNNNNNN.png.
+            if self.main_rank and self.steps_this_call > 0 and self.vis_step != self.step:
                 self.visualise(f"step_{self.step:07d}.png")
         finally:
             if bar:
