@@ -14,7 +14,10 @@ the frame alignment ``cmr evaluate`` fits) and the share of images under 30 degr
 IoU and PCK@0.1 through the predicted camera for the full model and the mean shape;
 Chamfer distance of the full model and the mean shape; the SfM camera's median rotation
 error. ``--json`` writes every row. Everything runs through the ``cmr`` command line in
-subprocesses, so a row is exactly what a user gets from the same commands.
+subprocesses, so a row is exactly what a user gets from the same commands. A seed whose
+run has an ``eval.json`` is not trained again; ``--rescore`` scores finished runs again
+with today's ``cmr evaluate`` (since session 9 it scores the mesh's hard silhouette, where
+it scored the soft one before; docs/learning.md, section 9).
 """
 
 from __future__ import annotations
@@ -123,6 +126,9 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, required=True, help="folder for the data and runs")
     ap.add_argument("--tag", default="default", help="name of this configuration's runs")
     ap.add_argument("--json", type=Path, help="also write the rows here")
+    ap.add_argument("--rescore", action="store_true",
+                    help="evaluate every seed's finished run again (after a change to `cmr evaluate`); "
+                         "the old scores are kept as eval.previous.json")
     ap.add_argument("train_args", nargs=argparse.REMAINDER, help="after --: extra `cmr train` options")
     a = ap.parse_args(argv)
     extra = [x for x in a.train_args if x != "--"]
@@ -132,6 +138,13 @@ def main(argv=None) -> int:
     pending = list(a.seeds)
     active: dict[int, subprocess.Popen] = {}
     t0 = time.time()
+    if a.rescore:
+        for s in a.seeds:
+            ev = runs[s] / "eval.json"
+            if ev.exists() and (runs[s] / "latest.pt").exists():
+                ev.replace(runs[s] / "eval.previous.json")
+                run("evaluate", str(runs[s] / "latest.pt"), str(data), "--json", str(ev),
+                    log=a.work / f"eval_{name}_seed{s}.log", threads=1)
     while pending or active:
         while pending and len(active) < a.parallel:
             s = pending.pop(0)

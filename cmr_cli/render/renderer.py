@@ -26,7 +26,8 @@ from torch import Tensor
 
 from ..camera import project, project_with_depth, quat_mul
 from .settings import RasterSettings
-from .shade import ShadingSettings, render_silhouette, render_textured
+from .raster import rasterize
+from .shade import ShadingSettings, hard_silhouette, render_silhouette, render_textured
 
 __all__ = ["Renderer", "RasterRenderer", "to_render_ndc", "novel_view_cameras", "resize_masks",
            "resize_images"]
@@ -73,6 +74,8 @@ class Renderer:
     """What the objective needs from a renderer (verts already in render NDC).
 
     ``silhouette(verts (B, V, 3), faces (F, 3), size) -> (B, size, size)`` soft mask;
+    ``coverage(verts, faces, size) -> (B, size, size)`` the hard mask (1 where a face covers
+    the pixel centre, else 0; not differentiable), what the evaluation scores;
     ``textured(verts, faces, face_uvs (F, 3, 2), texture (B, C, Huv, Wuv), size, shading,
     alpha) -> (image (B, C, size, size) composited over white, alpha (B, size, size))`` with
     ``shading`` ``"none"`` (texture only, for the loss) or ``"lambert"`` (previews) and
@@ -81,6 +84,9 @@ class Renderer:
     """
 
     def silhouette(self, verts: Tensor, faces: Tensor, size: int) -> Tensor:  # pragma: no cover
+        raise NotImplementedError
+
+    def coverage(self, verts: Tensor, faces: Tensor, size: int) -> Tensor:  # pragma: no cover
         raise NotImplementedError
 
     def textured(self, verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Tensor,
@@ -97,7 +103,7 @@ class RasterRenderer(Renderer):
     def __init__(self, faces_per_pixel: int = 8, sigma: float = 1e-4):
         self.faces_per_pixel = int(faces_per_pixel)
         self.sigma = float(sigma)
-        self._settings: dict[tuple[int, int], RasterSettings] = {}
+        self._settings: dict[tuple[int, int | str], RasterSettings] = {}
 
     def settings(self, size: int, faces_per_pixel: int | None = None) -> RasterSettings:
         k = self.faces_per_pixel if faces_per_pixel is None else int(faces_per_pixel)
@@ -109,6 +115,17 @@ class RasterRenderer(Renderer):
 
     def silhouette(self, verts, faces, size):
         return render_silhouette(verts, faces, self.settings(size))
+
+    @torch.no_grad()
+    def coverage(self, verts, faces, size):
+        """The mesh's own silhouette, as a ray cast or a hard rasteriser (the release's
+        Neural Mesh Renderer in its forward pass) sees it: no blur, so unlike the soft
+        silhouette it does not spread past the outline."""
+        s = self._settings.get((size, "hard"))
+        if s is None:
+            s = self._settings[(size, "hard")] = RasterSettings(image_size=int(size), faces_per_pixel=1,
+                                                                sigma=self.sigma, blur_radius=0.0)
+        return hard_silhouette(rasterize(verts, faces, s))
 
     def textured(self, verts, faces, face_uvs, texture, size, shading="none", alpha=None):
         r = render_textured(verts, faces, face_uvs, texture, self.settings(size, 1),

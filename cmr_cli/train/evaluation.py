@@ -100,6 +100,14 @@ def predict(net: CMRNet, dataset, renderer: Renderer, device: torch.device, batc
     The true masks at ``mask_size`` are cut from the original images with the same crop
     boxes (a second, mask-only dataset), not upsampled from the network's small crops, and
     the renders use that size's half-pixel shift (see :func:`to_render_ndc`).
+
+    The predicted mask is the mesh's hard silhouette (:meth:`Renderer.coverage`: 1 where a
+    face covers the pixel centre), as the release's Neural Mesh Renderer draws it in its
+    forward pass and as a ray cast sees it. The soft silhouette the mask loss trains with
+    spreads past the outline (by up to about 1 px at 256 px with ``sigma`` 1e-4, more where
+    many small faces meet the outline), which cost every mesh IoU: a synthetic
+    collection's true meshes through its SfM cameras scored 0.849 with it against 0.881
+    ray cast.
     """
     from ..data.dataset import collate_crops
 
@@ -141,7 +149,7 @@ def predict(net: CMRNet, dataset, renderer: Renderer, device: torch.device, batc
                 if c == "sfm":
                     # Keep renders finite for images without a camera (their score is NaN).
                     cam = torch.where(valid[:, None], cam, out.cam)
-                sil = renderer.silhouette(to_render_ndc(verts, cam, shift), faces, M)
+                sil = renderer.coverage(to_render_ndc(verts, cam, shift), faces, M)
                 iou = mask_iou(gt_mask, sil)
                 iou[~valid.cpu().numpy()] = np.nan
                 ious[(s, c)].append(iou)

@@ -47,7 +47,7 @@ def render_grid(net, image: Tensor, mask: Tensor, renderer: Renderer, size: int 
     size = size or max(S, MIN_CELL)
     faces = net.faces
     cols = [resize_images(image, size)]
-    sil = renderer.silhouette(to_render_ndc(out.verts, out.cam, S), faces, size)
+    sil = renderer.coverage(to_render_ndc(out.verts, out.cam, S), faces, size)  # as the evaluation scores it
     gt = resize_images(mask[:, None], size)[:, 0]
     overlay = torch.stack([sil * (1 - gt), sil * gt, gt * (1 - sil)], dim=1)
     cols.append(overlay.clamp(0, 1))
