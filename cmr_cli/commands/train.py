@@ -87,6 +87,10 @@ def train_command(
     tex_upconv: Optional[int] = typer.Option(None, "--tex-upconv", help="Upsampling blocks of the texture head."),
     mask_size: Optional[int] = typer.Option(None, "--mask-size", help="Silhouette render size of the mask loss."),
     tex_render_size: Optional[int] = typer.Option(None, "--tex-render-size", help="Render size of the texture loss."),
+    sigma: Optional[float] = typer.Option(None, "--sigma", help="Sharpness of the mask loss's soft silhouette, in "
+                                          "squared NDC distance (PyTorch3D's unit; 1e-4 in both presets). "
+                                          "Smaller is sharper: the silhouette spreads less past the outline but "
+                                          "reaches less far."),
     subdivisions: Optional[int] = typer.Option(None, "--subdivisions",
                                                help="Check that the mean shape has this icosphere level."),
     render_camera: Optional[str] = typer.Option(None, "--render-camera",

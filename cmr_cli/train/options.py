@@ -141,6 +141,7 @@ class TrainOptions:
              f"--texture-loss must be {' or '.join(TEXTURE_LOSSES)}, got {self.texture_loss!r}")
         need(self.mask_size >= 8 and self.tex_render_size >= 8, "render sizes must be at least 8 pixels")
         need(self.faces_per_pixel >= 1, "--faces-per-pixel must be at least 1")
+        need(math.isfinite(self.sigma) and 0 < self.sigma <= 0.01, f"--sigma must be above 0 and at most 0.01, got {self.sigma}")
         need(self.max_nan_steps >= 1, "max_nan_steps must be at least 1")
         need(self.save_every >= 0, f"--save-every must be 0 (no epoch files) or more, got {self.save_every}")
         for flag, v in (("--vis-every", self.vis_every), ("--val-every", self.val_every),
