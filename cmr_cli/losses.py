@@ -49,14 +49,9 @@ from .mesh import Laplacian, smoothness_energy
 __all__ = ["LossWeights", "TERMS", "keypoint_loss", "mask_loss", "camera_loss", "deform_loss",
            "smoothness_loss", "vert2kp_entropy", "ssim", "ms_ssim", "l1_ssim_loss", "PerceptualLoss",
            "make_texture_loss", "texture_loss", "dt_barrier", "dt_barrier_batch", "texture_dt_loss",
-           "weighted_total", "TEXTURE_LOSSES", "MASK_SILHOUETTES", "mask_outline", "mask_chamfer_loss"]
+           "weighted_total", "TEXTURE_LOSSES", "mask_outline", "mask_chamfer_loss"]
 
 TERMS = ("kp", "mask", "cam", "deform", "smooth", "vert2kp", "tex", "tex_dt", "mask_chamfer")
-MASK_SILHOUETTES = ("soft", "hard")
-"""What the mask term compares with the true mask (:class:`cmr_cli.train.objective.Objective`):
-``soft``, the soft silhouette; ``hard``, the mesh's hard silhouette in value with the soft
-silhouette's gradient."""
-
 TEXTURE_LOSSES = ("perceptual", "l1-ssim")
 
 

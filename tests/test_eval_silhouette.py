@@ -15,7 +15,7 @@ from test_render import VIEWS, cameras, project, raycast_mask  # noqa: E402
 
 from cmr_cli.data.annotations import SfmAnnotations, write_sfm  # noqa: E402
 from cmr_cli.evaluate import mask_iou  # noqa: E402
-from cmr_cli.render import RasterRenderer, to_render_ndc  # noqa: E402
+from cmr_cli.render import RasterRenderer  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -124,64 +124,3 @@ def test_the_evaluation_scores_true_meshes_as_their_ray_cast_masks(tmp_path, mon
     assert scores["soft"][("full", "sfm")] < scores["hard"][("full", "sfm")] - 0.03
     # The template under the true cameras is a worse fit than each image's own mesh.
     assert scores["hard"][("mean", "sfm")] < scores["hard"][("full", "sfm")] - 0.02
-
-
-# --------------------------------------------------------------------------- the mask term
-
-
-def _sphere_objective(mask_silhouette: str):
-    from cmr_cli.mesh import symmetric_icosphere
-    from cmr_cli.model.net import MeshTopology
-    from cmr_cli.train.objective import Objective
-
-    topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(3))
-    return topo, Objective(topo, render_camera="sfm", mask_size=64, renderer=RasterRenderer(4, 1e-4),
-                           mask_silhouette=mask_silhouette)
-
-
-@pytest.mark.parametrize("mask_silhouette", ["soft", "hard"])
-def test_the_hard_mask_term_is_zero_at_the_mesh_whose_silhouette_is_the_mask(mask_silhouette):
-    """The true mask is the mesh's own (hard) silhouette. The hard-valued term is zero there,
-    with no gradient; the soft term is not: its silhouette spreads past the outline, so it
-    pulls the mesh in (a larger camera scale costs more)."""
-    topo, obj = _sphere_objective(mask_silhouette)
-    verts = torch.as_tensor(topo.verts)[None] * torch.tensor([1.0, 0.6, 0.8])
-    q = torch.tensor([[0.9, 0.2, 0.3, 0.1]])
-    scale = torch.tensor([0.7], dtype=torch.float32, requires_grad=True)
-
-    def ndc(s):
-        from cmr_cli.camera import quat_normalize
-        cam = torch.cat([s[:, None], torch.tensor([[0.05, -0.02]]), quat_normalize(q)], 1)
-        return to_render_ndc(verts, cam, 64)
-
-    true = obj.renderer.coverage(ndc(scale.detach()), obj.faces, 64)
-    assert true.sum() > 500
-    v = ndc(scale)
-    soft = obj.renderer.silhouette(v, obj.faces, 64)
-    loss = torch.nn.functional.mse_loss(obj._scored(soft, v), true)
-    loss.backward()
-    if mask_silhouette == "hard":
-        assert loss.item() == 0.0 and scale.grad.item() == 0.0
-    else:
-        assert loss.item() > 1e-3 and scale.grad.item() > 0  # gradient descent shrinks the mesh
-
-
-def test_the_hard_mask_term_has_the_soft_silhouettes_gradient_of_the_hard_residual():
-    """Straight through: the value is the hard silhouette's loss, the gradient is that of
-    ``mean(2 (hard - true) soft)`` (the residual held fixed)."""
-    topo, obj = _sphere_objective("hard")
-    gen = torch.Generator().manual_seed(0)
-    verts = (torch.as_tensor(topo.verts)[None] * 0.6 + 0.02 * torch.randn(1, len(topo.verts), 3, generator=gen))
-    true = obj.renderer.coverage(verts * 1.1, obj.faces, 64)  # a larger mesh's silhouette
-    a = verts.clone().requires_grad_(True)
-    soft = obj.renderer.silhouette(a, obj.faces, 64)
-    loss = torch.nn.functional.mse_loss(obj._scored(soft, a), true)
-    loss.backward()
-    hard = obj.renderer.coverage(verts, obj.faces, 64)
-    assert loss.item() == pytest.approx(torch.nn.functional.mse_loss(hard, true).item(), abs=1e-7)
-    assert loss.item() > 0
-    b = verts.clone().requires_grad_(True)
-    soft_b = obj.renderer.silhouette(b, obj.faces, 64)
-    ((2 * (hard - true) * soft_b).mean()).backward()
-    torch.testing.assert_close(a.grad, b.grad)
-    assert a.grad.abs().sum() > 0

@@ -87,12 +87,6 @@ def train_command(
     tex_upconv: Optional[int] = typer.Option(None, "--tex-upconv", help="Upsampling blocks of the texture head."),
     mask_size: Optional[int] = typer.Option(None, "--mask-size", help="Silhouette render size of the mask loss."),
     tex_render_size: Optional[int] = typer.Option(None, "--tex-render-size", help="Render size of the texture loss."),
-    mask_silhouette: Optional[str] = typer.Option(None, "--mask-silhouette",
-                                                  help="soft: the mask loss compares the soft silhouette, "
-                                                       "which spreads past the mesh's outline, so the mesh "
-                                                       "learns to fall short of the mask; hard: it compares the "
-                                                       "mesh's hard silhouette (the release's renderer's "
-                                                       "forward pass) and takes the soft one's gradient."),
     sigma: Optional[float] = typer.Option(None, "--sigma", help="Sharpness of the mask loss's soft silhouette, in "
                                           "squared NDC distance (PyTorch3D's unit; 1e-4 in both presets). "
                                           "Smaller is sharper: the silhouette spreads less past the outline but "

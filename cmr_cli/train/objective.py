@@ -29,7 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from ..camera import project
-from ..losses import (MASK_SILHOUETTES, LossWeights, camera_loss, deform_loss, dt_barrier_batch, keypoint_loss,
+from ..losses import (LossWeights, camera_loss, deform_loss, dt_barrier_batch, keypoint_loss,
                       make_texture_loss, mask_chamfer_loss, mask_loss, mask_outline, smoothness_loss,
                       texture_dt_loss, vert2kp_entropy, weighted_total)
 from ..mesh import Laplacian
@@ -67,22 +67,12 @@ class Objective(nn.Module):
         render_camera: ``sfm``, ``pred`` or ``both`` (see the module doc).
         mask_size, tex_render_size: render sizes of the mask and texture terms.
         renderer: a :class:`Renderer` (default :class:`RasterRenderer`).
-        mask_silhouette: ``soft`` (the mask term compares the soft silhouette) or ``hard``
-            (it compares the mesh's hard silhouette, :meth:`Renderer.coverage`, and its
-            gradient is the soft silhouette's: a straight-through estimate, as the
-            release's renderer draws hard silhouettes and approximates their gradient).
-            The soft silhouette's 0.5 level lies outside the mesh's outline (7-8% more
-            area for a trained bird at 64 px with ``sigma`` 1e-4), so with ``soft`` the
-            mesh learns to fall that much short of the mask.
     """
 
     def __init__(self, mesh: MeshTopology, weights: LossWeights | None = None, texture_loss: str = "l1-ssim",
                  render_camera: str = "sfm", mask_size: int = 64, tex_render_size: int = 64,
-                 renderer: Renderer | None = None, mask_silhouette: str = "soft"):
+                 renderer: Renderer | None = None):
         super().__init__()
-        if mask_silhouette not in MASK_SILHOUETTES:
-            raise ValueError(f"mask_silhouette must be one of {MASK_SILHOUETTES}, got {mask_silhouette!r}")
-        self.mask_silhouette = mask_silhouette
         self.weights = weights or LossWeights()
         self.laplacian = Laplacian(mesh.verts, mesh.faces)
         self.register_buffer("faces", torch.from_numpy(mesh.faces).long(), persistent=False)
@@ -117,14 +107,14 @@ class Objective(nn.Module):
         verts_ndc = to_render_ndc(out.verts, cam, S)
         mask_pred = self.renderer.silhouette(verts_ndc, self.faces, self.mask_size)
         mask_true = resize_masks(mask, self.mask_size)
-        terms["mask"] = mask_loss(self._scored(mask_pred, verts_ndc), mask_true)
+        terms["mask"] = mask_loss(mask_pred, mask_true)
         if w.mask_chamfer > 0:  # the same camera as the mask term, on the crop-size mask
             terms["mask_chamfer"] = mask_chamfer_loss(project(out.verts, cam), mask_outline(mask))
         if self.render_camera == "both":  # the predicted camera against the detached shape
             terms["kp"] = terms["kp"] + keypoint_loss(project(out.kp3d.detach(), out.cam), keypoints)
-            v_cam = to_render_ndc(out.verts.detach(), out.cam, S)
-            cam_sil = self.renderer.silhouette(v_cam, self.faces, self.mask_size)
-            terms["mask"] = terms["mask"] + mask_loss(self._scored(cam_sil, v_cam), mask_true)
+            cam_sil = self.renderer.silhouette(to_render_ndc(out.verts.detach(), out.cam, S), self.faces,
+                                               self.mask_size)
+            terms["mask"] = terms["mask"] + mask_loss(cam_sil, mask_true)
         head = out.cam_head
         terms["cam"] = (camera_loss(out.cam, sfm_cam) if head is None or head.kind == "quat"
                         else camera_head_loss(head, sfm_cam).total)
@@ -145,11 +135,3 @@ class Objective(nn.Module):
                     dt = dt_barrier_batch(mask)
                 terms["tex_dt"] = texture_dt_loss(out.tex_flow, dt)
         return LossResult(weighted_total(terms, w), terms, mask_pred, tex_pred)
-
-    def _scored(self, soft: Tensor, verts_ndc: Tensor) -> Tensor:
-        """What the mask term compares: ``soft``, or the hard silhouette of the same
-        vertices with ``soft``'s gradient (``mask_silhouette``)."""
-        if self.mask_silhouette == "soft":
-            return soft
-        hard = self.renderer.coverage(verts_ndc.detach(), self.faces, self.mask_size).to(soft.dtype)
-        return soft + (hard - soft).detach()

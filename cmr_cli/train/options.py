@@ -50,7 +50,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Mapping
 
 from ..errors import CmrError
-from ..losses import MASK_SILHOUETTES, TEXTURE_LOSSES, LossWeights
+from ..losses import TEXTURE_LOSSES, LossWeights
 
 __all__ = ["TrainOptions", "PRESETS", "preset_options", "LR_SCHEDULES", "lr_factor", "CPU_WEIGHTS"]
 
@@ -87,7 +87,6 @@ class TrainOptions:
     tex_render_size: int = 64
     faces_per_pixel: int = 4
     sigma: float = 1e-4
-    mask_silhouette: str = "soft"
     render_camera: str = "pred"
     camera_head: str = "anchors"
     num_anchors: int = 32
@@ -142,8 +141,6 @@ class TrainOptions:
              f"--texture-loss must be {' or '.join(TEXTURE_LOSSES)}, got {self.texture_loss!r}")
         need(self.mask_size >= 8 and self.tex_render_size >= 8, "render sizes must be at least 8 pixels")
         need(self.faces_per_pixel >= 1, "--faces-per-pixel must be at least 1")
-        need(self.mask_silhouette in MASK_SILHOUETTES,
-             f"--mask-silhouette must be {' or '.join(MASK_SILHOUETTES)}, got {self.mask_silhouette!r}")
         need(math.isfinite(self.sigma) and 0 < self.sigma <= 0.01, f"--sigma must be above 0 and at most 0.01, got {self.sigma}")
         need(self.max_nan_steps >= 1, "max_nan_steps must be at least 1")
         need(self.save_every >= 0, f"--save-every must be 0 (no epoch files) or more, got {self.save_every}")
@@ -194,7 +191,6 @@ class TrainOptions:
         d.setdefault("max_minutes", None)
         d.setdefault("camera_head", "quat")  # runs written before the camera heads existed
         d.setdefault("mask_chamfer_from", 0.0)  # runs written before the ramp existed
-        d.setdefault("mask_silhouette", "soft")  # runs written before the choice existed
         return TrainOptions(**{k: v for k, v in d.items() if k in names})
 
     def model_config(self, num_keypoints: int):
