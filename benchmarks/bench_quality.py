@@ -140,11 +140,15 @@ def main(argv=None) -> int:
     t0 = time.time()
     if a.rescore:
         for s in a.seeds:
-            ev = runs[s] / "eval.json"
+            ev, new, old = (runs[s] / n for n in ("eval.json", "eval.new.json", "eval.previous.json"))
             if ev.exists() and (runs[s] / "latest.pt").exists():
-                ev.replace(runs[s] / "eval.previous.json")
-                run("evaluate", str(runs[s] / "latest.pt"), str(data), "--json", str(ev),
+                # Scored to a new file first: a failed evaluation leaves the run and its scores
+                # as they were (a seed without eval.json would be trained again).
+                run("evaluate", str(runs[s] / "latest.pt"), str(data), "--json", str(new),
                     log=a.work / f"eval_{name}_seed{s}.log", threads=1)
+                if not old.exists():  # keep the first scores, however often it is rescored
+                    ev.replace(old)
+                new.replace(ev)
     while pending or active:
         while pending and len(active) < a.parallel:
             s = pending.pop(0)

@@ -11,9 +11,13 @@ IoU formula) on a ``cmr synth`` collection's ground truth:
   the SfM frame by the similarity that takes the template's keypoints onto the SfM mean
   shape.
 
-A model's IoU through its predicted camera can be read against these rows: a shape no
-better than the true mesh, with a camera no better than N degrees, cannot beat the
-"true mesh, turned N deg" row::
+These are reference points, not bounds: they say how fast a *rigid* true shape's IoU
+falls with the camera's error. A trained model fits the masks through its own camera, so
+its deformation can make up for part of that camera's error (the birds model of
+docs/learning.md section 9 scores above the "turned 10 deg" row with a 10-degree median
+error). The SfM rows use a camera fitted to the image's keypoints with one mean shape for
+all, while each true shape has its own proportions, so the template can score above the
+true mesh there::
 
     python benchmarks/diag_iou_ceiling.py COLLECTION [--split test] [--max-images 150]
 """
@@ -95,6 +99,7 @@ def main(argv=None) -> int:
     rows: dict[str, list[float]] = {f"true mesh, true camera turned {g:g} deg": [] for g in a.degrees}
     rows.update({"template, true camera": [], "true mesh, SfM camera": [], "template, SfM camera": []})
     gen = torch.Generator().manual_seed(a.seed)
+    with_sfm: list[int] = []
     for i in range(n):
         st, ss = ds_true[i], ds_sfm[i]
         j = int(st.index)
@@ -110,11 +115,13 @@ def main(argv=None) -> int:
         for g in a.degrees:
             rows[f"true mesh, true camera turned {g:g} deg"].append(score(X, turned(st.camera, X, axis, g)))
         rows["template, true camera"].append(score(template, st.camera))
-        rows["true mesh, SfM camera"].append(score(to_sfm(me["verts"][j].astype(np.float64)), ss.camera))
-        rows["template, SfM camera"].append(score(template_sfm, ss.camera))
-    R_sfm = sfm.rot[:n] @ sim.R  # SfM cameras in the canonical frame
-    err = rotation_errors(R_sfm, gt["rot"][:n])
-    print(f"{d} ({a.split}, {n} images): the SfM camera's rotation error, median {np.median(err):.1f} deg")
+        if bool(ss.has_camera):  # SfM rows: images with a valid SfM camera only
+            rows["true mesh, SfM camera"].append(score(to_sfm(me["verts"][j].astype(np.float64)), ss.camera))
+            rows["template, SfM camera"].append(score(template_sfm, ss.camera))
+            with_sfm.append(j)
+    err = rotation_errors(sfm.rot[with_sfm] @ sim.R, gt["rot"][with_sfm])  # SfM cameras in the canonical frame
+    print(f"{d} ({a.split}, {n} images, {len(with_sfm)} with an SfM camera): the SfM camera's rotation "
+          f"error, median {np.median(err):.1f} deg")
     print()
     print("| shape, camera | mask IoU (mean) | median |")
     print("|---|---:|---:|")

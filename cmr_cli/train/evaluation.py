@@ -106,8 +106,8 @@ def predict(net: CMRNet, dataset, renderer: Renderer, device: torch.device, batc
     forward pass and as a ray cast sees it. The soft silhouette the mask loss trains with
     spreads past the outline (by up to about 1 px at 256 px with ``sigma`` 1e-4, more where
     many small faces meet the outline), which cost every mesh IoU: a synthetic
-    collection's true meshes through its SfM cameras scored 0.849 with it against 0.881
-    ray cast.
+    collection's true meshes through its SfM cameras scored 0.849 with it against 0.874
+    with the hard silhouette (docs/learning.md, section 9).
     """
     from ..data.dataset import collate_crops
 

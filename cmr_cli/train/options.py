@@ -29,7 +29,7 @@ texture terms see the *predicted* camera (``render_camera="pred"``), and its los
 are :data:`CPU_WEIGHTS`: the release's with the deformation and smoothness terms weaker
 (1 and 10 instead of 10 and 30). On birds, from scratch over the whole budget, that alone
 (without the outline chamfer below) gave
-mask IoU 0.767 against 0.749 and PCK@0.1 0.964 against 0.944, and a full model 5.5% better
+mask IoU 0.767 against 0.749 (both scored the soft way, before session 9) and PCK@0.1 0.964 against 0.944, and a full model 5.5% better
 than its mean shape in Chamfer distance (1% with the release's weights), at an absolute
 Chamfer 6% higher (docs/learning.md, sections 3 and 4). The outline chamfer
 ``mask_chamfer`` (weight 10) is off for the first half of the run and ramps in over the
