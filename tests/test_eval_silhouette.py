@@ -11,19 +11,11 @@ import torch
 import trimesh
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_render import VIEWS, cameras, project, raycast_mask  # noqa: E402
+from test_render import VIEWS, cameras, one_thread, project, raycast_mask  # noqa: E402,F401  (one_thread: autouse)
 
 from cmr_cli.data.annotations import SfmAnnotations, write_sfm  # noqa: E402
 from cmr_cli.evaluate import mask_iou  # noqa: E402
 from cmr_cli.render import RasterRenderer  # noqa: E402
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _many_small_faces():
