@@ -24,6 +24,7 @@ Usage::
     python benchmarks/bench_train.py                 # cpu and paper presets, 5 steps each
     python benchmarks/bench_train.py --presets cpu --steps 20 --device cuda
     python benchmarks/bench_train.py --presets cpu --steps 10 --processes 2
+    python benchmarks/bench_train.py --presets cpu --steps 20 --sigma 1e-4,1e-5
 
 The machine's other load is printed next to the figures (timings on a shared machine are
 noisy; compare runs made at the same time).
@@ -188,7 +189,7 @@ def bench(preset: str, steps: int, device, use_data: bool, rank: int = 0, world:
     med = {k: statistics.median(r.get(k, 0.0) for r in rows) for k in rows[0]}
     med["data"] = data_s
     B = opts.batch_size
-    label = preset if not over else preset + "," + ",".join(f"{k[:3]}={v}" for k, v in over.items())
+    label = preset if not over else preset + "," + ",".join(f"{k[:3]}={v:g}" for k, v in over.items())
     r = {"preset": label, "size": opts.image_size, "batch": B, "images_per_s": B / (med["total"] + data_s), **med}
     if enc_s is not None:
         r["encoder_only"] = enc_s
@@ -239,6 +240,10 @@ def main():
     ap.add_argument("--objective-threads", default="",
                     help="comma list of objective_threads values to compare, one row each (1: the objective "
                          "on one intra-op thread, its chunks split; 0: on all threads) (default: the preset's)")
+    ap.add_argument("--sigma", default="",
+                    help="comma list of soft-silhouette sigmas to compare, one row each (as `cmr train --sigma`; "
+                         "a smaller sigma has a smaller blur radius, so fewer candidate faces per pixel) "
+                         "(default: the preset's)")
     a = ap.parse_args()
     from cmr_cli.commands.train import _weights
     from cmr_cli.errors import CmrError
@@ -260,10 +265,17 @@ def main():
     cols = ("data", "encoder", "renderer", "losses", "backward", "optimiser", "total")
     if a.processes > 1:
         print(f"{a.processes} processes, {max(torch.get_num_threads() // a.processes, 1)} thread(s) each")
-    print(f"{'preset':12} {'px':>4} {'B':>3} {'img/s':>7} " + " ".join(f"{c:>9}" for c in cols)
+    print(f"{'preset':16} {'px':>4} {'B':>3} {'img/s':>7} " + " ".join(f"{c:>9}" for c in cols)
           + f" {'enc-only':>9} {'enc img/s':>9} {'ratio':>6}   (seconds per step)")
-    variants = [{}] if not a.objective_threads else [{"objective_threads": int(v)}
-                                                      for v in a.objective_threads.split(",")]
+    threads = [{}] if not a.objective_threads else [{"objective_threads": int(v)}
+                                                     for v in a.objective_threads.split(",")]
+    try:
+        sigmas = [{}] if not a.sigma else [{"sigma": float(v)} for v in a.sigma.split(",")]
+    except ValueError:
+        sys.exit(f"bench_train.py: --sigma must be a comma list of numbers, got {a.sigma!r}")
+    variants = [{**t, **s} for t in threads for s in sigmas]
+    if a.processes > 1 and variants != [{}]:
+        sys.exit("bench_train.py: --objective-threads and --sigma rows are single-process only")
     for p, over in ((p, o) for p in a.presets.split(",") for o in variants):
         if a.processes > 1:
             r = bench_processes(p.strip(), a.steps, not a.no_data, a.processes, weights)
@@ -274,7 +286,7 @@ def main():
         enc_ips = r["batch"] / enc if enc else None
         tail = (f" {enc:9.3f} {enc_ips:9.1f} {r['images_per_s'] / enc_ips:6.0%}" if enc
                 else f" {'-':>9} {'-':>9} {'-':>6}")
-        print(f"{r['preset']:12} {r['size']:4d} {r['batch']:3d} {r['images_per_s']:7.1f} "
+        print(f"{r['preset']:16} {r['size']:4d} {r['batch']:3d} {r['images_per_s']:7.1f} "
               + " ".join(f"{r.get(c, 0.0):9.3f}" for c in cols) + tail)
     load2 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average at the end {load2:.2f}")
