@@ -76,6 +76,15 @@ def test_old_runs_keep_no_ramp():
     assert TrainOptions.from_dict(d).loss_weights_at(0.0).mask_chamfer == 10.0
 
 
+def test_cpu_preset_has_the_sharper_silhouette_and_old_runs_keep_theirs():
+    assert preset_options("cpu").sigma == 1e-5 and preset_options("paper").sigma == 1e-4
+    assert preset_options("cpu", sigma=3e-5).sigma == 3e-5
+    d = preset_options("cpu").to_dict()
+    del d["sigma"]  # a run that did not store it had the old default
+    assert TrainOptions.from_dict(d).sigma == 1e-4
+    assert TrainOptions.from_dict(preset_options("cpu").to_dict()).sigma == 1e-5
+
+
 @pytest.mark.parametrize("kw", [dict(mask_chamfer_from=1.0), dict(mask_chamfer_from=-0.1),
                                 dict(roll=46.0), dict(roll=-1.0), dict(roll=math.nan),
                                 dict(color=1.0), dict(color=-0.1), dict(jitter=0.5),

@@ -88,7 +88,7 @@ def train_command(
     mask_size: Optional[int] = typer.Option(None, "--mask-size", help="Silhouette render size of the mask loss."),
     tex_render_size: Optional[int] = typer.Option(None, "--tex-render-size", help="Render size of the texture loss."),
     sigma: Optional[float] = typer.Option(None, "--sigma", help="Sharpness of the mask loss's soft silhouette, in "
-                                          "squared NDC distance (PyTorch3D's unit; 1e-4 in both presets). "
+                                          "squared NDC distance (PyTorch3D's unit; cpu preset 1e-5, paper 1e-4). "
                                           "Smaller is sharper: the silhouette spreads less past the outline but "
                                           "reaches less far."),
     subdivisions: Optional[int] = typer.Option(None, "--subdivisions",

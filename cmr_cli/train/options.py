@@ -35,9 +35,12 @@ Chamfer 6% higher (docs/learning.md, sections 3 and 4). The outline chamfer
 ``mask_chamfer`` (weight 10) is off for the first half of the run and ramps in over the
 next tenth (``mask_chamfer_from`` 0.5, :meth:`TrainOptions.loss_weights_at`): from a
 random start it grows spikes, and once the predicted camera frames the mesh it sharpens
-the shape (docs/learning.md, sections 7 and 8: on birds, aeroplanes and cars). The paper preset
-keeps the paper's quaternion head, the SfM camera and the release's weights, with no
-outline chamfer.
+the shape (docs/learning.md, sections 7 and 8: on birds, aeroplanes and cars). Its mask
+loss's soft silhouette is 10 times sharper than the release's renderer setting (``sigma``
+1e-5 against 1e-4): the blurrier one spreads past the outline, so the mesh learnt to fall
+short of its masks, and its wider blur radius costs the renderer more candidate faces
+(docs/learning.md, sections 9 and 10). The paper preset keeps the paper's quaternion head,
+the SfM camera, the release's weights and ``sigma`` 1e-4, with no outline chamfer.
 
 Every field can be overridden on the command line; the resolved options are stored in
 the checkpoint and in ``RUN_DIR/options.json``.
@@ -86,7 +89,7 @@ class TrainOptions:
     mask_size: int = 64
     tex_render_size: int = 64
     faces_per_pixel: int = 4
-    sigma: float = 1e-4
+    sigma: float = 1e-5
     render_camera: str = "pred"
     camera_head: str = "anchors"
     num_anchors: int = 32
@@ -191,6 +194,7 @@ class TrainOptions:
         d.setdefault("max_minutes", None)
         d.setdefault("camera_head", "quat")  # runs written before the camera heads existed
         d.setdefault("mask_chamfer_from", 0.0)  # runs written before the ramp existed
+        d.setdefault("sigma", 1e-4)  # every run stores it; the default of runs before session 10
         return TrainOptions(**{k: v for k, v in d.items() if k in names})
 
     def model_config(self, num_keypoints: int):
@@ -230,7 +234,7 @@ PRESETS: dict[str, dict] = {
     "paper": dict(image_size=256, batch_size=16, epochs=500, max_minutes=None, lr=1e-4, lr_schedule="constant", vert2kp_lr_mult=1.0, uv_height=128, uv_width=256, tex_upconv=5,
                   tex_channels=256, tex_fc_layers=2, tex_convs=2, mask_size=256, tex_render_size=256,
                   faces_per_pixel=8, save_every=20, vis_every=10, val_every=10, camera_head="quat",
-                  render_camera="sfm", weights=LossWeights().to_dict(), mask_chamfer_from=0.0),
+                  render_camera="sfm", weights=LossWeights().to_dict(), mask_chamfer_from=0.0, sigma=1e-4),
 }
 
 
