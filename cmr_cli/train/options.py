@@ -38,8 +38,9 @@ random start it grows spikes, and once the predicted camera frames the mesh it s
 the shape (docs/learning.md, sections 7 and 8: on birds, aeroplanes and cars). Its mask
 loss's soft silhouette is 10 times sharper than the release's renderer setting (``sigma``
 1e-5 against 1e-4): the blurrier one spreads past the outline, so the mesh learnt to fall
-short of its masks (docs/learning.md, sections 9 and 10; a step takes as long with either). The paper preset keeps the paper's quaternion head,
-the SfM camera, the release's weights and ``sigma`` 1e-4, with no outline chamfer.
+short of its masks (docs/learning.md, sections 9 and 10; a step takes as long with
+either). The paper preset keeps the paper's quaternion head, the SfM camera, the
+release's weights and ``sigma`` 1e-4, with no outline chamfer.
 
 Every field can be overridden on the command line; the resolved options are stored in
 the checkpoint and in ``RUN_DIR/options.json``.
