@@ -63,13 +63,17 @@ class TimedRenderer(RasterRenderer):
     def _timed(self, fn, *a, **k):
         t = time.perf_counter()
         r = fn(*a, **k)
-        if torch.is_tensor(r) and r.is_cuda:
+        first = r[0] if isinstance(r, tuple) else r
+        if torch.is_tensor(first) and first.is_cuda:
             torch.cuda.synchronize()
         self.seconds += time.perf_counter() - t
         return r
 
     def silhouette(self, *a, **k):
         return self._timed(super().silhouette, *a, **k)
+
+    def silhouette_front(self, *a, **k):
+        return self._timed(super().silhouette_front, *a, **k)
 
     def textured(self, *a, **k):
         return self._timed(super().textured, *a, **k)

@@ -388,3 +388,76 @@ def test_fused_silhouette_counts_faces_at_exactly_the_blur_radius(dtype):
     assert torch.equal(col, torch.full_like(col, 0.75)), col
     frags = soft_silhouette(rasterize(v, f, s), s.sigma)[0, 1:4, 2]
     torch.testing.assert_close(col, frags, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("sigma", [1e-4, 1e-5])
+def test_silhouette_front_is_the_silhouette_and_the_first_fragment(dtype, sigma):
+    """``rasterize_silhouette_front`` (one binning, one evaluation per chunk) gives exactly
+    ``rasterize_silhouette``'s alpha, its gradient, and ``rasterize``'s first fragment at
+    ``faces_per_pixel=1``; the fragments carry no gradient. The views leave empty tiles,
+    the bumpy mesh folds over itself (covering faces behind covering faces), and the chunk
+    size makes several chunks."""
+    from cmr_cli.render import SilhouetteFront, rasterize_silhouette, rasterize_silhouette_front
+
+    v, f = bumpy_sphere()
+    pv = project(0.7 * v, cameras(VIEWS, scale=0.6, trans=(0.2, -0.1))).to(dtype)
+    f = torch.as_tensor(f)
+    s = RasterSettings((40, 52), faces_per_pixel=6, sigma=sigma, chunk_size=1 << 12)
+    w = torch.rand(pv.shape[0], 40, 52, generator=torch.Generator().manual_seed(1)).to(dtype)
+    x, y = pv.clone().requires_grad_(True), pv.clone().requires_grad_(True)
+    got = rasterize_silhouette_front(x, f, s)
+    assert isinstance(got, SilhouetteFront)
+    ref = rasterize_silhouette(y, f, s)
+    assert torch.equal(got.alpha, ref)
+    assert 0 < (got.alpha > 0.5).float().mean() < 0.9  # empty tiles and covered ones
+    first = rasterize(pv, f, RasterSettings((40, 52), faces_per_pixel=1, sigma=sigma, chunk_size=1 << 12))
+    for name in Fragments._fields:
+        a, b = getattr(got.front, name), getattr(first, name)
+        assert a.shape == b.shape and torch.equal(a, b), name
+        assert not a.requires_grad
+    assert (got.front.pix_to_face >= 0).any() and (got.front.pix_to_face < 0).any()
+    (got.alpha * w).sum().backward()
+    (ref * w).sum().backward()
+    assert torch.equal(x.grad, y.grad)
+
+
+def test_objective_with_one_pass_equals_two_renders():
+    """The objective's mask term and textured render share one pass
+    (``Renderer.silhouette_front``) when the texture renders at the mask's size: the loss
+    terms and every gradient equal those of the renderer without it (the base class's
+    ``silhouette_front``: the mask alone, and ``textured`` rasterises again)."""
+    from cmr_cli.losses import LossWeights
+    from cmr_cli.model import MeshTopology, ModelOutput
+    from cmr_cli.render import RasterRenderer
+    from cmr_cli.render.renderer import Renderer
+    from cmr_cli.train.objective import Objective
+
+    class TwoPass(RasterRenderer):
+        silhouette_front = Renderer.silhouette_front
+
+    topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(2), 3)
+    g = torch.Generator().manual_seed(0)
+    B, V, S = 3, topo.verts.shape[0], 64
+    verts = torch.as_tensor(topo.verts).float()[None] * 0.8 + 0.03 * torch.randn(B, V, 3, generator=g)
+    uv = torch.rand(B, 3, 16, 32, generator=g)
+    cam = cameras(VIEWS[:B], scale=0.7).float()
+    image, mask = torch.rand(B, 3, S, S, generator=g), (torch.rand(B, S, S, generator=g) > 0.5).float()
+    kp = torch.cat([torch.rand(B, 3, 2, generator=g) - 0.5, torch.ones(B, 3, 1)], -1)
+
+    def run(renderer):
+        v, t = verts.clone().requires_grad_(True), uv.clone().requires_grad_(True)
+        out = ModelOutput(latent=torch.zeros(B, 4), delta=v - verts, verts=v, mean_verts=verts[0], cam=cam,
+                          vert2kp=torch.full((3, V), 1.0 / V), kp3d=v[:, :3], tex_flow=torch.zeros(B, 8, 8, 2),
+                          uv_image=t, cam_head=None)
+        obj = Objective(topo, LossWeights(), renderer=renderer)
+        res = obj(out, image, mask, kp, cam)
+        res.total.backward()
+        return res, v.grad, t.grad
+
+    (one, gv1, gt1), (two, gv2, gt2) = run(RasterRenderer(sigma=1e-5)), run(TwoPass(sigma=1e-5))
+    assert one.terms.keys() == two.terms.keys() and "tex" in one.terms
+    for k in one.terms:
+        assert torch.equal(one.terms[k], two.terms[k]), k
+    assert torch.equal(one.tex_pred, two.tex_pred)
+    assert torch.equal(gv1, gv2) and torch.equal(gt1, gt2) and gt1.abs().sum() > 0

@@ -37,6 +37,10 @@ class SoftRaster(RasterRenderer):
         s = super().silhouette(verts, faces, size)
         return s * float("nan") if self.poison else s
 
+    def silhouette_front(self, verts, faces, size):  # what the objective calls when it also textures
+        s, front = super().silhouette_front(verts, faces, size)
+        return (s * float("nan") if self.poison else s), front
+
 
 def _sfm_from_gt(folder: Path, split: str) -> Path:
     z = np.load(folder / "gt" / f"{split}.npz")

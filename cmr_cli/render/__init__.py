@@ -13,7 +13,9 @@ shares one ``faces (F, 3)`` list. Pixel ``(i, j)`` of an ``H x W`` image is cent
   reference for tests and benchmarks.
 - :func:`soft_silhouette` / :func:`hard_silhouette` of fragments;
   :func:`render_silhouette`, the fused soft silhouette over every face within the blur
-  radius (the fast path for mask losses).
+  radius (the fast path for mask losses); :func:`rasterize_silhouette_front`, the same
+  and every pixel's front fragment from one pass (a mask loss and a textured render of
+  the same vertices).
 - :func:`render_textured` -> :class:`RenderResult`: UV-textured, optionally shaded
   (:class:`ShadingSettings`) images with alpha, depth and normal maps.
 - :class:`Renderer` / :class:`RasterRenderer`: the renderer of the objective, evaluation,
@@ -31,11 +33,12 @@ from .renderer import (RasterRenderer, Renderer, novel_view_cameras, resize_imag
 from .settings import FaceTables, Fragments, RasterSettings
 from .shade import (RenderResult, ShadingSettings, hard_silhouette, render_silhouette,
                     render_textured, soft_silhouette)
-from .silhouette import rasterize_silhouette
+from .silhouette import SilhouetteFront, rasterize_silhouette, rasterize_silhouette_front
 from .tables import face_tables, pixel_centres
 
 __all__ = ["RasterSettings", "Fragments", "rasterize", "rasterize_dense", "soft_silhouette",
            "hard_silhouette", "render_silhouette", "render_textured", "RenderResult",
-           "ShadingSettings", "rasterize_silhouette", "FaceTables", "face_tables", "pixel_centres",
+           "ShadingSettings", "rasterize_silhouette", "rasterize_silhouette_front", "SilhouetteFront",
+           "FaceTables", "face_tables", "pixel_centres",
            "Renderer", "RasterRenderer", "to_render_ndc", "novel_view_cameras", "resize_masks",
            "resize_images"]

@@ -85,7 +85,8 @@ import torch
 from torch import Tensor
 
 from . import threads
-from .bins import _affine, _affine_lhs, _image_grad, _padded, _Plan, _setup, _tile_index, _tile_view
+from .bins import (_affine, _affine_lhs, _image_grad, _padded, _Plan, _setup, _Setup, _tile_index,
+                   _tile_view)
 from .settings import FaceTables, Fragments, RasterSettings, _check, _grid, _Grid
 from .tables import _INVALID, _order_key, _segments, face_tables
 
@@ -107,62 +108,81 @@ class _Chunk(NamedTuple):
     zsrc: Tensor
 
 
+def _fragment_buffers(g: _Grid, dt: torch.dtype, dev: torch.device, empty: Tensor) -> tuple[list, list]:
+    """Fragment buffers ``[pix_to_face, zbuf, dists, bary]`` (``(B, ty T, tx T, K)``,
+    ``bary`` ``(..., 3)``) and their tile views, -1 in the ``empty (E,)`` tiles; the other
+    tiles are for :func:`_slots` to write."""
+    shape = (g.B, g.ty * g.T, g.tx * g.T, g.K)
+    images = [torch.empty(shape, dtype=torch.long, device=dev), torch.empty(shape, dtype=dt, device=dev),
+              torch.empty(shape, dtype=dt, device=dev), torch.empty(shape + (3,), dtype=dt, device=dev)]
+    views = [_tile_view(buf, g) for buf in images]
+    where = _tile_index(empty, g)
+    for view in views:
+        view.index_put_(where, view.new_tensor(-1))
+    return images, views
+
+
+def _slots(su: _Setup, plan: _Plan, vals: Tensor, g: _Grid, views: list, need_grad: bool) -> _Chunk | None:
+    """Keep the ``g.K`` first candidates of every pixel of one chunk and write their
+    fragments into ``views`` (the tile views of :func:`_fragment_buffers`).
+
+    Args:
+        vals: ``(10, C, M, T * T)`` the chunk's candidates' bevels (3), line distances
+            (3), positions along the edges (3) and depth at every pixel of its tiles.
+        need_grad: also return the :class:`_Chunk` the backward pass reads (else None).
+    """
+    C, M = plan.cand.shape
+    K, P, F = g.K, g.T * g.T, g.F
+    line_min = vals[3:6].amin(0)
+    key = _order_key(line_min, torch.minimum(vals[0:3].amin(0), line_min), vals[9],
+                     torch.arange(M, device=vals.device)[:, None], g.r)
+    kk = min(K, M)
+    if kk == 1:  # keys are unique (they end in the candidate's index); min is faster
+        kz, ki = key.min(1, keepdim=True)  # (C, 1, P)
+    else:
+        kz, ki = key.topk(kk, dim=1, largest=False, sorted=True)  # (C, kk, P)
+    hit = kz < _INVALID // 2
+    f = torch.where(hit, plan.cand.gather(1, ki.view(C, kk * P)).view(C, kk, P), g.B * F)
+    got = vals[3:10].gather(2, ki[None].expand(7, C, kk, P))  # (7, C, kk, P)
+    sz = su.sizes.index_select(1, f.flatten()).view(8, C, kk, P)
+    l, c, zp = got[0:3], got[3:6], got[6]
+    dk, s, ex, onehot = _segments(l, c, sz[0:3])
+    zk = torch.minimum(torch.maximum(zp, sz[6]), sz[7])
+    outs = [torch.where(hit, f - (plan.tiles // (g.ty * g.tx) * F)[:, None, None], -1),
+            torch.where(hit, zk, -1.0), torch.where(hit, dk, -1.0),
+            torch.where(hit, l / sz[3:6], -1.0)]
+    where = _tile_index(plan.tiles, g)
+    for view, out in zip(views, outs):  # ([3,] C, kk, P) -> (C, T, T, K[, 3])
+        out = out.transpose(1, 2) if out.dim() == 3 else out.permute(1, 3, 2, 0)
+        if kk < K:
+            pad = (0, K - kk) if out.dim() == 3 else (0, 0, 0, K - kk)
+            out = torch.nn.functional.pad(out, pad, value=-1)
+        view.index_put_(where, out.reshape(C, g.T, g.T, *out.shape[2:]))
+    if not need_grad:
+        return None
+    ds = 2 * s * hit
+    grad = torch.stack([ds * (onehot * l).sum(0), ds * (onehot * ex * c.sign()).sum(0),
+                        -ds * (onehot * ex).sum(0)])
+    zsrc = (zp < sz[6]).to(torch.int8) + 2 * (zp > sz[7]).to(torch.int8)
+    edge = f * 3 + (onehot[1] + 2 * onehot[2]).long()
+    return _Chunk(edge.int().transpose(1, 2).contiguous(), grad.transpose(2, 3).contiguous(),
+                  zsrc.transpose(1, 2).contiguous())
+
+
 class _Rasterize(torch.autograd.Function):
     """Selection and values in ``forward``; the analytic gradient in ``backward``."""
 
     @staticmethod
     def forward(ctx, line, along, half, height, depth, corner_depth, tables: FaceTables,
                 g: _Grid):
-        B, F, K, P = g.B, g.F, g.K, g.T * g.T
-        dev, dt = line.device, line.dtype
         su = _setup(tables, g)
-        sink = B * F
-        shape = (B, g.ty * g.T, g.tx * g.T, K)
-        pix_to_face = torch.empty(shape, dtype=torch.long, device=dev)
-        zbuf = torch.empty(shape, dtype=dt, device=dev)
-        dists = torch.empty(shape, dtype=dt, device=dev)
-        bary = torch.empty(shape + (3,), dtype=dt, device=dev)
-        bufs = [_tile_view(buf, g) for buf in (pix_to_face, zbuf, dists, bary)]
-        empty = _tile_index(su.bins.empty, g)
-        for buf in bufs:
-            buf.index_put_(empty, buf.new_tensor(-1))
-        def chunk(plan: _Plan) -> _Chunk:
-            C, M = plan.cand.shape
-            vals = _affine(su, _affine_lhs(su, plan, slice(0, 10)))  # (10, C, M, P)
-            line_min = vals[3:6].amin(0)
-            key = _order_key(line_min, torch.minimum(vals[0:3].amin(0), line_min), vals[9],
-                             torch.arange(M, device=dev)[:, None], g.r)
-            kk = min(K, M)
-            if kk == 1:  # keys are unique (they end in the candidate's index); min is faster
-                kz, ki = key.min(1, keepdim=True)  # (C, 1, P)
-            else:
-                kz, ki = key.topk(kk, dim=1, largest=False, sorted=True)  # (C, kk, P)
-            hit = kz < _INVALID // 2
-            f = torch.where(hit, plan.cand.gather(1, ki.view(C, kk * P)).view(C, kk, P), sink)
-            got = vals[3:10].gather(2, ki[None].expand(7, C, kk, P))  # (7, C, kk, P)
-            sz = su.sizes.index_select(1, f.flatten()).view(8, C, kk, P)
-            l, c, zp = got[0:3], got[3:6], got[6]
-            dk, s, ex, onehot = _segments(l, c, sz[0:3])
-            ds = 2 * s * hit
-            grad = torch.stack([ds * (onehot * l).sum(0), ds * (onehot * ex * c.sign()).sum(0),
-                                -ds * (onehot * ex).sum(0)])
-            zk = torch.minimum(torch.maximum(zp, sz[6]), sz[7])
-            outs = [torch.where(hit, f - (plan.tiles // (g.ty * g.tx) * F)[:, None, None], -1),
-                    torch.where(hit, zk, -1.0), torch.where(hit, dk, -1.0),
-                    torch.where(hit, l / sz[3:6], -1.0)]
-            where = _tile_index(plan.tiles, g)
-            for buf, out in zip(bufs, outs):  # ([3,] C, kk, P) -> (C, T, T, K[, 3])
-                out = out.transpose(1, 2) if out.dim() == 3 else out.permute(1, 3, 2, 0)
-                if kk < K:
-                    pad = (0, K - kk) if out.dim() == 3 else (0, 0, 0, K - kk)
-                    out = torch.nn.functional.pad(out, pad, value=-1)
-                buf.index_put_(where, out.reshape(C, g.T, g.T, *out.shape[2:]))
-            zsrc = (zp < sz[6]).to(torch.int8) + 2 * (zp > sz[7]).to(torch.int8)
-            edge = f * 3 + (onehot[1] + 2 * onehot[2]).long()
-            return _Chunk(edge.int().transpose(1, 2).contiguous(), grad.transpose(2, 3).contiguous(),
-                          zsrc.transpose(1, 2).contiguous())
+        (pix_to_face, zbuf, dists, bary), views = _fragment_buffers(g, line.dtype, line.device, su.bins.empty)
 
-        saved = threads._map_chunks(chunk, su.bins.plans, dev)  # each chunk writes its own tiles
+        def chunk(plan: _Plan) -> _Chunk:
+            vals = _affine(su, _affine_lhs(su, plan, slice(0, 10)))  # (10, C, M, P)
+            return _slots(su, plan, vals, g, views, True)
+
+        saved = threads._map_chunks(chunk, su.bins.plans, line.device)  # each chunk writes its own tiles
         ctx.g, ctx.su, ctx.chunks = g, su, saved
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(height, corner_depth, bary)

@@ -25,8 +25,9 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..camera import project, project_with_depth, quat_mul
-from .settings import RasterSettings
+from .settings import Fragments, RasterSettings
 from .raster import rasterize
+from .silhouette import rasterize_silhouette_front
 from .shade import ShadingSettings, hard_silhouette, render_silhouette, render_textured
 
 __all__ = ["Renderer", "RasterRenderer", "to_render_ndc", "novel_view_cameras", "resize_masks",
@@ -80,7 +81,13 @@ class Renderer:
     alpha) -> (image (B, C, size, size) composited over white, alpha (B, size, size))`` with
     ``shading`` ``"none"`` (texture only, for the loss) or ``"lambert"`` (previews) and
     ``alpha`` None (render the soft silhouette) or a ``(B, size, size)`` silhouette of the
-    same vertices already rendered.
+    same vertices already rendered, and ``fragments`` None (rasterise) or the front
+    fragments of the same vertices at that size;
+    ``silhouette_front(verts, faces, size) -> (alpha (B, size, size), fragments or None)``:
+    the soft mask and, where the renderer can make them in the same pass, the front
+    fragments (:class:`~cmr_cli.render.Fragments` of ``(B, size, size, 1)``) that
+    ``textured`` reads, so that a mask term and a textured render of the same vertices
+    rasterise once (the base class renders the mask and returns None).
     """
 
     def silhouette(self, verts: Tensor, faces: Tensor, size: int) -> Tensor:  # pragma: no cover
@@ -90,9 +97,12 @@ class Renderer:
         raise NotImplementedError
 
     def textured(self, verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Tensor,
-                 size: int, shading: str = "none", alpha: Tensor | None = None
-                 ) -> tuple[Tensor, Tensor]:  # pragma: no cover
+                 size: int, shading: str = "none", alpha: Tensor | None = None,
+                 fragments: Fragments | None = None) -> tuple[Tensor, Tensor]:  # pragma: no cover
         raise NotImplementedError
+
+    def silhouette_front(self, verts: Tensor, faces: Tensor, size: int) -> tuple[Tensor, Fragments | None]:
+        return self.silhouette(verts, faces, size), None
 
 
 class RasterRenderer(Renderer):
@@ -116,6 +126,15 @@ class RasterRenderer(Renderer):
     def silhouette(self, verts, faces, size):
         return render_silhouette(verts, faces, self.settings(size))
 
+    def silhouette_front(self, verts, faces, size):
+        """The soft mask and the front fragments from one pass
+        (:func:`~cmr_cli.render.rasterize_silhouette_front`): the fragments equal what
+        :meth:`textured` rasterises for these vertices at this size. A subclass that
+        changes :meth:`silhouette` changes this too (the objective calls it instead of
+        :meth:`silhouette` when it renders a texture at the mask's size)."""
+        r = rasterize_silhouette_front(verts, faces, self.settings(size))
+        return r.alpha, r.front
+
     @torch.no_grad()
     def coverage(self, verts, faces, size):
         """The mesh's own silhouette, as a ray cast or a hard rasteriser (the release's
@@ -127,8 +146,8 @@ class RasterRenderer(Renderer):
                                                                 sigma=self.sigma, blur_radius=0.0)
         return hard_silhouette(rasterize(verts, faces, s))
 
-    def textured(self, verts, faces, face_uvs, texture, size, shading="none", alpha=None):
+    def textured(self, verts, faces, face_uvs, texture, size, shading="none", alpha=None, fragments=None):
         r = render_textured(verts, faces, face_uvs, texture, self.settings(size, 1),
                             ShadingSettings(shading, ambient=0.55),
-                            alpha="soft" if alpha is None else alpha)
+                            alpha="soft" if alpha is None else alpha, fragments=fragments)
         return r.image, r.alpha

@@ -13,11 +13,12 @@ from torch import Tensor
 
 from . import threads
 from .bins import _affine, _affine_grad, _affine_lhs, _image_grad, _Plan, _setup, _tile_index, _tile_view
-from .settings import FaceTables, RasterSettings, _check, _grid, _Grid
+from .raster import _fragment_buffers, _slots
+from .settings import FaceTables, Fragments, RasterSettings, _check, _grid, _Grid
 from .tables import _nearest3, _on_nearest, face_tables
 from .threads import _split
 
-__all__ = ["rasterize_silhouette"]
+__all__ = ["rasterize_silhouette", "rasterize_silhouette_front", "SilhouetteFront"]
 
 
 def _below(value: float, dtype: torch.dtype) -> float:
@@ -60,16 +61,25 @@ class _SoftSilhouette(torch.autograd.Function):
     edges from the coefficients."""
 
     @staticmethod
-    def forward(ctx, line, along, half, tables: FaceTables, g: _Grid, sigma: float):
+    def forward(ctx, line, along, half, tables: FaceTables, g: _Grid, sigma: float, front: bool):
         su = _setup(tables, g)
+        if front:  # the front fragment as rasterize(..., faces_per_pixel=1) keeps it
+            g1 = g._replace(K=1)
+            frags, views = _fragment_buffers(g1, line.dtype, line.device, su.bins.empty)
         cut = _below(-(g.r * g.r), line.dtype)  # -d > cut is d <= r ** 2
         alpha = line.new_zeros(g.B, g.ty * g.T, g.tx * g.T)
         alpha_t = _tile_view(alpha, g)
         def chunk(plan: _Plan):
             C, M = plan.cand.shape
-            lhs = _affine_lhs(su, plan, slice(3, 9))  # line distances, positions along
+            if front:  # one evaluation of all 10 channels, as the rasteriser's; 3:9 for the silhouette
+                lhs = _affine_lhs(su, plan, slice(0, 10))
+                vals = _affine(su, lhs)
+                _slots(su, plan, vals, g1, views, False)  # before the in-place ops below
+                lhs, vals = lhs[3:9], vals[3:9]
+            else:
+                lhs = _affine_lhs(su, plan, slice(3, 9))  # line distances, positions along
+                vals = _affine(su, lhs)  # (6, C, M, P)
             h = su.sizes[:3].index_select(1, plan.cand.flatten()).view(3, C, M, 1)
-            vals = _affine(su, lhs)  # (6, C, M, P)
             l, c = vals[:3], vals[3:]
             ex = c.abs_().sub_(h).clamp_min_(0)
             dmin, first, third = _nearest3(ex.mul_(ex).addcmul_(l, l))  # to the nearest edge
@@ -82,10 +92,17 @@ class _SoftSilhouette(torch.autograd.Function):
         kept = threads._map_chunks(chunk, su.bins.plans, line.device)  # each chunk writes its own tiles
         ctx.g, ctx.sigma, ctx.su, ctx.kept = g, sigma, su, kept
         ctx.save_for_backward(alpha)
-        return alpha[:, :g.H, :g.W]
+        ctx.set_materialize_grads(False)
+        if not front:
+            return alpha[:, :g.H, :g.W]
+        pix_to_face, zbuf, dists, bary = (t[:, :g.H, :g.W] for t in frags)
+        ctx.mark_non_differentiable(pix_to_face, bary, zbuf, dists)
+        return alpha[:, :g.H, :g.W], pix_to_face, bary, zbuf, dists
 
     @staticmethod
-    def backward(ctx, g_alpha):
+    def backward(ctx, g_alpha, *_g_front):
+        if g_alpha is None:
+            return None, None, None, None, None, None, None
         (alpha,) = ctx.saved_tensors
         g, sigma, su = ctx.g, ctx.sigma, ctx.su
         sink, P = g.B * g.F, g.T * g.T
@@ -126,7 +143,7 @@ class _SoftSilhouette(torch.autograd.Function):
         acc = acc.view(7, sink + 1, 3)[:, :sink].permute(1, 2, 0)  # (B F, 3 edges, 7)
         shape = (g.B, g.F, 3)
         return (acc[..., :3].reshape(shape + (3,)), acc[..., 3:6].reshape(shape + (3,)),
-                acc[..., 6].reshape(shape), None, None, None)
+                acc[..., 6].reshape(shape), None, None, None, None)
 
 
 def rasterize_silhouette(verts: Tensor, faces: Tensor,
@@ -151,4 +168,44 @@ def rasterize_silhouette(verts: Tensor, faces: Tensor,
     faces = _check(verts, faces)
     t = face_tables(verts, faces, settings.cull_backfaces)
     return _SoftSilhouette.apply(t.line, t.along, t.half, t, _grid(verts, faces, settings),
-                                 float(settings.sigma))
+                                 float(settings.sigma), False)
+
+
+class SilhouetteFront(NamedTuple):
+    """What :func:`rasterize_silhouette_front` returns.
+
+    Attributes:
+        alpha: ``(B, H, W)`` the soft silhouette of :func:`rasterize_silhouette`,
+            differentiable with respect to the vertices.
+        front: :class:`Fragments` of ``(B, H, W, 1)`` tensors: every pixel's first
+            fragment, equal to ``rasterize(verts, faces, settings)`` with
+            ``faces_per_pixel=1`` (the front covering face, else the nearest face within
+            the blur radius), not differentiable.
+    """
+
+    alpha: Tensor
+    front: Fragments
+
+
+def rasterize_silhouette_front(verts: Tensor, faces: Tensor,
+                               settings: RasterSettings = RasterSettings()) -> SilhouetteFront:
+    """The soft silhouette of :func:`rasterize_silhouette` and, from the same binning and
+    the same per-chunk evaluation, the front fragment of every pixel: what a mask loss
+    and a textured render of the same (detached) vertices need, for little more than the
+    silhouette's cost.
+
+    Args:
+        verts: ``(B, V, 3)`` projected vertices ``[x, y, depth]`` in NDC.
+        faces: ``(F, 3)`` long vertex indices shared by the batch.
+        settings: a :class:`RasterSettings` (``faces_per_pixel`` is not used: one front
+            fragment).
+
+    Returns:
+        A :class:`SilhouetteFront`; only ``alpha`` is differentiable (pass the front
+        fragments to :func:`~cmr_cli.render.render_textured` for detached vertices).
+    """
+    faces = _check(verts, faces)
+    t = face_tables(verts, faces, settings.cull_backfaces)
+    alpha, *front = _SoftSilhouette.apply(t.line, t.along, t.half, t, _grid(verts, faces, settings),
+                                          float(settings.sigma), True)
+    return SilhouetteFront(alpha, Fragments(*front))

@@ -105,7 +105,14 @@ class Objective(nn.Module):
         kp2d = project(out.kp3d, cam)
         terms["kp"] = keypoint_loss(kp2d, keypoints)
         verts_ndc = to_render_ndc(out.verts, cam, S)
-        mask_pred = self.renderer.silhouette(verts_ndc, self.faces, self.mask_size)
+        # The textured render below draws these vertices (detached) at the mask's size when
+        # tex_render_size == mask_size: one pass then gives the mask and its front fragments.
+        share = (out.uv_image is not None and self.texture_fn is not None
+                 and self.tex_render_size == self.mask_size)
+        if share:
+            mask_pred, front = self.renderer.silhouette_front(verts_ndc, self.faces, self.mask_size)
+        else:
+            mask_pred, front = self.renderer.silhouette(verts_ndc, self.faces, self.mask_size), None
         mask_true = resize_masks(mask, self.mask_size)
         terms["mask"] = mask_loss(mask_pred, mask_true)
         if w.mask_chamfer > 0:  # the same camera as the mask term, on the crop-size mask
@@ -128,7 +135,8 @@ class Objective(nn.Module):
                 T = self.tex_render_size
                 # The mask term's silhouette is these vertices' (same camera) at that size.
                 alpha = mask_pred.detach() if T == self.mask_size else None
-                tex_pred, _ = self.renderer.textured(vt, self.faces, self.face_uvs, out.uv_image, T, alpha=alpha)
+                tex_pred, _ = self.renderer.textured(vt, self.faces, self.face_uvs, out.uv_image, T, alpha=alpha,
+                                                     fragments=front)
                 terms["tex"] = self.texture_fn(tex_pred, resize_images(image, T), resize_masks(mask, T))
             if w.tex_dt > 0:
                 if dt is None:
