@@ -13,7 +13,8 @@ and renderer settings and prints images per second, then a breakdown of one step
 - optimiser: the Adam step;
 - encoder-only: measured in the same run on the same batches, the forward and backward
   of the network's encoder alone (the ResNet-18 trunk and its fully connected layers),
-  the bound a training step can approach; ``ratio`` is the step's throughput over it.
+  the bound a training step can approach, timed just before each step (so both medians
+  see the same machine); ``ratio`` is the step's throughput over it.
 
 ``--processes N`` runs each step data-parallel in N local processes (gloo, ``threads``
 split between them, batch norm over the whole batch, as ``cmr train`` under ``torchrun``);
@@ -119,21 +120,23 @@ def make_batches(opts, n_batches: int, use_data: bool, device):
     return out, statistics.median(times)
 
 
-def encoder_only(net, batches, steps: int, device) -> float:
-    """Median seconds of the encoder's forward + backward on ``batches`` (whole batches)."""
+def encoder_pass(net, x, device) -> float:
+    """Seconds of one forward + backward of the network's encoder alone on images ``x``."""
     enc = net.encoder
     enc.train()
-    times = []
-    for k in range(steps + 1):
-        x = batches[k % len(batches)].image
-        t = time.perf_counter()
-        enc.zero_grad(set_to_none=True)
-        enc(x).square().mean().backward()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        if k:  # the first is a warm-up
-            times.append(time.perf_counter() - t)
-    return statistics.median(times)
+    t = time.perf_counter()
+    enc.zero_grad(set_to_none=True)
+    enc(x).square().mean().backward()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - t
+
+
+def encoder_only(net, batches, steps: int, device) -> float:
+    """Median seconds of the encoder's forward + backward on ``batches`` (whole batches;
+    the first pass is a warm-up)."""
+    times = [encoder_pass(net, batches[k % len(batches)].image, device) for k in range(steps + 1)]
+    return statistics.median(times[1:])
 
 
 def _network(preset: str, steps: int, device, use_data: bool, weights: dict | None = None, **over):
@@ -171,14 +174,20 @@ def bench(preset: str, steps: int, device, use_data: bool, rank: int = 0, world:
     obj = Objective(topo, opts.loss_weights_at(0.0), opts.texture_loss, "sfm", opts.mask_size,
                     opts.tex_render_size, rend).to(device)
     optim = make_optimizer(net, opts)
-    enc_s = None if world > 1 else encoder_only(net, batches, steps, device)
+    # Single process: the encoder-only pass is timed just before each step, so that the two
+    # see the same machine (whose speed can drift by 30% within a minute).
+    enc_times = None if world > 1 else []
     if world > 1:  # this rank's contiguous part of each batch
         per = opts.batch_size // world
         batches = [b.__class__(*[f[rank * per:(rank + 1) * per] for f in b]) for b in batches]
     scaler = torch.amp.GradScaler("cuda") if (opts.amp and device.type == "cuda") else None
     train_step(net, obj, optim, batches[0], opts, scaler, forward=forward)  # warm-up
+    if enc_times is not None:
+        encoder_pass(net, batches[0].image, device)  # warm-up
     rows = []
     for k in range(steps):
+        if enc_times is not None:
+            enc_times.append(encoder_pass(net, batches[k % len(batches)].image, device))
         tm: dict = {}
         rend.seconds = 0.0
         t = time.perf_counter()
@@ -195,8 +204,8 @@ def bench(preset: str, steps: int, device, use_data: bool, rank: int = 0, world:
     B = opts.batch_size
     label = preset if not over else preset + "," + ",".join(f"{k[:3]}={v:g}" for k, v in over.items())
     r = {"preset": label, "size": opts.image_size, "batch": B, "images_per_s": B / (med["total"] + data_s), **med}
-    if enc_s is not None:
-        r["encoder_only"] = enc_s
+    if enc_times:
+        r["encoder_only"] = statistics.median(enc_times)
     return r
 
 

@@ -242,22 +242,32 @@ def _gauss_window(size: int, sigma: float, device, dtype) -> Tensor:
     return g / g.sum()
 
 
-def _ssim_parts(x: Tensor, y: Tensor, win: Tensor, data_range: float) -> tuple[Tensor, Tensor]:
-    """Per-image mean SSIM and contrast-structure ``(B,)`` with a separable window."""
-    C = x.shape[1]
+def _blur_matrix(n: int, win: Tensor) -> Tensor:
+    """``(n - k + 1, n)`` banded matrix whose row ``i`` holds the window ``win (k,)`` at
+    columns ``i .. i + k - 1``: ``G @ v`` is the valid correlation of ``v (n,)`` with it."""
     k = win.numel()
-    wx = win.view(1, 1, 1, k).expand(C, 1, 1, k)
-    wy = win.view(1, 1, k, 1).expand(C, 1, k, 1)
+    rows = torch.arange(n - k + 1, device=win.device)[:, None]
+    g = win.new_zeros(n - k + 1, n)
+    g[rows, rows + torch.arange(k, device=win.device)] = win
+    return g
 
-    def blur(t):
-        return F.conv2d(F.conv2d(t, wx, groups=C), wy, groups=C)
 
+def _ssim_parts(x: Tensor, y: Tensor, win: Tensor, data_range: float) -> tuple[Tensor, Tensor]:
+    """Per-image mean SSIM and contrast-structure ``(B,)`` with a separable window.
+
+    The five local moments are blurred together, each direction one matrix product with a
+    banded matrix (the valid part of the separable Gaussian filter): on a CPU several
+    times faster, forward and backward, than depthwise convolutions at these sizes
+    (benchmarks/README.md, issue 18)."""
+    C, H, W = x.shape[1:]
+    t = torch.cat([x, y, x * x, y * y, x * y], dim=1)  # (B, 5 C, H, W)
+    t = _blur_matrix(H, win) @ (t @ _blur_matrix(W, win).t())
+    mx, my, bxx, byy, bxy = t.split(C, dim=1)
     C1 = (0.01 * data_range) ** 2
     C2 = (0.03 * data_range) ** 2
-    mx, my = blur(x), blur(y)
-    sxx = blur(x * x) - mx * mx
-    syy = blur(y * y) - my * my
-    sxy = blur(x * y) - mx * my
+    sxx = bxx - mx * mx
+    syy = byy - my * my
+    sxy = bxy - mx * my
     cs = (2 * sxy + C2) / (sxx + syy + C2)
     lum = (2 * mx * my + C1) / (mx * mx + my * my + C1)
     return (lum * cs).flatten(1).mean(1), cs.flatten(1).mean(1)
