@@ -183,10 +183,9 @@ def _affine_lhs(su: _Setup, plan: _Plan, channels: slice) -> Tensor:
     """The coefficients ``coef[channels]`` of the plan's candidates in tile-local
     coordinates: ``(n_channels, C, M, 3)``, for :func:`_affine`."""
     C, M = plan.cand.shape
-    cf = su.coef[channels].index_select(1, plan.cand.flatten()).view(-1, C, M, 3)
-    a, b = cf[..., 0], cf[..., 1]
-    base = torch.addcmul(torch.addcmul(cf[..., 2], a, plan.x0), b, plan.y0)
-    return torch.stack([a, b, base], dim=-1)
+    cf = su.coef[channels].index_select(1, plan.cand.flatten()).view(-1, C, M, 3)  # a fresh copy
+    cf[..., 2].addcmul_(cf[..., 0], plan.x0).addcmul_(cf[..., 1], plan.y0)  # c + a x0 + b y0
+    return cf
 
 
 def _affine(su: _Setup, lhs: Tensor) -> Tensor:
@@ -203,6 +202,13 @@ def _affine_grad(w: Tensor, plan: _Plan, su: _Setup) -> Tensor:
     s[0].addcmul_(plan.x0, s[2])
     s[1].addcmul_(plan.y0, s[2])
     return s
+
+
+def _untile(t: Tensor, g: _Grid) -> Tensor:
+    """A tile-major ``(B * ty * tx, T, T, ...)`` (rows by flat tile index) in image
+    layout ``(B, ty * T, tx * T, ...)`` (a copy)."""
+    rest = t.shape[3:]
+    return t.view(g.B, g.ty, g.tx, g.T, g.T, *rest).transpose(2, 3).reshape(g.B, g.ty * g.T, g.tx * g.T, *rest)
 
 
 def _tile_view(t: Tensor, g: _Grid) -> Tensor:

@@ -86,7 +86,7 @@ from torch import Tensor
 
 from . import threads
 from .bins import (_affine, _affine_lhs, _image_grad, _padded, _Plan, _setup, _Setup, _tile_index,
-                   _tile_view)
+                   _tile_view, _untile)
 from .settings import FaceTables, Fragments, RasterSettings, _check, _grid, _Grid
 from .tables import _INVALID, _order_key, _segments, face_tables
 
@@ -108,23 +108,22 @@ class _Chunk(NamedTuple):
     zsrc: Tensor
 
 
-def _fragment_buffers(g: _Grid, dt: torch.dtype, dev: torch.device, empty: Tensor) -> tuple[list, list]:
-    """Fragment buffers ``[pix_to_face, zbuf, dists, bary]`` (``(B, ty T, tx T, K)``,
-    ``bary`` ``(..., 3)``) and their tile views, -1 in the ``empty (E,)`` tiles; the other
-    tiles are for :func:`_slots` to write."""
-    shape = (g.B, g.ty * g.T, g.tx * g.T, g.K)
-    images = [torch.empty(shape, dtype=torch.long, device=dev), torch.empty(shape, dtype=dt, device=dev),
-              torch.empty(shape, dtype=dt, device=dev), torch.empty(shape + (3,), dtype=dt, device=dev)]
-    views = [_tile_view(buf, g) for buf in images]
-    where = _tile_index(empty, g)
-    for view in views:
-        view.index_put_(where, view.new_tensor(-1))
-    return images, views
+def _fragment_buffers(g: _Grid, dt: torch.dtype, dev: torch.device, empty: Tensor) -> list:
+    """Tile-major fragment buffers ``[pix_to_face, zbuf, dists, bary]``, ``(B * ty * tx, T,
+    T, K)`` (``bary`` ``(..., 3)``; rows by flat tile index, :func:`~cmr_cli.render.bins._untile`
+    gives the image), -1 in the ``empty (E,)`` tiles; the other tiles are for
+    :func:`_slots` to write."""
+    shape = (g.tiles, g.T, g.T, g.K)
+    bufs = [torch.empty(shape, dtype=torch.long, device=dev), torch.empty(shape, dtype=dt, device=dev),
+            torch.empty(shape, dtype=dt, device=dev), torch.empty(shape + (3,), dtype=dt, device=dev)]
+    for buf in bufs:
+        buf.index_fill_(0, empty, -1)
+    return bufs
 
 
-def _slots(su: _Setup, plan: _Plan, vals: Tensor, g: _Grid, views: list, need_grad: bool) -> _Chunk | None:
+def _slots(su: _Setup, plan: _Plan, vals: Tensor, g: _Grid, bufs: list, need_grad: bool) -> _Chunk | None:
     """Keep the ``g.K`` first candidates of every pixel of one chunk and write their
-    fragments into ``views`` (the tile views of :func:`_fragment_buffers`).
+    fragments into ``bufs`` (the tile-major buffers of :func:`_fragment_buffers`).
 
     Args:
         vals: ``(10, C, M, T * T)`` the chunk's candidates' bevels (3), line distances
@@ -151,13 +150,12 @@ def _slots(su: _Setup, plan: _Plan, vals: Tensor, g: _Grid, views: list, need_gr
     outs = [torch.where(hit, f - (plan.tiles // (g.ty * g.tx) * F)[:, None, None], -1),
             torch.where(hit, zk, -1.0), torch.where(hit, dk, -1.0),
             torch.where(hit, l / sz[3:6], -1.0)]
-    where = _tile_index(plan.tiles, g)
-    for view, out in zip(views, outs):  # ([3,] C, kk, P) -> (C, T, T, K[, 3])
+    for buf, out in zip(bufs, outs):  # ([3,] C, kk, P) -> (C, T, T, K[, 3])
         out = out.transpose(1, 2) if out.dim() == 3 else out.permute(1, 3, 2, 0)
         if kk < K:
             pad = (0, K - kk) if out.dim() == 3 else (0, 0, 0, K - kk)
             out = torch.nn.functional.pad(out, pad, value=-1)
-        view.index_put_(where, out.reshape(C, g.T, g.T, *out.shape[2:]))
+        buf.index_copy_(0, plan.tiles, out.reshape(C, g.T, g.T, *out.shape[2:]))
     if not need_grad:
         return None
     ds = 2 * s * hit
@@ -176,13 +174,14 @@ class _Rasterize(torch.autograd.Function):
     def forward(ctx, line, along, half, height, depth, corner_depth, tables: FaceTables,
                 g: _Grid):
         su = _setup(tables, g)
-        (pix_to_face, zbuf, dists, bary), views = _fragment_buffers(g, line.dtype, line.device, su.bins.empty)
+        bufs = _fragment_buffers(g, line.dtype, line.device, su.bins.empty)
 
         def chunk(plan: _Plan) -> _Chunk:
             vals = _affine(su, _affine_lhs(su, plan, slice(0, 10)))  # (10, C, M, P)
-            return _slots(su, plan, vals, g, views, True)
+            return _slots(su, plan, vals, g, bufs, True)
 
         saved = threads._map_chunks(chunk, su.bins.plans, line.device)  # each chunk writes its own tiles
+        pix_to_face, zbuf, dists, bary = (_untile(buf, g) for buf in bufs)
         ctx.g, ctx.su, ctx.chunks = g, su, saved
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(height, corner_depth, bary)

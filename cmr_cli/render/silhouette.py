@@ -12,11 +12,10 @@ import torch
 from torch import Tensor
 
 from . import threads
-from .bins import _affine, _affine_grad, _affine_lhs, _image_grad, _Plan, _setup, _tile_index, _tile_view
+from .bins import _affine, _affine_lhs, _image_grad, _Plan, _setup, _untile
 from .raster import _fragment_buffers, _slots
 from .settings import FaceTables, Fragments, RasterSettings, _check, _grid, _Grid
-from .tables import _nearest3, _on_nearest, face_tables
-from .threads import _split
+from .tables import _nearest3, face_tables
 
 __all__ = ["rasterize_silhouette", "rasterize_silhouette_front", "SilhouetteFront"]
 
@@ -39,17 +38,49 @@ def _fill_probability(dmin: Tensor, inside: Tensor, sigma: float, below_neg_r2: 
 
 
 class _Kept(NamedTuple):
-    """What the fused silhouette's backward pass keeps of one chunk ``(C, M, T * T)``:
-    the candidates' coefficients ``lhs (6, C, M, 3)`` (line distances, positions along
-    the edges) and half lengths ``h (3, C, M, 1)``; ``signed_fill``: ``1 - q`` with the
-    sign of ``-d``; the nearest edge as two bools, ``first`` (edge 0 before edge 1) and
-    ``third`` (edge 2 nearest), so it need not compute the distances again."""
+    """What the fused silhouette's backward pass keeps of one chunk: only the ``n``
+    (pixel, candidate) pairs that weigh (``1 - q > 0``), each with its one nearest edge.
 
-    lhs: Tensor
-    h: Tensor
-    signed_fill: Tensor
-    first: Tensor
-    third: Tensor
+    ``edge (n,)``: flat index ``face * 3 + k`` of that edge (face ``b * F + f``);
+    ``pixel (n,)``: flat index into the tile-padded image ``(B, ty T, tx T)``;
+    ``xy (2, n)``: the pixel centre in NDC; ``w (3, n)``: with ``s = (1 - q) sign(-d)``,
+    ``s * l_k``, ``s * ex_k * sign(c_k)`` and ``s * ex_k`` (``l_k`` the signed distance to
+    the edge's line, ``c_k`` the position along it, ``ex_k = relu(|c_k| - half_k)``)."""
+
+    edge: Tensor
+    pixel: Tensor
+    xy: Tensor
+    w: Tensor
+
+
+def _kept_pairs(plan: _Plan, su, g: _Grid, one_minus_q: Tensor, inside: Tensor, l: Tensor, c: Tensor,
+                first: Tensor, third: Tensor) -> _Kept:
+    """The :class:`_Kept` of one chunk from its ``(C, M, P)`` fill probabilities, the
+    ``inside`` sign, the ``(3, C, M, P)`` line distances ``l`` and positions along the
+    edges ``c`` and the nearest-edge bools of :func:`_nearest3`."""
+    C, M = plan.cand.shape
+    P, T = g.T * g.T, g.T
+    pair = one_minus_q.view(-1).nonzero().squeeze(1)  # flat (C, M, P) indices
+
+    def at(t: Tensor, i: Tensor) -> Tensor:
+        return t.reshape(-1).index_select(0, i)
+
+    k = torch.where(at(third, pair), 2, at(~first, pair).long())  # nearest edge
+    cm, p = pair // P, pair % P
+    ci = cm // M
+    face = at(plan.cand, cm)
+    flat = pair + k * (C * M * P)
+    l_k, c_k = at(l, flat), at(c, flat)
+    ex_k = (c_k.abs() - at(su.sizes[:3], k * su.sizes.shape[1] + face)).clamp_min_(0)
+    s = at(one_minus_q, pair).copysign(at(inside, pair))
+    tile = at(plan.tiles, ci)
+    per_image = g.ty * g.tx
+    row = tile % per_image // g.tx * T + p // T
+    col = tile % g.tx * T + p % T
+    pixel = (tile // per_image * (g.ty * T) + row) * (g.tx * T) + col
+    xy = torch.stack([at(plan.x0, ci) + at(su.local[0], p), at(plan.y0, ci) + at(su.local[1], p)])
+    sex = s * ex_k
+    return _Kept(face * 3 + k, pixel, xy, torch.stack([s * l_k, sex * c_k.sign(), sex]))
 
 
 class _SoftSilhouette(torch.autograd.Function):
@@ -63,39 +94,41 @@ class _SoftSilhouette(torch.autograd.Function):
     @staticmethod
     def forward(ctx, line, along, half, tables: FaceTables, g: _Grid, sigma: float, front: bool):
         su = _setup(tables, g)
+        need = any(ctx.needs_input_grad[:3])
         if front:  # the front fragment as rasterize(..., faces_per_pixel=1) keeps it
             g1 = g._replace(K=1)
-            frags, views = _fragment_buffers(g1, line.dtype, line.device, su.bins.empty)
+            frags = _fragment_buffers(g1, line.dtype, line.device, su.bins.empty)
         cut = _below(-(g.r * g.r), line.dtype)  # -d > cut is d <= r ** 2
-        alpha = line.new_zeros(g.B, g.ty * g.T, g.tx * g.T)
-        alpha_t = _tile_view(alpha, g)
+        alpha_t = line.new_zeros(g.tiles, g.T * g.T)  # tile-major
         def chunk(plan: _Plan):
             C, M = plan.cand.shape
             if front:  # one evaluation of all 10 channels, as the rasteriser's; 3:9 for the silhouette
                 lhs = _affine_lhs(su, plan, slice(0, 10))
                 vals = _affine(su, lhs)
-                _slots(su, plan, vals, g1, views, False)  # before the in-place ops below
+                _slots(su, plan, vals, g1, frags, False)  # before the in-place ops below
                 lhs, vals = lhs[3:9], vals[3:9]
             else:
                 lhs = _affine_lhs(su, plan, slice(3, 9))  # line distances, positions along
                 vals = _affine(su, lhs)  # (6, C, M, P)
             h = su.sizes[:3].index_select(1, plan.cand.flatten()).view(3, C, M, 1)
             l, c = vals[:3], vals[3:]
-            ex = c.abs_().sub_(h).clamp_min_(0)
+            ex = c.abs().sub_(h).clamp_min_(0)  # c itself stays: the backward pass keeps its sign
             dmin, first, third = _nearest3(ex.mul_(ex).addcmul_(l, l))  # to the nearest edge
             inside = l.amin(0)  # its sign is the sign of -d
             one_minus_q = _fill_probability(dmin, inside, sigma, cut)
-            alpha_t.index_put_(_tile_index(plan.tiles, g),
-                               (1 - torch.sub(1, one_minus_q).prod(1)).view(C, g.T, g.T))
-            return _Kept(lhs, h, one_minus_q.copysign_(inside), first, third)
+            alpha_t.index_copy_(0, plan.tiles, 1 - torch.sub(1, one_minus_q).prod(1))
+            return _kept_pairs(plan, su, g, one_minus_q, inside, l, c, first, third) if need else None
 
         kept = threads._map_chunks(chunk, su.bins.plans, line.device)  # each chunk writes its own tiles
-        ctx.g, ctx.sigma, ctx.su, ctx.kept = g, sigma, su, kept
+        if need:  # one list of pairs, in chunk order (the backward's sums then follow no thread count)
+            kept = _Kept(*(torch.cat(parts, dim=-1) for parts in zip(*kept))) if kept else None
+        ctx.g, ctx.sigma, ctx.kept = g, sigma, kept
+        alpha = _untile(alpha_t.view(g.tiles, g.T, g.T), g)
         ctx.save_for_backward(alpha)
         ctx.set_materialize_grads(False)
         if not front:
             return alpha[:, :g.H, :g.W]
-        pix_to_face, zbuf, dists, bary = (t[:, :g.H, :g.W] for t in frags)
+        pix_to_face, zbuf, dists, bary = (_untile(t, g1)[:, :g.H, :g.W] for t in frags)
         ctx.mark_non_differentiable(pix_to_face, bary, zbuf, dists)
         return alpha[:, :g.H, :g.W], pix_to_face, bary, zbuf, dists
 
@@ -104,42 +137,19 @@ class _SoftSilhouette(torch.autograd.Function):
         if g_alpha is None:
             return None, None, None, None, None, None, None
         (alpha,) = ctx.saved_tensors
-        g, sigma, su = ctx.g, ctx.sigma, ctx.su
-        sink, P = g.B * g.F, g.T * g.T
-        # d alpha / d d_m = -(1 - alpha) (1 - q_m) / sigma with d_m = sign(d_m) seg_m, and
-        # d seg / d l = 2 l etc.; signed_fill is (1 - q_m) sign(-d_m).
-        w_pix = _tile_view(_image_grad(g_alpha, g) * (1 - alpha) * (2 / sigma), g)
+        g, sigma, k = ctx.g, ctx.sigma, ctx.kept
+        sink = g.B * g.F
         n_edge = (sink + 1) * 3
-        col7 = torch.arange(7, device=alpha.device)[:, None, None, None] * n_edge
-        edges = torch.arange(3, device=alpha.device)[:, None, None]
-        n = _split(len(su.bins.plans), alpha.device)
-        # One accumulator per thread of _map_chunks (item i runs on thread i % n), summed
-        # in a fixed order: per (face, edge) the line and along triples and the half length.
-        accs = [alpha.new_zeros(7 * n_edge) for _ in range(n)]
-
-        def chunk(item):
-            i, plan, k = item
-            acc = accs[i % n]
-            C, M = plan.cand.shape
-            vals = _affine(su, k.lhs)
-            l, c = vals[:3], vals[3:]
-            ex = c.abs().sub_(k.h).clamp_min_(0)
-            w = w_pix[_tile_index(plan.tiles, g)].view(C, 1, P) * k.signed_fill
-            e = _on_nearest(w, k.first, k.third)  # 2 d loss / d seg_k, (3, C, M, P)
-            wts = torch.empty((6, C, M, P), dtype=l.dtype, device=l.device)
-            torch.mul(l, e, out=wts[:3])  # d loss / d l_k = 2 l_k d loss / d seg_k
-            torch.mul(ex, e, out=wts[3:])  # d loss / d |c_k| = -d loss / d h_k
-            wh = wts[3:].sum(-1)
-            wts[3:].mul_(c.sign_())
-            grads = _affine_grad(wts, plan, su).view(3, 2, 3, C, M).transpose(0, 1)
-            vals = torch.cat([grads.reshape(6, 3, C, M), wh.neg_()[None]])  # (7, 3 edges, C, M)
-            idx = plan.cand[None] * 3 + edges  # (3, C, M)
-            acc.index_add_(0, (idx[None] + col7).flatten(), vals.flatten())
-
-        threads._map_chunks(chunk, [(i, p, k) for i, (p, k) in enumerate(zip(su.bins.plans, ctx.kept))], alpha.device)
-        acc = accs[0]
-        for other in accs[1:]:
-            acc += other
+        acc = alpha.new_zeros(7 * n_edge)  # per (face, edge): line and along triples, half length
+        if k is not None and k.edge.numel():
+            # d alpha / d d_m = -(1 - alpha) (1 - q_m) / sigma with d_m = sign(d_m) seg_m and
+            # seg = l ** 2 + ex ** 2 of the nearest edge, so d loss / d l = 2 l w etc.
+            w_pix = (_image_grad(g_alpha, g) * (1 - alpha) * (2 / sigma)).reshape(-1)
+            w = w_pix[k.pixel] * k.w  # (3, n): line, along and half-length weights
+            x, y = k.xy
+            vals = torch.stack([w[0] * x, w[0] * y, w[0], w[1] * x, w[1] * y, w[1], -w[2]])
+            col7 = torch.arange(7, device=alpha.device)[:, None] * n_edge
+            acc.index_add_(0, (k.edge[None] + col7).flatten(), vals.flatten())
         acc = acc.view(7, sink + 1, 3)[:, :sink].permute(1, 2, 0)  # (B F, 3 edges, 7)
         shape = (g.B, g.F, 3)
         return (acc[..., :3].reshape(shape + (3,)), acc[..., 3:6].reshape(shape + (3,)),
