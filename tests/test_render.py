@@ -271,8 +271,10 @@ def test_float32_matches_float64():
 
 def test_textured_one_fragment_and_given_alpha_give_the_same_image():
     """``render_textured`` reads only the front fragment, so K = 1 gives the image of
-    K = 4; a coverage tensor passed as ``alpha`` is used as it is (the training objective
-    passes its mask term's soft silhouette), and the texture still gets its gradient."""
+    K = 4 (the same front faces; K = 1 evaluates them pixel by pixel, K > 1 in one matrix
+    product per chunk, so the values agree to rounding); a coverage tensor passed as
+    ``alpha`` is used as it is (the training objective passes its mask term's soft
+    silhouette), and the texture still gets its gradient."""
     v, f = bumpy_sphere()
     pv = project(v, cameras(VIEWS)).float()
     f = torch.as_tensor(f)
@@ -282,12 +284,13 @@ def test_textured_one_fragment_and_given_alpha_give_the_same_image():
     s4, s1 = RasterSettings(48, faces_per_pixel=4), RasterSettings(48, faces_per_pixel=1)
     ref = render_textured(pv, f, uvs, tex, s4)
     one = render_textured(pv, f, uvs, tex, s1, ShadingSettings("lambert"))
-    torch.testing.assert_close(one.image, render_textured(pv, f, uvs, tex, s4, ShadingSettings("lambert")).image,
-                               rtol=0, atol=0)
+    four = render_textured(pv, f, uvs, tex, s4, ShadingSettings("lambert"))
+    assert torch.equal(one.fragments.pix_to_face[..., 0], four.fragments.pix_to_face[..., 0])
+    torch.testing.assert_close(one.image, four.image, rtol=1e-5, atol=1e-5)
     sil = render_silhouette(pv, f, s4)
     t = tex.clone().requires_grad_(True)
     given = render_textured(pv, f, uvs, t, s1, alpha=sil)
-    torch.testing.assert_close(given.image, ref.image, rtol=0, atol=0)
+    torch.testing.assert_close(given.image, ref.image, rtol=1e-5, atol=1e-5)
     assert given.alpha is not None and torch.equal(given.alpha, sil)
     given.image.sum().backward()
     assert t.grad.abs().sum() > 0

@@ -156,30 +156,36 @@ class _Setup(NamedTuple):
     ``bins``; ``coef (10, B F + 1, 3)``: coefficients of the bevels (3), line distances
     (3), positions along the edges (3) and depth; ``sizes (8, B F + 1)``: half lengths
     (3), heights (3), lowest and highest corner depth; row ``B F`` is the padding face;
-    ``local (3, T * T)``: pixel offsets ``[dx; dy; 1]`` from a tile's first pixel.
+    ``local (3, T * T)``: pixel offsets ``[dx; dy; 1]`` from a tile's first pixel;
+    ``rows (B F + 1, 30)``: ``coef`` face by face (channel, then coefficient), and
+    ``bevel_depth (B F + 1, 12)``: its bevels and depth, to gather a few faces' coefficients.
     """
 
     bins: _Bins
     coef: Tensor
     sizes: Tensor
     local: Tensor
+    rows: Tensor
+    bevel_depth: Tensor
 
 
 def _setup(t: FaceTables, g: _Grid) -> _Setup:
     pad_line = _padded(t.line, 0.0)
     pad_line[-1, :, 2] = -_FAR
-    coef = torch.cat([_padded(t.bevel, 0.0), pad_line, _padded(t.along, 0.0),
-                      _padded(t.depth, 0.0)[:, None]], dim=1).transpose(0, 1).contiguous()
+    rows = torch.cat([_padded(t.bevel, 0.0), pad_line, _padded(t.along, 0.0),
+                      _padded(t.depth, 0.0)[:, None]], dim=1)
+    coef = rows.transpose(0, 1).contiguous()
     zc = _padded(t.corner_depth, 0.0)
     sizes = torch.cat([_padded(t.half, 0.0), _padded(t.height, 1.0),
                        zc.amin(1, keepdim=True), zc.amax(1, keepdim=True)], dim=1).t().contiguous()
     p = torch.arange(g.T * g.T, device=coef.device).to(coef.dtype)
     local = torch.stack([p.remainder(g.T) * (2.0 / g.W), (p // g.T) * (2.0 / g.H),
                          torch.ones_like(p)])
-    return _Setup(_bin_faces(t, g), coef, sizes, local)
+    return _Setup(_bin_faces(t, g), coef, sizes, local, rows.view(rows.shape[0], 30),
+                  torch.cat([rows[:, :3], rows[:, 9:]], dim=1).view(rows.shape[0], 12))
 
 
-def _affine_lhs(su: _Setup, plan: _Plan, channels: slice) -> Tensor:
+def _affine_lhs(su: _Setup, plan: _Plan, channels: slice | list) -> Tensor:
     """The coefficients ``coef[channels]`` of the plan's candidates in tile-local
     coordinates: ``(n_channels, C, M, 3)``, for :func:`_affine`."""
     C, M = plan.cand.shape
@@ -202,6 +208,26 @@ def _affine_grad(w: Tensor, plan: _Plan, su: _Setup) -> Tensor:
     s[0].addcmul_(plan.x0, s[2])
     s[1].addcmul_(plan.y0, s[2])
     return s
+
+
+class _Pixels(NamedTuple):
+    """The pixels of one chunk's tiles, ``(C * T * T,)`` each, tile by tile: ``flat`` index
+    into the tile-padded image ``(B, ty T, tx T)``, and NDC centre ``x``, ``y``."""
+
+    flat: Tensor
+    x: Tensor
+    y: Tensor
+
+
+def _chunk_pixels(plan: _Plan, su: _Setup, g: _Grid) -> _Pixels:
+    T = g.T
+    per_image = g.ty * g.tx
+    t = plan.tiles[:, None]
+    p = torch.arange(T * T, device=t.device)
+    row = t % per_image // g.tx * T + p // T
+    col = t % g.tx * T + p % T
+    flat = (t // per_image * (g.ty * T) + row) * (g.tx * T) + col
+    return _Pixels(flat.view(-1), (plan.x0 + su.local[0]).view(-1), (plan.y0 + su.local[1]).view(-1))
 
 
 def _untile(t: Tensor, g: _Grid) -> Tensor:

@@ -85,10 +85,10 @@ import torch
 from torch import Tensor
 
 from . import threads
-from .bins import (_affine, _affine_lhs, _image_grad, _padded, _Plan, _setup, _Setup, _tile_index,
-                   _tile_view, _untile)
+from .bins import (_affine, _affine_lhs, _chunk_pixels, _image_grad, _padded, _Pixels, _Plan, _setup,
+                   _Setup, _tile_index, _tile_view, _untile)
 from .settings import FaceTables, Fragments, RasterSettings, _check, _grid, _Grid
-from .tables import _INVALID, _order_key, _segments, face_tables
+from .tables import _INDEX_BITS, _INVALID, _order_key, _segments, face_tables
 
 __all__ = ["rasterize"]
 
@@ -122,8 +122,9 @@ def _fragment_buffers(g: _Grid, dt: torch.dtype, dev: torch.device, empty: Tenso
 
 
 def _slots(su: _Setup, plan: _Plan, vals: Tensor, g: _Grid, bufs: list, need_grad: bool) -> _Chunk | None:
-    """Keep the ``g.K`` first candidates of every pixel of one chunk and write their
-    fragments into ``bufs`` (the tile-major buffers of :func:`_fragment_buffers`).
+    """Keep the ``g.K`` first candidates of every pixel of one chunk (dense: every
+    candidate's key, then ``topk``) and write their fragments into ``bufs`` (the
+    tile-major buffers of :func:`_fragment_buffers`).
 
     Args:
         vals: ``(10, C, M, T * T)`` the chunk's candidates' bevels (3), line distances
@@ -131,18 +132,63 @@ def _slots(su: _Setup, plan: _Plan, vals: Tensor, g: _Grid, bufs: list, need_gra
         need_grad: also return the :class:`_Chunk` the backward pass reads (else None).
     """
     C, M = plan.cand.shape
-    K, P, F = g.K, g.T * g.T, g.F
+    P = g.T * g.T
     line_min = vals[3:6].amin(0)
     key = _order_key(line_min, torch.minimum(vals[0:3].amin(0), line_min), vals[9],
                      torch.arange(M, device=vals.device)[:, None], g.r)
-    kk = min(K, M)
-    if kk == 1:  # keys are unique (they end in the candidate's index); min is faster
-        kz, ki = key.min(1, keepdim=True)  # (C, 1, P)
-    else:
-        kz, ki = key.topk(kk, dim=1, largest=False, sorted=True)  # (C, kk, P)
+    kk = min(g.K, M)
+    kz, ki = key.topk(kk, dim=1, largest=False, sorted=True)  # (C, kk, P)
     hit = kz < _INVALID // 2
-    f = torch.where(hit, plan.cand.gather(1, ki.view(C, kk * P)).view(C, kk, P), g.B * F)
+    f = torch.where(hit, plan.cand.gather(1, ki.view(C, kk * P)).view(C, kk, P), g.B * g.F)
     got = vals[3:10].gather(2, ki[None].expand(7, C, kk, P))  # (7, C, kk, P)
+    return _write_slots(su, plan, g, bufs, need_grad, hit, f, got)
+
+
+def _front_slot(su: _Setup, plan: _Plan, g: _Grid, bufs: list, need_grad: bool, line_min: Tensor,
+                pix: _Pixels | None = None) -> _Chunk | None:
+    """:func:`_slots` for ``K = 1``, from the pairs that can be candidates alone.
+
+    A candidate's region distance is at least ``-r``, so its every line distance is too:
+    the keys are computed only for the pairs with ``line_min (C, M, T * T) >= -r`` (about
+    a fifth at 64 px; their bevels and depth evaluated pair by pair) and each pixel keeps
+    the smallest (``scatter_reduce``; keys are unique). The kept face's line distances,
+    positions along the edges and depth are then evaluated at its pixel. ``pix``: the
+    chunk's :func:`~cmr_cli.render.bins._chunk_pixels`, where the caller has them.
+    """
+    C, M = plan.cand.shape
+    P = g.T * g.T
+    pix = _chunk_pixels(plan, su, g) if pix is None else pix
+    pair = (line_min >= -(g.r * (1 + 1e-3))).view(-1).nonzero().squeeze(1)  # flat (C, M, P)
+    cm, p = pair // P, pair % P
+    at = cm // M * P + p  # the pair's pixel in the chunk
+    x, y = pix.x.index_select(0, at), pix.y.index_select(0, at)
+    bz = su.bevel_depth.index_select(0, plan.cand.view(-1).index_select(0, cm)).view(-1, 4, 3)
+    bz = torch.addcmul(torch.addcmul(bz[..., 2], bz[..., 0], x[:, None]), bz[..., 1], y[:, None])  # (n, 4)
+    lm = line_min.view(-1).index_select(0, pair)
+    key = _order_key(lm, torch.minimum(bz[:, :3].amin(1), lm), bz[:, 3], cm % M, g.r)
+    best = torch.full((C * P,), _NO_KEY, dtype=key.dtype, device=key.device)
+    best.scatter_reduce_(0, at, key, "amin")
+    hit = best < _INVALID // 2
+    m = best & ((1 << _INDEX_BITS) - 1)  # the kept candidate's place in its tile's list
+    sel = torch.where(hit, torch.arange(C, device=m.device).repeat_interleave(P) * M + m, 0)
+    f = torch.where(hit, plan.cand.view(-1).index_select(0, sel), g.B * g.F)
+    cf = su.rows.index_select(0, f).view(-1, 10, 3)[:, 3:10]  # (C P, 7, 3)
+    got = torch.addcmul(torch.addcmul(cf[..., 2], cf[..., 0], pix.x[:, None]), cf[..., 1], pix.y[:, None])
+    return _write_slots(su, plan, g, bufs, need_grad, hit.view(C, 1, P), f.view(C, 1, P),
+                        got.t().reshape(7, C, 1, P))
+
+
+_NO_KEY = (1 << 63) - 1  # above every key: a pixel without candidates
+
+
+def _write_slots(su: _Setup, plan: _Plan, g: _Grid, bufs: list, need_grad: bool, hit: Tensor, f: Tensor,
+                 got: Tensor) -> _Chunk | None:
+    """Write the kept candidates' fragments into ``bufs`` (and return the backward's
+    :class:`_Chunk` if ``need_grad``), from ``hit`` and the flat face index ``f`` (the
+    padding face where not ``hit``), both ``(C, kk, P)``, and ``got (7, C, kk, P)``, the
+    kept faces' line distances, positions along the edges and depth at their pixels."""
+    C, kk, P = f.shape
+    K, F = g.K, g.F
     sz = su.sizes.index_select(1, f.flatten()).view(8, C, kk, P)
     l, c, zp = got[0:3], got[3:6], got[6]
     dk, s, ex, onehot = _segments(l, c, sz[0:3])
@@ -177,6 +223,8 @@ class _Rasterize(torch.autograd.Function):
         bufs = _fragment_buffers(g, line.dtype, line.device, su.bins.empty)
 
         def chunk(plan: _Plan) -> _Chunk:
+            if g.K == 1:  # the line distances of every pair, the rest of the candidates' alone
+                return _front_slot(su, plan, g, bufs, True, _affine(su, _affine_lhs(su, plan, slice(3, 6))).amin(0))
             vals = _affine(su, _affine_lhs(su, plan, slice(0, 10)))  # (10, C, M, P)
             return _slots(su, plan, vals, g, bufs, True)
 

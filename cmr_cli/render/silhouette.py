@@ -12,8 +12,8 @@ import torch
 from torch import Tensor
 
 from . import threads
-from .bins import _affine, _affine_lhs, _image_grad, _Plan, _setup, _untile
-from .raster import _fragment_buffers, _slots
+from .bins import _affine, _affine_lhs, _chunk_pixels, _image_grad, _Pixels, _Plan, _setup, _untile
+from .raster import _fragment_buffers, _front_slot
 from .settings import FaceTables, Fragments, RasterSettings, _check, _grid, _Grid
 from .tables import _nearest3, face_tables
 
@@ -53,34 +53,43 @@ class _Kept(NamedTuple):
     w: Tensor
 
 
-def _kept_pairs(plan: _Plan, su, g: _Grid, one_minus_q: Tensor, inside: Tensor, l: Tensor, c: Tensor,
-                first: Tensor, third: Tensor) -> _Kept:
-    """The :class:`_Kept` of one chunk from its ``(C, M, P)`` fill probabilities, the
-    ``inside`` sign, the ``(3, C, M, P)`` line distances ``l`` and positions along the
-    edges ``c`` and the nearest-edge bools of :func:`_nearest3`."""
+def _chunk_silhouette(plan: _Plan, su, g: _Grid, l: Tensor, c: Tensor, line_min: Tensor, sigma: float,
+                      cut: float, pix: _Pixels | None) -> tuple[Tensor, _Kept | None]:
+    """One chunk's silhouette ``(C, T * T)`` and, given the chunk's pixels ``pix``
+    (:func:`~cmr_cli.render.bins._chunk_pixels`; None: no backward pass), its
+    :class:`_Kept`.
+
+    From the candidates' line distances ``l`` and positions along the edges ``c`` (each
+    ``(3, C, M, T * T)``) and ``line_min = l.amin(0)``: only the pairs whose every line
+    distance is at least ``-r`` (a little less, against rounding) can lie within ``r`` of
+    the face, about a fifth of them at 64 px, so the distances, the fill probabilities and
+    the product over each pixel's faces are computed on those pairs alone (and the
+    backward pass keeps them all: those that do not weigh carry zeros).
+    """
     C, M = plan.cand.shape
-    P, T = g.T * g.T, g.T
-    pair = one_minus_q.view(-1).nonzero().squeeze(1)  # flat (C, M, P) indices
-
-    def at(t: Tensor, i: Tensor) -> Tensor:
-        return t.reshape(-1).index_select(0, i)
-
-    k = torch.where(at(third, pair), 2, at(~first, pair).long())  # nearest edge
-    cm, p = pair // P, pair % P
-    ci = cm // M
-    face = at(plan.cand, cm)
-    flat = pair + k * (C * M * P)
-    l_k, c_k = at(l, flat), at(c, flat)
-    ex_k = (c_k.abs() - at(su.sizes[:3], k * su.sizes.shape[1] + face)).clamp_min_(0)
-    s = at(one_minus_q, pair).copysign(at(inside, pair))
-    tile = at(plan.tiles, ci)
-    per_image = g.ty * g.tx
-    row = tile % per_image // g.tx * T + p // T
-    col = tile % g.tx * T + p % T
-    pixel = (tile // per_image * (g.ty * T) + row) * (g.tx * T) + col
-    xy = torch.stack([at(plan.x0, ci) + at(su.local[0], p), at(plan.y0, ci) + at(su.local[1], p)])
+    P = g.T * g.T
+    pair = (line_min >= -(g.r * (1 + 1e-3))).view(-1).nonzero().squeeze(1)  # flat (C, M, P)
+    n = pair.numel()
+    cm = pair // P
+    at = cm // M * P + pair % P  # the pair's pixel in the chunk
+    face = plan.cand.view(-1).index_select(0, cm)
+    l_s = l.reshape(3, -1).index_select(1, pair)  # (3, n)
+    c_s = c.reshape(3, -1).index_select(1, pair)
+    ex = c_s.abs().sub_(su.sizes[:3].index_select(1, face)).clamp_min_(0)
+    dmin, first, third = _nearest3(torch.addcmul(ex * ex, l_s, l_s))  # to the nearest edge
+    inside = line_min.view(-1).index_select(0, pair)  # its sign is the sign of -d
+    fill = _fill_probability(dmin, inside, sigma, cut)  # 1 - q, (n,)
+    keep = l.new_ones(C * P).scatter_reduce_(0, at, torch.sub(1, fill), "prod")
+    if pix is None:
+        return 1 - keep.view(C, P), None
+    k = torch.where(third, 2, (~first).long())  # the nearest edge
+    flat = k * n + torch.arange(n, device=k.device)
+    l_k, c_k, ex_k = (t.view(-1).index_select(0, flat) for t in (l_s, c_s, ex))
+    s = fill.copysign_(inside)
     sex = s * ex_k
-    return _Kept(face * 3 + k, pixel, xy, torch.stack([s * l_k, sex * c_k.sign(), sex]))
+    xy = torch.stack([pix.x.index_select(0, at), pix.y.index_select(0, at)])
+    kept = _Kept(face * 3 + k, pix.flat.index_select(0, at), xy, torch.stack([s * l_k, sex * c_k.sign(), sex]))
+    return 1 - keep.view(C, P), kept
 
 
 class _SoftSilhouette(torch.autograd.Function):
@@ -101,23 +110,15 @@ class _SoftSilhouette(torch.autograd.Function):
         cut = _below(-(g.r * g.r), line.dtype)  # -d > cut is d <= r ** 2
         alpha_t = line.new_zeros(g.tiles, g.T * g.T)  # tile-major
         def chunk(plan: _Plan):
-            C, M = plan.cand.shape
-            if front:  # one evaluation of all 10 channels, as the rasteriser's; 3:9 for the silhouette
-                lhs = _affine_lhs(su, plan, slice(0, 10))
-                vals = _affine(su, lhs)
-                _slots(su, plan, vals, g1, frags, False)  # before the in-place ops below
-                lhs, vals = lhs[3:9], vals[3:9]
-            else:
-                lhs = _affine_lhs(su, plan, slice(3, 9))  # line distances, positions along
-                vals = _affine(su, lhs)  # (6, C, M, P)
-            h = su.sizes[:3].index_select(1, plan.cand.flatten()).view(3, C, M, 1)
-            l, c = vals[:3], vals[3:]
-            ex = c.abs().sub_(h).clamp_min_(0)  # c itself stays: the backward pass keeps its sign
-            dmin, first, third = _nearest3(ex.mul_(ex).addcmul_(l, l))  # to the nearest edge
-            inside = l.amin(0)  # its sign is the sign of -d
-            one_minus_q = _fill_probability(dmin, inside, sigma, cut)
-            alpha_t.index_copy_(0, plan.tiles, 1 - torch.sub(1, one_minus_q).prod(1))
-            return _kept_pairs(plan, su, g, one_minus_q, inside, l, c, first, third) if need else None
+            vals = _affine(su, _affine_lhs(su, plan, slice(3, 9)))  # line distances, positions along
+            line_min = vals[:3].amin(0)
+            pix = _chunk_pixels(plan, su, g) if need or front else None
+            if front:  # as rasterize(..., faces_per_pixel=1) keeps it, from the same pairs
+                _front_slot(su, plan, g1, frags, False, line_min, pix)
+            sil, kept = _chunk_silhouette(plan, su, g, vals[:3], vals[3:], line_min, sigma, cut,
+                                          pix if need else None)
+            alpha_t.index_copy_(0, plan.tiles, sil)
+            return kept
 
         kept = threads._map_chunks(chunk, su.bins.plans, line.device)  # each chunk writes its own tiles
         if need:  # one list of pairs, in chunk order (the backward's sums then follow no thread count)
