@@ -49,23 +49,30 @@ Algorithm
    its tiles for every face listed there (in tile-local coordinates); the rest is
    elementwise. :func:`rasterize` then keeps the ``K`` first candidates with
    ``torch.topk`` on an int64 key (see above) and computes their exact distances,
-   barycentrics and depths; :func:`rasterize_silhouette` instead multiplies the soft
-   silhouette's factors over every face within the blur radius, keeping one value per
-   pixel. Either way the cost grows with the pixels times the faces listed in their
-   tiles, not with ``H * W * F``.
+   barycentrics and depths. A candidate has every line distance at least ``-r``, and at
+   64 px only about a fifth of the listed pairs do, so with ``K = 1`` only the line
+   distances are evaluated for every pair: the keys of the pairs that pass are computed
+   pair by pair, ``scatter_reduce`` keeps each pixel's smallest, and the kept face is
+   evaluated at its pixel. :func:`rasterize_silhouette` likewise computes the distances
+   of the pairs that pass alone and multiplies the soft silhouette's factors per pixel
+   (``scatter_reduce``), keeping one value per pixel;
+   :func:`~cmr_cli.render.silhouette.rasterize_silhouette_front` gives it and the
+   ``K = 1`` front fragment from one evaluation. Either way the cost grows with the
+   pixels times the faces listed in their tiles, not with ``H * W * F``.
 4. *Backward* (analytic, in the same chunks): the gradient of a value with respect to
    its face's affine coefficients is ``dvalue * [x, y, 1]``, summed per face with one
    flat ``index_add_`` per chunk; autograd carries it from the tables to the vertices.
-   The fused silhouette keeps, per (pixel, candidate), ``1 - q`` and which edge is
-   nearest (two bools), and recomputes the line distances and positions along the edges
-   from the candidates' coefficients rather than storing them.
+   The fused silhouette keeps, for each pair that passed, its nearest edge, pixel, pixel
+   centre and three weights, so that its backward pass is one gather and one
+   ``index_add_`` over the pairs of every chunk, in chunk order, recomputing nothing.
 
 Face selection is not differentiable; ``bary``, ``zbuf`` and ``dists`` of the kept
 faces are, with respect to the vertices. Each call synchronises with the device three
 times, to size buffers: for the number of (face, tile row) and of (tile, face) pairs and
 for the per-tile counts (one small transfer each); the chunk plan made from those counts
-goes back as one small list. Nothing else crosses between host and device, and there are
-no per-pixel loops.
+goes back as one small list. The ``K = 1`` rasteriser and the fused silhouette add one
+per chunk (``nonzero`` sizes the list of pairs that pass). Nothing else crosses between
+host and device, and there are no per-pixel loops.
 
 Modules
 -------

@@ -96,9 +96,10 @@ class _SoftSilhouette(torch.autograd.Function):
     """The soft silhouette over every face within the blur radius, fused with selection:
     the faces with ``d <= r ** 2`` each leave a pixel empty with probability
     ``q = sigmoid(d / sigma)``, and ``alpha = 1 - prod q``. The forward pass keeps
-    :class:`_Kept` (the candidates' coefficients, ``1 - q`` with the sign of ``-d``, the
-    nearest edge); the backward pass recomputes the line distances and positions along the
-    edges from the coefficients."""
+    :class:`_Kept` (for each pair that can weigh: its nearest edge, pixel and weights);
+    the backward pass is one gather of the incoming gradient at those pixels and one
+    ``index_add_``. With ``front`` it also returns the ``K = 1`` fragments of
+    :func:`~cmr_cli.render.raster._front_slot`, from the same evaluation."""
 
     @staticmethod
     def forward(ctx, line, along, half, tables: FaceTables, g: _Grid, sigma: float, front: bool):
