@@ -170,19 +170,28 @@ class _Setup(NamedTuple):
 
 
 def _setup(t: FaceTables, g: _Grid) -> _Setup:
-    pad_line = _padded(t.line, 0.0)
-    pad_line[-1, :, 2] = -_FAR
-    rows = torch.cat([_padded(t.bevel, 0.0), pad_line, _padded(t.along, 0.0),
-                      _padded(t.depth, 0.0)[:, None]], dim=1)
+    n = g.B * g.F
+    # Face by face (channel, coefficient), written in place: one buffer instead of a padded
+    # copy of every table and their concatenation.
+    rows = t.line.new_zeros(n + 1, 10, 3)
+    rows[:n, 0:3] = t.bevel.reshape(n, 3, 3)
+    rows[:n, 3:6] = t.line.detach().reshape(n, 3, 3)
+    rows[:n, 6:9] = t.along.detach().reshape(n, 3, 3)
+    rows[:n, 9] = t.depth.detach().reshape(n, 3)
+    rows[n, 3:6, 2] = -_FAR  # the padding face: every pixel is far outside it
     coef = rows.transpose(0, 1).contiguous()
-    zc = _padded(t.corner_depth, 0.0)
-    sizes = torch.cat([_padded(t.half, 0.0), _padded(t.height, 1.0),
-                       zc.amin(1, keepdim=True), zc.amax(1, keepdim=True)], dim=1).t().contiguous()
+    zc = t.corner_depth.detach().reshape(n, 3)
+    sizes = t.line.new_zeros(8, n + 1)
+    sizes[0:3, :n] = t.half.detach().reshape(n, 3).t()
+    sizes[3:6] = 1.0
+    sizes[3:6, :n] = t.height.detach().reshape(n, 3).t()
+    sizes[6, :n] = zc.amin(1)
+    sizes[7, :n] = zc.amax(1)
     p = torch.arange(g.T * g.T, device=coef.device).to(coef.dtype)
     local = torch.stack([p.remainder(g.T) * (2.0 / g.W), (p // g.T) * (2.0 / g.H),
                          torch.ones_like(p)])
-    return _Setup(_bin_faces(t, g), coef, sizes, local, rows.view(rows.shape[0], 30),
-                  torch.cat([rows[:, :3], rows[:, 9:]], dim=1).view(rows.shape[0], 12))
+    return _Setup(_bin_faces(t, g), coef, sizes, local, rows.view(n + 1, 30),
+                  torch.cat([rows[:, :3], rows[:, 9:]], dim=1).view(n + 1, 12))
 
 
 def _affine_lhs(su: _Setup, plan: _Plan, channels: slice | list) -> Tensor:
@@ -228,6 +237,26 @@ def _chunk_pixels(plan: _Plan, su: _Setup, g: _Grid) -> _Pixels:
     col = t % g.tx * T + p % T
     flat = (t // per_image * (g.ty * T) + row) * (g.tx * T) + col
     return _Pixels(flat.view(-1), (plan.x0 + su.local[0]).view(-1), (plan.y0 + su.local[1]).view(-1))
+
+
+class _Pairs(NamedTuple):
+    """The (pixel, candidate) pairs of one chunk that can lie within ``r`` of their face:
+    ``flat`` index into ``(C, M, T * T)``, the candidate's ``cm = c * M + m`` and the
+    pixel's ``at = c * T * T + p`` within the chunk, each ``(n,)``."""
+
+    flat: Tensor
+    cm: Tensor
+    at: Tensor
+
+
+def _passing_pairs(line_min: Tensor, g: _Grid) -> _Pairs:
+    """The pairs whose every line distance (``line_min (C, M, T * T)``, the smallest) is
+    at least ``-r`` (a little less, against rounding): every candidate, every pair within
+    ``r`` of its face, and about a fifth of a chunk's pairs at 64 px."""
+    C, M, P = line_min.shape
+    flat = (line_min >= -(g.r * (1 + 1e-3))).view(-1).nonzero().squeeze(1)
+    cm = flat // P
+    return _Pairs(flat, cm, cm // M * P + flat % P)
 
 
 def _untile(t: Tensor, g: _Grid) -> Tensor:

@@ -92,10 +92,10 @@ import torch
 from torch import Tensor
 
 from . import threads
-from .bins import (_affine, _affine_lhs, _chunk_pixels, _image_grad, _padded, _Pixels, _Plan, _setup,
-                   _Setup, _tile_index, _tile_view, _untile)
+from .bins import (_affine, _affine_lhs, _chunk_pixels, _image_grad, _padded, _Pairs, _passing_pairs, _Pixels,
+                   _Plan, _setup, _Setup, _tile_index, _tile_view, _untile)
 from .settings import FaceTables, Fragments, RasterSettings, _check, _grid, _Grid
-from .tables import _INDEX_BITS, _INVALID, _order_key, _segments, face_tables
+from .tables import _INDEX_BITS, _INVALID, _nearest3, _order_key, _segments, face_tables
 
 __all__ = ["rasterize"]
 
@@ -152,22 +152,21 @@ def _slots(su: _Setup, plan: _Plan, vals: Tensor, g: _Grid, bufs: list, need_gra
 
 
 def _front_slot(su: _Setup, plan: _Plan, g: _Grid, bufs: list, need_grad: bool, line_min: Tensor,
-                pix: _Pixels | None = None) -> _Chunk | None:
+                pix: _Pixels | None = None, pairs: _Pairs | None = None) -> _Chunk | None:
     """:func:`_slots` for ``K = 1``, from the pairs that can be candidates alone.
 
     A candidate's region distance is at least ``-r``, so its every line distance is too:
     the keys are computed only for the pairs with ``line_min (C, M, T * T) >= -r`` (about
     a fifth at 64 px; their bevels and depth evaluated pair by pair) and each pixel keeps
     the smallest (``scatter_reduce``; keys are unique). The kept face's line distances,
-    positions along the edges and depth are then evaluated at its pixel. ``pix``: the
-    chunk's :func:`~cmr_cli.render.bins._chunk_pixels`, where the caller has them.
+    positions along the edges and depth are then evaluated at its pixel. ``pix`` and
+    ``pairs``: the chunk's :func:`~cmr_cli.render.bins._chunk_pixels` and
+    :func:`~cmr_cli.render.bins._passing_pairs`, where the caller has them.
     """
     C, M = plan.cand.shape
     P = g.T * g.T
     pix = _chunk_pixels(plan, su, g) if pix is None else pix
-    pair = (line_min >= -(g.r * (1 + 1e-3))).view(-1).nonzero().squeeze(1)  # flat (C, M, P)
-    cm, p = pair // P, pair % P
-    at = cm // M * P + p  # the pair's pixel in the chunk
+    pair, cm, at = _passing_pairs(line_min, g) if pairs is None else pairs
     x, y = pix.x.index_select(0, at), pix.y.index_select(0, at)
     bz = su.bevel_depth.index_select(0, plan.cand.view(-1).index_select(0, cm)).view(-1, 4, 3)
     bz = torch.addcmul(torch.addcmul(bz[..., 2], bz[..., 0], x[:, None]), bz[..., 1], y[:, None])  # (n, 4)
@@ -198,7 +197,12 @@ def _write_slots(su: _Setup, plan: _Plan, g: _Grid, bufs: list, need_grad: bool,
     K, F = g.K, g.F
     sz = su.sizes.index_select(1, f.flatten()).view(8, C, kk, P)
     l, c, zp = got[0:3], got[3:6], got[6]
-    dk, s, ex, onehot = _segments(l, c, sz[0:3])
+    if need_grad:
+        dk, s, ex, onehot = _segments(l, c, sz[0:3])
+    else:  # the same distances, without the nearest edge's one-hot
+        ex = c.abs().sub_(sz[0:3]).clamp_min_(0)
+        dmin = _nearest3(torch.addcmul(ex * ex, l, l))[0]
+        dk = dmin * torch.copysign(torch.ones_like(dmin), -l.amin(0))
     zk = torch.minimum(torch.maximum(zp, sz[6]), sz[7])
     outs = [torch.where(hit, f - (plan.tiles // (g.ty * g.tx) * F)[:, None, None], -1),
             torch.where(hit, zk, -1.0), torch.where(hit, dk, -1.0),

@@ -12,7 +12,8 @@ import torch
 from torch import Tensor
 
 from . import threads
-from .bins import _affine, _affine_lhs, _chunk_pixels, _image_grad, _Pixels, _Plan, _setup, _untile
+from .bins import (_affine, _affine_lhs, _chunk_pixels, _image_grad, _Pairs, _passing_pairs, _Pixels, _Plan,
+                   _setup, _untile)
 from .raster import _fragment_buffers, _front_slot
 from .settings import FaceTables, Fragments, RasterSettings, _check, _grid, _Grid
 from .tables import _nearest3, face_tables
@@ -53,25 +54,23 @@ class _Kept(NamedTuple):
     w: Tensor
 
 
-def _chunk_silhouette(plan: _Plan, su, g: _Grid, l: Tensor, c: Tensor, line_min: Tensor, sigma: float,
-                      cut: float, pix: _Pixels | None) -> tuple[Tensor, _Kept | None]:
+def _chunk_silhouette(plan: _Plan, su, g: _Grid, l: Tensor, c: Tensor, line_min: Tensor, pairs: _Pairs,
+                      sigma: float, cut: float, pix: _Pixels | None) -> tuple[Tensor, _Kept | None]:
     """One chunk's silhouette ``(C, T * T)`` and, given the chunk's pixels ``pix``
     (:func:`~cmr_cli.render.bins._chunk_pixels`; None: no backward pass), its
     :class:`_Kept`.
 
     From the candidates' line distances ``l`` and positions along the edges ``c`` (each
-    ``(3, C, M, T * T)``) and ``line_min = l.amin(0)``: only the pairs whose every line
-    distance is at least ``-r`` (a little less, against rounding) can lie within ``r`` of
-    the face, about a fifth of them at 64 px, so the distances, the fill probabilities and
-    the product over each pixel's faces are computed on those pairs alone (and the
-    backward pass keeps them all: those that do not weigh carry zeros).
+    ``(3, C, M, T * T)``) and ``line_min = l.amin(0)``: only ``pairs``
+    (:func:`~cmr_cli.render.bins._passing_pairs`) can lie within ``r`` of their face, so
+    the distances, the fill probabilities and the product over each pixel's faces are
+    computed on those pairs alone (and the backward pass keeps them all: those that do
+    not weigh carry zeros).
     """
     C, M = plan.cand.shape
     P = g.T * g.T
-    pair = (line_min >= -(g.r * (1 + 1e-3))).view(-1).nonzero().squeeze(1)  # flat (C, M, P)
+    pair, cm, at = pairs
     n = pair.numel()
-    cm = pair // P
-    at = cm // M * P + pair % P  # the pair's pixel in the chunk
     face = plan.cand.view(-1).index_select(0, cm)
     l_s = l.reshape(3, -1).index_select(1, pair)  # (3, n)
     c_s = c.reshape(3, -1).index_select(1, pair)
@@ -114,9 +113,10 @@ class _SoftSilhouette(torch.autograd.Function):
             vals = _affine(su, _affine_lhs(su, plan, slice(3, 9)))  # line distances, positions along
             line_min = vals[:3].amin(0)
             pix = _chunk_pixels(plan, su, g) if need or front else None
+            pairs = _passing_pairs(line_min, g)
             if front:  # as rasterize(..., faces_per_pixel=1) keeps it, from the same pairs
-                _front_slot(su, plan, g1, frags, False, line_min, pix)
-            sil, kept = _chunk_silhouette(plan, su, g, vals[:3], vals[3:], line_min, sigma, cut,
+                _front_slot(su, plan, g1, frags, False, line_min, pix, pairs)
+            sil, kept = _chunk_silhouette(plan, su, g, vals[:3], vals[3:], line_min, pairs, sigma, cut,
                                           pix if need else None)
             alpha_t.index_copy_(0, plan.tiles, sil)
             return kept
