@@ -17,6 +17,7 @@ renders textured images fastest.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -148,14 +149,24 @@ class ShadingSettings:
 
 
 def _gather_faces(values: Tensor, face: Tensor) -> Tensor:
-    """Per-face data ``values (B, F, ...)`` at ``face (B, H, W)``: ``(B, H, W, ...)``, zeros
-    where ``face`` is ``-1``."""
+    """Per-face data ``values (B, F, ...)`` (or ``(F, ...)``, shared by the batch) at
+    ``face (B, H, W)``: ``(B, H, W, ...)``, zeros where ``face`` is ``-1``. One row gather
+    (``index_select``), much faster on a CPU than ``gather`` with an expanded index."""
     B, H, W = face.shape
-    values = torch.cat([values, values.new_zeros((B, 1) + values.shape[2:])], dim=1)
-    idx = torch.where(face >= 0, face, values.shape[1] - 1).reshape(B, H * W)
-    out = values.gather(1, idx.view(B, H * W, *([1] * (values.dim() - 2))).expand(
-        B, H * W, *values.shape[2:]))
-    return out.view(B, H, W, *values.shape[2:])
+    rest = values.shape[2:]
+    F_ = values.shape[1]
+    rows = torch.cat([values, values.new_zeros((B, 1) + rest)], dim=1).reshape(B * (F_ + 1), math.prod(rest))
+    idx = torch.where(face >= 0, face, F_) + (torch.arange(B, device=face.device) * (F_ + 1)).view(B, 1, 1)
+    return rows.index_select(0, idx.reshape(-1)).view(B, H, W, *rest)
+
+
+def _gather_shared(values: Tensor, face: Tensor) -> Tensor:
+    """:func:`_gather_faces` of per-face data ``values (F, ...)`` shared by the batch."""
+    B, H, W = face.shape
+    width = math.prod(values.shape[1:])
+    rows = torch.cat([values.reshape(values.shape[0], width), values.new_zeros(1, width)])
+    idx = torch.where(face >= 0, face, values.shape[0]).reshape(-1)
+    return rows.index_select(0, idx).view(B, H, W, *values.shape[1:])
 
 
 def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Tensor,
@@ -198,17 +209,19 @@ def render_textured(verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Ten
     covered = (face >= 0) & (frags.dists[..., 0] <= 0)
     bary = frags.bary[..., 0, :].clamp_min(0)
     bary = bary / bary.sum(-1, keepdim=True).clamp_min(1e-12)  # clipped to the face
-    uvs = _gather_faces(face_uvs.to(verts).expand(B, -1, -1, -1), face)  # (B, H, W, 3, 2)
-    uv = (bary[..., None] * uvs).sum(-2)
+    uvs = _gather_shared(face_uvs.to(verts), face)  # (B, H, W, 3, 2)
+    uv = torch.addcmul(torch.addcmul(bary[..., 0, None] * uvs[..., 0, :], bary[..., 1, None], uvs[..., 1, :]),
+                       bary[..., 2, None], uvs[..., 2, :])
     colour = sample_uv_texture(texture, uv.reshape(B, H * W, 2)).view(B, C, H, W)
+
+    def towards_camera(n):  # two-sided
+        return n * torch.where(n[..., 2:] > 0, -1.0, 1.0)
 
     if shading.mode == "lambert":
         n_corner = vertex_normals(verts, faces)[:, faces]  # (B, F, 3, 3)
-        normal = (bary[..., None] * _gather_faces(n_corner, face)).sum(-2)
-    else:
-        normal = _gather_faces(face_normals(verts, faces), face)
-    normal = F.normalize(normal, dim=-1)
-    normal = normal * torch.where(normal[..., 2:] > 0, -1.0, 1.0)  # two-sided: face the camera
+        normal = towards_camera(F.normalize((bary[..., None] * _gather_faces(n_corner, face)).sum(-2), dim=-1))
+    else:  # unit face normals, turned face by face
+        normal = _gather_faces(towards_camera(face_normals(verts, faces)), face)
     if shading.mode != "none":  # also where only the blur reaches: the outline's soft edge
         light = F.normalize(verts.new_tensor(shading.light_dir), dim=0)
         lit = shading.ambient + (1 - shading.ambient) * (normal * light).sum(-1).clamp_min(0)
