@@ -194,10 +194,24 @@ def _two_triangles():
     return v, torch.tensor([[0, 1, 2], [3, 4, 5]])
 
 
-def test_soft_silhouette_gradcheck():
+@pytest.fixture(params=["dense", "pairs"])
+def chunk_mode(request, monkeypatch):
+    """Every chunk evaluated densely, or from its lists of passing pairs (the rasteriser's
+    and the fused silhouette's ``_SPARSE_MAX``: 0 forces the one, 1 the other)."""
+    from cmr_cli.render import raster, silhouette
+
+    limit = 0.0 if request.param == "dense" else 1.0
+    monkeypatch.setattr(raster, "_SPARSE_MAX", limit)
+    monkeypatch.setattr(silhouette, "_SPARSE_MAX", limit)
+    return request.param
+
+
+def test_soft_silhouette_gradcheck(chunk_mode):
     v, f = _two_triangles()
     s = RasterSettings((9, 11), faces_per_pixel=4, sigma=2e-2)
     assert torch.autograd.gradcheck(lambda x: render_silhouette(x, f, s), (v.requires_grad_(),))
+    assert torch.autograd.gradcheck(lambda x: render_silhouette(x, f, RasterSettings((9, 11), sigma=2e-2)).sum(0),
+                                    (v,))
     assert torch.autograd.gradcheck(lambda x: soft_silhouette(rasterize(x, f, s), s.sigma),
                                     (v,))
 
@@ -395,7 +409,7 @@ def test_fused_silhouette_counts_faces_at_exactly_the_blur_radius(dtype):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("sigma", [1e-4, 1e-5])
-def test_silhouette_front_is_the_silhouette_and_the_first_fragment(dtype, sigma):
+def test_silhouette_front_is_the_silhouette_and_the_first_fragment(dtype, sigma, chunk_mode):
     """``rasterize_silhouette_front`` (one binning, one evaluation per chunk) gives exactly
     ``rasterize_silhouette``'s alpha, its gradient, and ``rasterize``'s first fragment at
     ``faces_per_pixel=1``; the fragments carry no gradient. The views leave empty tiles,
@@ -464,3 +478,46 @@ def test_objective_with_one_pass_equals_two_renders():
         assert torch.equal(one.terms[k], two.terms[k]), k
     assert torch.equal(one.tex_pred, two.tex_pred)
     assert torch.equal(gv1, gv2) and torch.equal(gt1, gt2) and gt1.abs().sum() > 0
+
+
+def test_dense_and_pair_list_chunks_agree(monkeypatch):
+    """A chunk is evaluated densely or from its list of passing pairs depending on how many
+    pass (``_SPARSE_MAX``); both give the same silhouette, gradients and front fragments
+    (float64: up to summation order), also mixed in one call (here 46-81% of a chunk's
+    pairs pass, so a limit of 0.6 mixes them)."""
+    from cmr_cli.render import raster, rasterize_silhouette_front, silhouette
+
+    v, f = bumpy_sphere()
+    pv = project(v, cameras(VIEWS, scale=0.6)).double()
+    f = torch.as_tensor(f)
+    s = RasterSettings(64, sigma=1e-3, chunk_size=1 << 12)
+    w = torch.rand(pv.shape[0], 64, 64, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    kinds = []
+    real = silhouette._chunk_silhouette
+
+    def spy(*a, **k):
+        kinds.append("pairs")
+        return real(*a, **k)
+
+    def run(limit):
+        monkeypatch.setattr(raster, "_SPARSE_MAX", limit)
+        monkeypatch.setattr(silhouette, "_SPARSE_MAX", limit)
+        x = pv.clone().requires_grad_(True)
+        r = rasterize_silhouette_front(x, f, s)
+        (r.alpha * w).sum().backward()
+        k1 = rasterize(pv, f, RasterSettings(64, faces_per_pixel=1, sigma=1e-3, chunk_size=1 << 12))
+        return r, x.grad, k1
+
+    monkeypatch.setattr(silhouette, "_chunk_silhouette", spy)
+    (dense, g_dense, k_dense), (pairs, g_pairs, k_pairs) = run(0.0), run(1.0)
+    n_pairs = len(kinds)
+    kinds.clear()
+    mixed, g_mixed, _ = run(0.6)
+    assert n_pairs > 4 and 0 < len(kinds) < n_pairs  # both kinds in one call
+    for got, grad, k1 in ((pairs, g_pairs, k_pairs), (mixed, g_mixed, None)):
+        torch.testing.assert_close(got.alpha, dense.alpha, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(grad, g_dense, rtol=1e-9, atol=1e-9)
+        assert torch.equal(got.front.pix_to_face, dense.front.pix_to_face)
+        for a, b in zip(got.front[1:], dense.front[1:]):
+            torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+    assert torch.equal(k_pairs.pix_to_face, pairs.front.pix_to_face) and torch.equal(k_dense.pix_to_face, dense.front.pix_to_face)

@@ -249,12 +249,18 @@ class _Pairs(NamedTuple):
     at: Tensor
 
 
-def _passing_pairs(line_min: Tensor, g: _Grid) -> _Pairs:
-    """The pairs whose every line distance (``line_min (C, M, T * T)``, the smallest) is
-    at least ``-r`` (a little less, against rounding): every candidate, every pair within
-    ``r`` of its face, and about a fifth of a chunk's pairs at 64 px."""
-    C, M, P = line_min.shape
-    flat = (line_min >= -(g.r * (1 + 1e-3))).view(-1).nonzero().squeeze(1)
+def _pass_bound(g: _Grid) -> float:
+    """The smallest line distance a pair may have and still lie within ``r`` of its face:
+    ``-r``, a little less against rounding."""
+    return -(g.r * (1 + 1e-3))
+
+
+def _passing_pairs(passing: Tensor, M: int) -> _Pairs:
+    """The pairs of ``passing (C, M, T * T)`` (bool, ``line_min >= _pass_bound``): every
+    candidate and every pair within ``r`` of its face, about a fifth of a chunk's pairs at
+    64 px and ``sigma`` 1e-5."""
+    P = passing.shape[-1]
+    flat = passing.view(-1).nonzero().squeeze(1)
     cm = flat // P
     return _Pairs(flat, cm, cm // M * P + flat % P)
 

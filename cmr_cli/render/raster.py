@@ -92,8 +92,8 @@ import torch
 from torch import Tensor
 
 from . import threads
-from .bins import (_affine, _affine_lhs, _chunk_pixels, _image_grad, _padded, _Pairs, _passing_pairs, _Pixels,
-                   _Plan, _setup, _Setup, _tile_index, _tile_view, _untile)
+from .bins import (_affine, _affine_lhs, _chunk_pixels, _image_grad, _padded, _Pairs, _pass_bound, _passing_pairs,
+                   _Pixels, _Plan, _setup, _Setup, _tile_index, _tile_view, _untile)
 from .settings import FaceTables, Fragments, RasterSettings, _check, _grid, _Grid
 from .tables import _INDEX_BITS, _INVALID, _nearest3, _order_key, _segments, face_tables
 
@@ -166,7 +166,7 @@ def _front_slot(su: _Setup, plan: _Plan, g: _Grid, bufs: list, need_grad: bool, 
     C, M = plan.cand.shape
     P = g.T * g.T
     pix = _chunk_pixels(plan, su, g) if pix is None else pix
-    pair, cm, at = _passing_pairs(line_min, g) if pairs is None else pairs
+    pair, cm, at = _passing_pairs(line_min >= _pass_bound(g), M) if pairs is None else pairs
     x, y = pix.x.index_select(0, at), pix.y.index_select(0, at)
     bz = su.bevel_depth.index_select(0, plan.cand.view(-1).index_select(0, cm)).view(-1, 4, 3)
     bz = torch.addcmul(torch.addcmul(bz[..., 2], bz[..., 0], x[:, None]), bz[..., 1], y[:, None])  # (n, 4)
@@ -185,6 +185,18 @@ def _front_slot(su: _Setup, plan: _Plan, g: _Grid, bufs: list, need_grad: bool, 
 
 
 _NO_KEY = (1 << 63) - 1  # above every key: a pixel without candidates
+
+
+_SPARSE_MAX = 0.2
+"""Above this share of passing pairs a chunk's ``K = 1`` slots (and its soft silhouette,
+:data:`cmr_cli.render.silhouette._SPARSE_MAX`) are computed densely, for every pair."""
+
+
+def _dense_channels(su: _Setup, plan: _Plan, vals: Tensor) -> Tensor:
+    """The ``(10, C, M, T * T)`` values :func:`_slots` reads, from ``vals (6, C, M, T * T)``
+    (line distances, positions along the edges) and the bevels and depth evaluated here."""
+    bz = _affine(su, _affine_lhs(su, plan, [0, 1, 2, 9]))
+    return torch.cat([bz[:3], vals, bz[3:]])
 
 
 def _write_slots(su: _Setup, plan: _Plan, g: _Grid, bufs: list, need_grad: bool, hit: Tensor, f: Tensor,
@@ -234,10 +246,16 @@ class _Rasterize(torch.autograd.Function):
         bufs = _fragment_buffers(g, line.dtype, line.device, su.bins.empty)
 
         def chunk(plan: _Plan) -> _Chunk:
-            if g.K == 1:  # the line distances of every pair, the rest of the candidates' alone
-                return _front_slot(su, plan, g, bufs, True, _affine(su, _affine_lhs(su, plan, slice(3, 6))).amin(0))
-            vals = _affine(su, _affine_lhs(su, plan, slice(0, 10)))  # (10, C, M, P)
-            return _slots(su, plan, vals, g, bufs, True)
+            if g.K > 1:
+                return _slots(su, plan, _affine(su, _affine_lhs(su, plan, slice(0, 10))), g, bufs, True)
+            # K = 1: the line distances of every pair, the rest of the candidates' alone unless
+            # too many pairs pass (as the fused silhouette decides, from the same values)
+            vals = _affine(su, _affine_lhs(su, plan, slice(3, 9)))
+            line_min = vals[:3].amin(0)
+            passing = line_min >= _pass_bound(g)
+            if int(passing.sum()) > _SPARSE_MAX * line_min.numel():
+                return _slots(su, plan, _dense_channels(su, plan, vals), g, bufs, True)
+            return _front_slot(su, plan, g, bufs, True, line_min, pairs=_passing_pairs(passing, line_min.shape[1]))
 
         saved = threads._map_chunks(chunk, su.bins.plans, line.device)  # each chunk writes its own tiles
         pix_to_face, zbuf, dists, bary = (_untile(buf, g) for buf in bufs)

@@ -12,11 +12,12 @@ import torch
 from torch import Tensor
 
 from . import threads
-from .bins import (_affine, _affine_lhs, _chunk_pixels, _image_grad, _Pairs, _passing_pairs, _Pixels, _Plan,
-                   _setup, _untile)
-from .raster import _fragment_buffers, _front_slot
+from .bins import (_affine, _affine_grad, _affine_lhs, _chunk_pixels, _image_grad, _Pairs, _pass_bound,
+                   _passing_pairs, _Pixels, _Plan, _setup, _tile_index, _tile_view, _untile)
+from .raster import _SPARSE_MAX as _RASTER_SPARSE_MAX, _dense_channels, _fragment_buffers, _front_slot, _slots
 from .settings import FaceTables, Fragments, RasterSettings, _check, _grid, _Grid
-from .tables import _nearest3, face_tables
+from .tables import _nearest3, _on_nearest, face_tables
+from .threads import _split
 
 __all__ = ["rasterize_silhouette", "rasterize_silhouette_front", "SilhouetteFront"]
 
@@ -36,6 +37,67 @@ def _fill_probability(dmin: Tensor, inside: Tensor, sigma: float, below_neg_r2: 
     neg_d = torch.copysign(dmin, inside)
     x = torch.nn.functional.threshold_(neg_d, below_neg_r2, -math.inf).mul_(1 / sigma)
     return torch.sigmoid(x)
+
+
+class _Dense(NamedTuple):
+    """What the backward pass keeps of a chunk evaluated densely (too many of its pairs
+    pass for the pair lists to pay): the plan, the candidates' coefficients
+    ``lhs (6, C, M, 3)`` (line distances, positions along the edges), half lengths
+    ``h (3, C, M, 1)``, ``signed_fill`` (``1 - q`` with the sign of ``-d``) and the
+    nearest edge as the two bools of :func:`~cmr_cli.render.tables._nearest3`; the
+    backward pass recomputes the distances from the coefficients."""
+
+    plan: _Plan
+    lhs: Tensor
+    h: Tensor
+    signed_fill: Tensor
+    first: Tensor
+    third: Tensor
+
+
+_SPARSE_MAX = _RASTER_SPARSE_MAX
+"""A chunk whose share of passing pairs is above this is evaluated densely: pair lists
+cost a few gathers per pair and a scattered add per pair and weight in the backward pass,
+which pays only where few pairs pass (the cpu preset's 64 px at ``sigma`` 1e-5: 10-22%;
+1e-4 at 64 px: about 27%, 128 px: 45%, 256 px: 65%)."""
+
+
+def _dense_silhouette(plan: _Plan, su, g: _Grid, lhs: Tensor, l: Tensor, c: Tensor, line_min: Tensor,
+                      sigma: float, cut: float, need: bool) -> tuple[Tensor, _Dense | None]:
+    """:func:`_chunk_silhouette` for a chunk where many pairs pass: every pair evaluated
+    (``c`` is used up); ``lhs`` the coefficients ``l`` and ``c`` came from."""
+    C, M = plan.cand.shape
+    h = su.sizes[:3].index_select(1, plan.cand.flatten()).view(3, C, M, 1)
+    ex = c.abs_().sub_(h).clamp_min_(0)
+    dmin, first, third = _nearest3(ex.mul_(ex).addcmul_(l, l))  # to the nearest edge
+    one_minus_q = _fill_probability(dmin, line_min, sigma, cut)
+    sil = 1 - torch.sub(1, one_minus_q).prod(1)
+    if not need:
+        return sil, None
+    return sil, _Dense(plan, lhs, h, one_minus_q.copysign_(line_min), first, third)
+
+
+def _dense_backward(k: _Dense, w_pix: Tensor, su, g: _Grid, acc: Tensor, n_edge: int) -> None:
+    """Add one densely evaluated chunk's gradient to ``acc`` (the layout of
+    :meth:`_SoftSilhouette.backward`); ``w_pix (B, ty, tx, T, T)`` the pixel weights."""
+    plan = k.plan
+    C, M = plan.cand.shape
+    P = g.T * g.T
+    vals = _affine(su, k.lhs)
+    l, c = vals[:3], vals[3:]
+    ex = c.abs().sub_(k.h).clamp_min_(0)
+    w = w_pix[_tile_index(plan.tiles, g)].view(C, 1, P) * k.signed_fill
+    e = _on_nearest(w, k.first, k.third)  # 2 d loss / d seg_k, (3, C, M, P)
+    wts = torch.empty((6, C, M, P), dtype=l.dtype, device=l.device)
+    torch.mul(l, e, out=wts[:3])  # d loss / d l_k = 2 l_k d loss / d seg_k
+    torch.mul(ex, e, out=wts[3:])  # d loss / d |c_k| = -d loss / d h_k
+    wh = wts[3:].sum(-1)
+    wts[3:].mul_(c.sign_())
+    grads = _affine_grad(wts, plan, su).view(3, 2, 3, C, M).transpose(0, 1)
+    vals = torch.cat([grads.reshape(6, 3, C, M), wh.neg_()[None]])  # (7, 3 edges, C, M)
+    idx = plan.cand[None] * 3 + torch.arange(3, device=plan.cand.device)[:, None, None]  # (3, C, M)
+    col7 = torch.arange(7, device=acc.device)[:, None, None, None] * n_edge
+    acc.index_add_(0, (idx[None] + col7).flatten(), vals.flatten())
 
 
 class _Kept(NamedTuple):
@@ -110,21 +172,31 @@ class _SoftSilhouette(torch.autograd.Function):
         cut = _below(-(g.r * g.r), line.dtype)  # -d > cut is d <= r ** 2
         alpha_t = line.new_zeros(g.tiles, g.T * g.T)  # tile-major
         def chunk(plan: _Plan):
-            vals = _affine(su, _affine_lhs(su, plan, slice(3, 9)))  # line distances, positions along
+            lhs = _affine_lhs(su, plan, slice(3, 9))
+            vals = _affine(su, lhs)  # line distances, positions along
             line_min = vals[:3].amin(0)
-            pix = _chunk_pixels(plan, su, g) if need or front else None
-            pairs = _passing_pairs(line_min, g)
-            if front:  # as rasterize(..., faces_per_pixel=1) keeps it, from the same pairs
-                _front_slot(su, plan, g1, frags, False, line_min, pix, pairs)
-            sil, kept = _chunk_silhouette(plan, su, g, vals[:3], vals[3:], line_min, pairs, sigma, cut,
-                                          pix if need else None)
+            passing = line_min >= _pass_bound(g)
+            if int(passing.sum()) > _SPARSE_MAX * line_min.numel():  # every pair, as rasterize does then
+                if front:
+                    _slots(su, plan, _dense_channels(su, plan, vals), g1, frags, False)
+                sil, kept = _dense_silhouette(plan, su, g, lhs, vals[:3], vals[3:], line_min, sigma, cut, need)
+            else:
+                pairs = _passing_pairs(passing, line_min.shape[1])
+                pix = _chunk_pixels(plan, su, g) if need or front else None
+                if front:  # as rasterize(..., faces_per_pixel=1) keeps it, from the same pairs
+                    _front_slot(su, plan, g1, frags, False, line_min, pix, pairs)
+                sil, kept = _chunk_silhouette(plan, su, g, vals[:3], vals[3:], line_min, pairs, sigma, cut,
+                                              pix if need else None)
             alpha_t.index_copy_(0, plan.tiles, sil)
             return kept
 
         kept = threads._map_chunks(chunk, su.bins.plans, line.device)  # each chunk writes its own tiles
-        if need:  # one list of pairs, in chunk order (the backward's sums then follow no thread count)
-            kept = _Kept(*(torch.cat(parts, dim=-1) for parts in zip(*kept))) if kept else None
-        ctx.g, ctx.sigma, ctx.kept = g, sigma, kept
+        dense = [k for k in kept if isinstance(k, _Dense)]
+        pairs = [k for k in kept if isinstance(k, _Kept)]
+        # One list of pairs, in chunk order (the backward's sums then follow no thread count).
+        ctx.kept = _Kept(*(torch.cat(parts, dim=-1) for parts in zip(*pairs))) if pairs else None
+        ctx.dense, ctx.su = dense, su
+        ctx.g, ctx.sigma = g, sigma
         alpha = _untile(alpha_t.view(g.tiles, g.T, g.T), g)
         ctx.save_for_backward(alpha)
         ctx.set_materialize_grads(False)
@@ -152,6 +224,16 @@ class _SoftSilhouette(torch.autograd.Function):
             vals = torch.stack([w[0] * x, w[0] * y, w[0], w[1] * x, w[1] * y, w[1], -w[2]])
             col7 = torch.arange(7, device=alpha.device)[:, None] * n_edge
             acc.index_add_(0, (k.edge[None] + col7).flatten(), vals.flatten())
+        if ctx.dense:
+            w_img = _tile_view(_image_grad(g_alpha, g) * (1 - alpha) * (2 / sigma), g)
+            n = _split(len(ctx.dense), alpha.device)
+            # One accumulator per thread of _map_chunks (item i runs on thread i % n), summed
+            # in a fixed order (so these sums depend on the thread count).
+            accs = [acc] + [alpha.new_zeros(7 * n_edge) for _ in range(n - 1)]
+            threads._map_chunks(lambda item: _dense_backward(item[1], w_img, ctx.su, g, accs[item[0] % n], n_edge),
+                                list(enumerate(ctx.dense)), alpha.device)
+            for other in accs[1:]:
+                acc += other
         acc = acc.view(7, sink + 1, 3)[:, :sink].permute(1, 2, 0)  # (B F, 3 edges, 7)
         shape = (g.B, g.F, 3)
         return (acc[..., :3].reshape(shape + (3,)), acc[..., 3:6].reshape(shape + (3,)),
