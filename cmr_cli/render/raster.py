@@ -50,12 +50,13 @@ Algorithm
    elementwise. :func:`rasterize` then keeps the ``K`` first candidates with
    ``torch.topk`` on an int64 key (see above) and computes their exact distances,
    barycentrics and depths. A candidate has every line distance at least ``-r``, and at
-   64 px only about a fifth of the listed pairs do, so with ``K = 1`` only the line
-   distances are evaluated for every pair: the keys of the pairs that pass are computed
-   pair by pair, ``scatter_reduce`` keeps each pixel's smallest, and the kept face is
-   evaluated at its pixel. :func:`rasterize_silhouette` likewise computes the distances
-   of the pairs that pass alone and multiplies the soft silhouette's factors per pixel
-   (``scatter_reduce``), keeping one value per pixel;
+   64 px with a thin blur band only 10-22% of the listed pairs do, so with ``K = 1`` the
+   line distances are evaluated for every pair and, in a chunk where at most a fifth
+   pass (``_SPARSE_MAX``; otherwise every pair as above), the keys of the pairs that pass
+   are computed pair by pair, ``scatter_reduce`` keeps each pixel's smallest and the kept
+   face is evaluated at its pixel. :func:`rasterize_silhouette` likewise computes the
+   distances of the pairs that pass alone (the same rule) and multiplies the soft
+   silhouette's factors per pixel (``scatter_reduce``), keeping one value per pixel;
    :func:`~cmr_cli.render.silhouette.rasterize_silhouette_front` gives it and the
    ``K = 1`` front fragment from one evaluation. Either way the cost grows with the
    pixels times the faces listed in their tiles, not with ``H * W * F``.
@@ -64,7 +65,9 @@ Algorithm
    flat ``index_add_`` per chunk; autograd carries it from the tables to the vertices.
    The fused silhouette keeps, for each pair that passed, its nearest edge, pixel, pixel
    centre and three weights, so that its backward pass is one gather and one
-   ``index_add_`` over the pairs of every chunk, in chunk order, recomputing nothing.
+   ``index_add_`` over the pairs of every such chunk, in chunk order, recomputing
+   nothing; a densely evaluated chunk keeps ``1 - q`` and which edge is nearest (two
+   bools) and recomputes the line distances and positions along the edges.
 
 Face selection is not differentiable; ``bary``, ``zbuf`` and ``dists`` of the kept
 faces are, with respect to the vertices. Each call synchronises with the device three

@@ -157,9 +157,10 @@ class _SoftSilhouette(torch.autograd.Function):
     """The soft silhouette over every face within the blur radius, fused with selection:
     the faces with ``d <= r ** 2`` each leave a pixel empty with probability
     ``q = sigmoid(d / sigma)``, and ``alpha = 1 - prod q``. The forward pass keeps
-    :class:`_Kept` (for each pair that can weigh: its nearest edge, pixel and weights);
-    the backward pass is one gather of the incoming gradient at those pixels and one
-    ``index_add_``. With ``front`` it also returns the ``K = 1`` fragments of
+    :class:`_Kept` (for each pair that can weigh: its nearest edge, pixel and weights)
+    or, for a chunk evaluated densely, :class:`_Dense`; the backward pass is one gather
+    of the incoming gradient at the kept pairs' pixels and one ``index_add_``, plus the
+    dense chunks' recomputation. With ``front`` it also returns the ``K = 1`` fragments of
     :func:`~cmr_cli.render.raster._front_slot`, from the same evaluation."""
 
     @staticmethod
@@ -248,8 +249,9 @@ def rasterize_silhouette(verts: Tensor, faces: Tensor,
     It matches ``soft_silhouette(rasterize(verts, faces, settings), settings.sigma)`` when
     ``faces_per_pixel`` covers every candidate, except for the bevelled corners' extra
     candidates (``dists > r ** 2``, weight below ``eps``), which it leaves out; it costs
-    less than either (no top-``K`` selection, one value kept per pixel, the backward pass
-    recomputes the distances).
+    less than either (no top-``K`` selection, one value kept per pixel; where few pairs
+    can lie within the blur radius, only those are evaluated and kept for the backward
+    pass, see :mod:`cmr_cli.render.raster`).
 
     Args:
         verts: ``(B, V, 3)`` projected vertices ``[x, y, depth]`` in NDC.

@@ -69,8 +69,9 @@ def _map_chunks(fn, items: list, device: torch.device) -> list:
     A chunk's work is dozens of small ops that OpenMP barely spreads over two cores; whole
     chunks per thread use them fully (benchmarks/README.md has the gain). Item ``i`` goes to thread ``i % n`` (the chunks come longest lists first and
     hold similar amounts of work), every op of a chunk runs on one thread, so results do
-    not depend on timing or on ``n`` as long as sums over items are made afterwards in
-    item order (the rasterisers do), not per thread. ``fn`` must write only to its own
+    not depend on timing, and not on ``n`` where sums over items are made afterwards in
+    item order (the fused silhouette's pair lists) rather than per thread (its dense
+    chunks' backward pass: a bit-exact rerun needs the same thread count). ``fn`` must write only to its own
     items' outputs. One thread, CUDA, a single item, or inference mode: a plain
     loop.
     """
