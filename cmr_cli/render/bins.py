@@ -257,7 +257,7 @@ def _pass_bound(g: _Grid) -> float:
 
 def _passing_pairs(passing: Tensor, M: int) -> _Pairs:
     """The pairs of ``passing (C, M, T * T)`` (bool, ``line_min >= _pass_bound``): every
-    candidate and every pair within ``r`` of its face, about a fifth of a chunk's pairs at
+    candidate and every pair within ``r`` of its face, 10-22% of a chunk's pairs at
     64 px and ``sigma`` 1e-5."""
     P = passing.shape[-1]
     flat = passing.view(-1).nonzero().squeeze(1)

@@ -51,7 +51,7 @@ Algorithm
    ``torch.topk`` on an int64 key (see above) and computes their exact distances,
    barycentrics and depths. A candidate has every line distance at least ``-r``, and at
    64 px with a thin blur band only 10-22% of the listed pairs do, so with ``K = 1`` the
-   line distances are evaluated for every pair and, in a chunk where at most a fifth
+   line distances are evaluated for every pair and, in a chunk where at most 30%
    pass (``_SPARSE_MAX``; otherwise every pair as above), the keys of the pairs that pass
    are computed pair by pair, ``scatter_reduce`` keeps each pixel's smallest and the kept
    face is evaluated at its pixel. :func:`rasterize_silhouette` likewise computes the
@@ -159,9 +159,9 @@ def _front_slot(su: _Setup, plan: _Plan, g: _Grid, bufs: list, need_grad: bool, 
     """:func:`_slots` for ``K = 1``, from the pairs that can be candidates alone.
 
     A candidate's region distance is at least ``-r``, so its every line distance is too:
-    the keys are computed only for the pairs with ``line_min (C, M, T * T) >= -r`` (about
-    a fifth at 64 px; their bevels and depth evaluated pair by pair) and each pixel keeps
-    the smallest (``scatter_reduce``; keys are unique). The kept face's line distances,
+    the keys are computed only for the pairs with ``line_min (C, M, T * T) >= -r``
+    (10-22% at 64 px with ``sigma`` 1e-5; their bevels and depth evaluated pair by pair)
+    and each pixel keeps the smallest (``scatter_reduce``; keys are unique). The kept face's line distances,
     positions along the edges and depth are then evaluated at its pixel. ``pix`` and
     ``pairs``: the chunk's :func:`~cmr_cli.render.bins._chunk_pixels` and
     :func:`~cmr_cli.render.bins._passing_pairs`, where the caller has them.
@@ -190,9 +190,12 @@ def _front_slot(su: _Setup, plan: _Plan, g: _Grid, bufs: list, need_grad: bool, 
 _NO_KEY = (1 << 63) - 1  # above every key: a pixel without candidates
 
 
-_SPARSE_MAX = 0.2
+_SPARSE_MAX = 0.3
 """Above this share of passing pairs a chunk's ``K = 1`` slots (and its soft silhouette,
-:data:`cmr_cli.render.silhouette._SPARSE_MAX`) are computed densely, for every pair."""
+:data:`cmr_cli.render.silhouette._SPARSE_MAX`) are computed densely, for every pair. On
+the cpu preset's renders (64 px, ``sigma`` 1e-5) the pair lists take the renderer and
+texture loss to 0.82 of the dense time at 0.3 (0.93 at 0.2); at ``sigma`` 1e-4, where
+26-29% of the pairs pass at 64 px, 1.04 of it (benchmarks/README.md, session 11)."""
 
 
 def _dense_channels(su: _Setup, plan: _Plan, vals: Tensor) -> Tensor:

@@ -59,7 +59,8 @@ _SPARSE_MAX = _RASTER_SPARSE_MAX
 """A chunk whose share of passing pairs is above this is evaluated densely: pair lists
 cost a few gathers per pair and a scattered add per pair and weight in the backward pass,
 which pays only where few pairs pass (the cpu preset's 64 px at ``sigma`` 1e-5: 10-22%;
-1e-4 at 64 px: about 27%, 128 px: 45%, 256 px: 65%)."""
+1e-4 at 64 px: 26-29%, 128 px: 45-48%, 256 px: 65-68%); the same limit as the
+rasteriser's :data:`cmr_cli.render.raster._SPARSE_MAX`."""
 
 
 def _dense_silhouette(plan: _Plan, su, g: _Grid, lhs: Tensor, l: Tensor, c: Tensor, line_min: Tensor,
