@@ -196,13 +196,12 @@ def _two_triangles():
 
 @pytest.fixture(params=["dense", "pairs"])
 def chunk_mode(request, monkeypatch):
-    """Every chunk evaluated densely, or from its lists of passing pairs (the rasteriser's
-    and the fused silhouette's ``_SPARSE_MAX``: 0 forces the one, 1 the other)."""
-    from cmr_cli.render import raster, silhouette
+    """Every chunk evaluated densely, or from its lists of passing pairs (``_SPARSE_MAX``,
+    which the rasteriser and the fused silhouette share: 0 forces the one, 1 the other)."""
+    from cmr_cli.render import raster
 
     limit = 0.0 if request.param == "dense" else 1.0
     monkeypatch.setattr(raster, "_SPARSE_MAX", limit)
-    monkeypatch.setattr(silhouette, "_SPARSE_MAX", limit)
     return request.param
 
 
@@ -501,7 +500,6 @@ def test_dense_and_pair_list_chunks_agree(monkeypatch):
 
     def run(limit):
         monkeypatch.setattr(raster, "_SPARSE_MAX", limit)
-        monkeypatch.setattr(silhouette, "_SPARSE_MAX", limit)
         x = pv.clone().requires_grad_(True)
         r = rasterize_silhouette_front(x, f, s)
         (r.alpha * w).sum().backward()
@@ -520,4 +518,5 @@ def test_dense_and_pair_list_chunks_agree(monkeypatch):
         assert torch.equal(got.front.pix_to_face, dense.front.pix_to_face)
         for a, b in zip(got.front[1:], dense.front[1:]):
             torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
-    assert torch.equal(k_pairs.pix_to_face, pairs.front.pix_to_face) and torch.equal(k_dense.pix_to_face, dense.front.pix_to_face)
+    assert torch.equal(k_pairs.pix_to_face, pairs.front.pix_to_face)
+    assert torch.equal(k_dense.pix_to_face, dense.front.pix_to_face)

@@ -95,8 +95,8 @@ import torch
 from torch import Tensor
 
 from . import threads
-from .bins import (_affine, _affine_lhs, _chunk_pixels, _image_grad, _padded, _Pairs, _pass_bound, _passing_pairs,
-                   _Pixels, _Plan, _setup, _Setup, _tile_index, _tile_view, _untile)
+from .bins import (_affine, _affine_lhs, _chunk_pixels, _image_grad, _padded, _Pairs, _pass_bound,
+                   _passing_pairs, _Pixels, _Plan, _setup, _Setup, _tile_index, _tile_view, _untile)
 from .settings import FaceTables, Fragments, RasterSettings, _check, _grid, _Grid
 from .tables import _INDEX_BITS, _INVALID, _nearest3, _order_key, _segments, face_tables
 
@@ -155,21 +155,22 @@ def _slots(su: _Setup, plan: _Plan, vals: Tensor, g: _Grid, bufs: list, need_gra
 
 
 def _front_slot(su: _Setup, plan: _Plan, g: _Grid, bufs: list, need_grad: bool, line_min: Tensor,
-                pix: _Pixels | None = None, pairs: _Pairs | None = None) -> _Chunk | None:
+                pairs: _Pairs, pix: _Pixels | None = None) -> _Chunk | None:
     """:func:`_slots` for ``K = 1``, from the pairs that can be candidates alone.
 
     A candidate's region distance is at least ``-r``, so its every line distance is too:
     the keys are computed only for the pairs with ``line_min (C, M, T * T) >= -r``
     (10-22% at 64 px with ``sigma`` 1e-5; their bevels and depth evaluated pair by pair)
-    and each pixel keeps the smallest (``scatter_reduce``; keys are unique). The kept face's line distances,
-    positions along the edges and depth are then evaluated at its pixel. ``pix`` and
-    ``pairs``: the chunk's :func:`~cmr_cli.render.bins._chunk_pixels` and
-    :func:`~cmr_cli.render.bins._passing_pairs`, where the caller has them.
+    and each pixel keeps the smallest (``scatter_reduce``; keys are unique). The kept
+    face's line distances, positions along the edges and depth are then evaluated at its
+    pixel. ``pairs``: the
+    chunk's :func:`~cmr_cli.render.bins._passing_pairs`; ``pix``: its
+    :func:`~cmr_cli.render.bins._chunk_pixels`, where the caller has them.
     """
     C, M = plan.cand.shape
     P = g.T * g.T
     pix = _chunk_pixels(plan, su, g) if pix is None else pix
-    pair, cm, at = _passing_pairs(line_min >= _pass_bound(g), M) if pairs is None else pairs
+    pair, cm, at = pairs
     x, y = pix.x.index_select(0, at), pix.y.index_select(0, at)
     bz = su.bevel_depth.index_select(0, plan.cand.view(-1).index_select(0, cm)).view(-1, 4, 3)
     bz = torch.addcmul(torch.addcmul(bz[..., 2], bz[..., 0], x[:, None]), bz[..., 1], y[:, None])  # (n, 4)
@@ -191,18 +192,36 @@ _NO_KEY = (1 << 63) - 1  # above every key: a pixel without candidates
 
 
 _SPARSE_MAX = 0.3
-"""Above this share of passing pairs a chunk's ``K = 1`` slots (and its soft silhouette,
-:data:`cmr_cli.render.silhouette._SPARSE_MAX`) are computed densely, for every pair. On
+"""Above this share of passing pairs a chunk's ``K = 1`` slots and its fused soft
+silhouette (:func:`_few_pairs`) are computed densely, for every pair: pair lists cost a
+few gathers per pair and a scattered add per pair and weight in the backward pass, which
+pays only where few pairs pass (the cpu preset's 64 px at ``sigma`` 1e-5: 10-22%; 1e-4 at
+64 px: 26-29%, 128 px: 45-48%, 256 px: 65-68%). On
 the cpu preset's renders (64 px, ``sigma`` 1e-5) the pair lists take the renderer and
 texture loss to 0.82 of the dense time at 0.3 (0.93 at 0.2); at ``sigma`` 1e-4, where
 26-29% of the pairs pass at 64 px, 1.04 of it (benchmarks/README.md, session 11)."""
 
 
-def _dense_channels(su: _Setup, plan: _Plan, vals: Tensor) -> Tensor:
-    """The ``(10, C, M, T * T)`` values :func:`_slots` reads, from ``vals (6, C, M, T * T)``
-    (line distances, positions along the edges) and the bevels and depth evaluated here."""
+def _few_pairs(line_min: Tensor, g: _Grid) -> _Pairs | None:
+    """A chunk's passing pairs (:func:`~cmr_cli.render.bins._passing_pairs`) from its
+    ``line_min (C, M, T * T)`` where at most :data:`_SPARSE_MAX` of them pass; None where
+    more do and the chunk is evaluated densely."""
+    passing = line_min >= _pass_bound(g)
+    if int(passing.sum()) > _SPARSE_MAX * line_min.numel():
+        return None
+    return _passing_pairs(passing, line_min.shape[1])
+
+
+def _front(su: _Setup, plan: _Plan, g: _Grid, bufs: list, need_grad: bool, vals: Tensor, line_min: Tensor,
+           pairs: _Pairs | None, pix: _Pixels | None = None) -> _Chunk | None:
+    """The ``K = 1`` slots of one chunk from ``vals (6, C, M, T * T)`` (line distances,
+    positions along the edges) and ``line_min``: :func:`_front_slot` on ``pairs`` (from
+    :func:`_few_pairs`), or, where that is None, :func:`_slots` on every pair with the
+    bevels and depth evaluated here."""
+    if pairs is not None:
+        return _front_slot(su, plan, g, bufs, need_grad, line_min, pairs, pix)
     bz = _affine(su, _affine_lhs(su, plan, [0, 1, 2, 9]))
-    return torch.cat([bz[:3], vals, bz[3:]])
+    return _slots(su, plan, torch.cat([bz[:3], vals, bz[3:]]), g, bufs, need_grad)
 
 
 def _write_slots(su: _Setup, plan: _Plan, g: _Grid, bufs: list, need_grad: bool, hit: Tensor, f: Tensor,
@@ -258,10 +277,7 @@ class _Rasterize(torch.autograd.Function):
             # too many pairs pass (as the fused silhouette decides, from the same values)
             vals = _affine(su, _affine_lhs(su, plan, slice(3, 9)))
             line_min = vals[:3].amin(0)
-            passing = line_min >= _pass_bound(g)
-            if int(passing.sum()) > _SPARSE_MAX * line_min.numel():
-                return _slots(su, plan, _dense_channels(su, plan, vals), g, bufs, True)
-            return _front_slot(su, plan, g, bufs, True, line_min, pairs=_passing_pairs(passing, line_min.shape[1]))
+            return _front(su, plan, g, bufs, True, vals, line_min, _few_pairs(line_min, g))
 
         saved = threads._map_chunks(chunk, su.bins.plans, line.device)  # each chunk writes its own tiles
         pix_to_face, zbuf, dists, bary = (_untile(buf, g) for buf in bufs)

@@ -149,19 +149,17 @@ class ShadingSettings:
 
 
 def _gather_faces(values: Tensor, face: Tensor) -> Tensor:
-    """Per-face data ``values (B, F, ...)`` (or ``(F, ...)``, shared by the batch) at
-    ``face (B, H, W)``: ``(B, H, W, ...)``, zeros where ``face`` is ``-1``. One row gather
-    (``index_select``), much faster on a CPU than ``gather`` with an expanded index."""
-    B, H, W = face.shape
-    rest = values.shape[2:]
-    F_ = values.shape[1]
-    rows = torch.cat([values, values.new_zeros((B, 1) + rest)], dim=1).reshape(B * (F_ + 1), math.prod(rest))
-    idx = torch.where(face >= 0, face, F_) + (torch.arange(B, device=face.device) * (F_ + 1)).view(B, 1, 1)
-    return rows.index_select(0, idx.reshape(-1)).view(B, H, W, *rest)
+    """Per-face data ``values (B, F, ...)`` at ``face (B, H, W)``: ``(B, H, W, ...)``,
+    zeros where ``face`` is ``-1`` (:func:`_gather_shared` on the batch's faces as rows)."""
+    B, F_ = values.shape[:2]
+    flat = torch.where(face >= 0, face + (torch.arange(B, device=face.device) * F_).view(B, 1, 1), -1)
+    return _gather_shared(values.reshape(B * F_, *values.shape[2:]), flat)
 
 
 def _gather_shared(values: Tensor, face: Tensor) -> Tensor:
-    """:func:`_gather_faces` of per-face data ``values (F, ...)`` shared by the batch."""
+    """Per-face data ``values (F, ...)`` shared by the batch at ``face (B, H, W)``:
+    ``(B, H, W, ...)``, zeros where ``face`` is ``-1``. One row gather (``index_select``),
+    much faster on a CPU than ``gather`` with an expanded index."""
     B, H, W = face.shape
     width = math.prod(values.shape[1:])
     rows = torch.cat([values.reshape(values.shape[0], width), values.new_zeros(1, width)])

@@ -12,9 +12,9 @@ import torch
 from torch import Tensor
 
 from . import threads
-from .bins import (_affine, _affine_grad, _affine_lhs, _chunk_pixels, _image_grad, _Pairs, _pass_bound,
-                   _passing_pairs, _Pixels, _Plan, _setup, _tile_index, _tile_view, _untile)
-from .raster import _SPARSE_MAX as _RASTER_SPARSE_MAX, _dense_channels, _fragment_buffers, _front_slot, _slots
+from .bins import (_affine, _affine_grad, _affine_lhs, _chunk_pixels, _image_grad, _Pairs, _Pixels, _Plan, _setup,
+                   _tile_index, _tile_view, _untile)
+from .raster import _few_pairs, _fragment_buffers, _front
 from .settings import FaceTables, Fragments, RasterSettings, _check, _grid, _Grid
 from .tables import _nearest3, _on_nearest, face_tables
 from .threads import _split
@@ -41,9 +41,9 @@ def _fill_probability(dmin: Tensor, inside: Tensor, sigma: float, below_neg_r2: 
 
 class _Dense(NamedTuple):
     """What the backward pass keeps of a chunk evaluated densely (too many of its pairs
-    pass for the pair lists to pay): the plan, the candidates' coefficients
-    ``lhs (6, C, M, 3)`` (line distances, positions along the edges), half lengths
-    ``h (3, C, M, 1)``, ``signed_fill`` (``1 - q`` with the sign of ``-d``) and the
+    pass for the pair lists to pay, :data:`cmr_cli.render.raster._SPARSE_MAX`): the plan,
+    the candidates' coefficients ``lhs (6, C, M, 3)`` (line distances, positions along
+    the edges), half lengths ``h (3, C, M, 1)``, ``signed_fill`` (``1 - q`` with the sign of ``-d``) and the
     nearest edge as the two bools of :func:`~cmr_cli.render.tables._nearest3`; the
     backward pass recomputes the distances from the coefficients."""
 
@@ -53,14 +53,6 @@ class _Dense(NamedTuple):
     signed_fill: Tensor
     first: Tensor
     third: Tensor
-
-
-_SPARSE_MAX = _RASTER_SPARSE_MAX
-"""A chunk whose share of passing pairs is above this is evaluated densely: pair lists
-cost a few gathers per pair and a scattered add per pair and weight in the backward pass,
-which pays only where few pairs pass (the cpu preset's 64 px at ``sigma`` 1e-5: 10-22%;
-1e-4 at 64 px: 26-29%, 128 px: 45-48%, 256 px: 65-68%); the same limit as the
-rasteriser's :data:`cmr_cli.render.raster._SPARSE_MAX`."""
 
 
 def _dense_silhouette(plan: _Plan, su, g: _Grid, lhs: Tensor, l: Tensor, c: Tensor, line_min: Tensor,
@@ -130,7 +122,7 @@ def _chunk_silhouette(plan: _Plan, su, g: _Grid, l: Tensor, c: Tensor, line_min:
     computed on those pairs alone (and the backward pass keeps them all: those that do
     not weigh carry zeros).
     """
-    C, M = plan.cand.shape
+    C = plan.cand.shape[0]
     P = g.T * g.T
     pair, cm, at = pairs
     n = pair.numel()
@@ -177,16 +169,13 @@ class _SoftSilhouette(torch.autograd.Function):
             lhs = _affine_lhs(su, plan, slice(3, 9))
             vals = _affine(su, lhs)  # line distances, positions along
             line_min = vals[:3].amin(0)
-            passing = line_min >= _pass_bound(g)
-            if int(passing.sum()) > _SPARSE_MAX * line_min.numel():  # every pair, as rasterize does then
-                if front:
-                    _slots(su, plan, _dense_channels(su, plan, vals), g1, frags, False)
+            pairs = _few_pairs(line_min, g)  # None: every pair, as rasterize does then
+            pix = _chunk_pixels(plan, su, g) if pairs is not None and (need or front) else None
+            if front:  # as rasterize(..., faces_per_pixel=1) keeps it, from the same values
+                _front(su, plan, g1, frags, False, vals, line_min, pairs, pix)  # before vals is used up
+            if pairs is None:
                 sil, kept = _dense_silhouette(plan, su, g, lhs, vals[:3], vals[3:], line_min, sigma, cut, need)
             else:
-                pairs = _passing_pairs(passing, line_min.shape[1])
-                pix = _chunk_pixels(plan, su, g) if need or front else None
-                if front:  # as rasterize(..., faces_per_pixel=1) keeps it, from the same pairs
-                    _front_slot(su, plan, g1, frags, False, line_min, pix, pairs)
                 sil, kept = _chunk_silhouette(plan, su, g, vals[:3], vals[3:], line_min, pairs, sigma, cut,
                                               pix if need else None)
             alpha_t.index_copy_(0, plan.tiles, sil)
@@ -217,17 +206,17 @@ class _SoftSilhouette(torch.autograd.Function):
         sink = g.B * g.F
         n_edge = (sink + 1) * 3
         acc = alpha.new_zeros(7 * n_edge)  # per (face, edge): line and along triples, half length
+        # d alpha / d d_m = -(1 - alpha) (1 - q_m) / sigma with d_m = sign(d_m) seg_m and
+        # seg = l ** 2 + ex ** 2 of the nearest edge, so d loss / d l = 2 l w etc.
+        w_pix = _image_grad(g_alpha, g) * (1 - alpha) * (2 / sigma)  # (B, ty T, tx T)
         if k is not None and k.edge.numel():
-            # d alpha / d d_m = -(1 - alpha) (1 - q_m) / sigma with d_m = sign(d_m) seg_m and
-            # seg = l ** 2 + ex ** 2 of the nearest edge, so d loss / d l = 2 l w etc.
-            w_pix = (_image_grad(g_alpha, g) * (1 - alpha) * (2 / sigma)).reshape(-1)
-            w = w_pix[k.pixel] * k.w  # (3, n): line, along and half-length weights
+            w = w_pix.reshape(-1)[k.pixel] * k.w  # (3, n): line, along and half-length weights
             x, y = k.xy
             vals = torch.stack([w[0] * x, w[0] * y, w[0], w[1] * x, w[1] * y, w[1], -w[2]])
             col7 = torch.arange(7, device=alpha.device)[:, None] * n_edge
             acc.index_add_(0, (k.edge[None] + col7).flatten(), vals.flatten())
         if ctx.dense:
-            w_img = _tile_view(_image_grad(g_alpha, g) * (1 - alpha) * (2 / sigma), g)
+            w_img = _tile_view(w_pix, g)
             n = _split(len(ctx.dense), alpha.device)
             # One accumulator per thread of _map_chunks (item i runs on thread i % n), summed
             # in a fixed order (so these sums depend on the thread count).

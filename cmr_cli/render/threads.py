@@ -71,8 +71,8 @@ def _map_chunks(fn, items: list, device: torch.device) -> list:
     hold similar amounts of work), every op of a chunk runs on one thread, so results do
     not depend on timing, and not on ``n`` where sums over items are made afterwards in
     item order (the fused silhouette's pair lists) rather than per thread (its dense
-    chunks' backward pass: a bit-exact rerun needs the same thread count). ``fn`` must write only to its own
-    items' outputs. One thread, CUDA, a single item, or inference mode: a plain
+    chunks' backward pass: a bit-exact rerun needs the same thread count). ``fn`` must
+    write only to its own items' outputs. One thread, CUDA, a single item, or inference mode: a plain
     loop.
     """
     n = _split(len(items), device)
