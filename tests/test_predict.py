@@ -475,3 +475,16 @@ def test_views_line_up_with_the_crop_and_novel_views_fit_the_frame(assets, predi
     for f in frames:
         edge = np.concatenate([f[0], f[-1], f[:, 0], f[:, -1]])
         assert np.all(edge >= 250) and np.any(f < 200)  # the whole mesh in the frame, not cut
+
+
+def test_loading_a_model_stays_off_the_slow_import_paths(assets):
+    """The start-up budget of ``cmr predict``: building the network for a checkpoint (the
+    tiny quat-head one and the shipped anchors-head one) must not pull in sympy, which a
+    build on the ``meta`` device does through PyTorch's meta kernels (1-2.8 s)."""
+    shipped = Path(__file__).resolve().parents[1] / "models" / "synth-birds-cpu.pt"
+    code = ("import sys\nfrom cmr_cli.model.load import load_model\n"
+            f"for p in {[str(assets['ckpt']), str(shipped)]!r}:\n    load_model(p, 'cpu')\n"
+            "print('SYMPY' if 'sympy' in sys.modules else 'NO-SYMPY')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-500:]
+    assert r.stdout.strip().endswith("NO-SYMPY"), r.stdout[-300:]

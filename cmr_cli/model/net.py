@@ -375,8 +375,7 @@ class CMRNet(nn.Module):
         self.texture_predictor = TextureFlowPredictor(cfg) if cfg.texture else None
         self.mean_free = nn.Parameter(torch.from_numpy(np.asarray(mesh.verts[:mesh.num_free], np.float32)).clone())
         self.vert2kp_logits = nn.Parameter(torch.zeros(cfg.num_keypoints, mesh.num_verts))
-        # Not in the state dict: made on the CPU even when the module is built on the
-        # ``meta`` device (see :func:`cmr_cli.model.load.load_model`).
+        # Not in the state dict: made from the mesh.
         self.register_buffer("faces", torch.from_numpy(np.asarray(mesh.faces, np.int64)).clone(), persistent=False)
         self.register_buffer("face_uvs", torch.from_numpy(np.asarray(mesh.face_uvs, np.float32)).clone(),
                              persistent=False)
