@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -141,6 +142,39 @@ def test_other_keypoint_count_asks_for_category(tmp_path, capsys):
     write_annotations(tmp_path / "k12.mat", recs)
     assert main(["sfm", str(tmp_path / "k12.mat")]) == 1
     _one_error_line(capsys, "--category")
+
+
+def test_category_json_beside_the_file_is_used_and_said(tmp_path, capsys):
+    """``cmr synth`` writes ``category.json`` beside ``train.mat``: ``cmr sfm`` and
+    ``cmr init-meanshape`` take it (one line says so), and ``--category`` overrides it."""
+    col = make_toy_collection(60, seed=23)
+    recs = toy_to_annotations(col)
+    for r in recs:
+        r.parts = r.parts[:, :12]
+    write_annotations(tmp_path / "train.mat", recs)
+    cub = json.loads((Path(__file__).resolve().parents[1] / "cmr_cli" / "data" / "categories" / "cub.json").read_text())
+    names = cub["keypoints"][:12]
+    keep = lambda pairs: [p for p in pairs if p[0] in names and p[1] in names]  # noqa: E731
+    spec = {"name": "toy12", "keypoints": names, "flip_pairs": keep(cub.get("flip_pairs", [])),
+            "x_axis": keep(cub["x_axis"]), "y_axis": [["Back", "Beak"]]}
+    (tmp_path / "category.json").write_text(json.dumps(spec))
+    capsys.readouterr()
+    assert main(["sfm", str(tmp_path / "train.mat")]) == 0
+    out = capsys.readouterr().out
+    note = [line for line in out.splitlines() if line.startswith("category:")]
+    assert len(note) == 1 and "category.json" in note[0] and "--category overrides" in note[0], out
+    assert "category toy12" in out
+    assert read_sfm(tmp_path / "sfm_train.mat").S.shape == (3, 12)
+    assert main(["init-meanshape", str(tmp_path / "sfm_train.mat"), "--preview", str(tmp_path / "ms.png")]) == 0
+    assert "category.json" in capsys.readouterr().out and (tmp_path / "ms.png").is_file()
+    # --category overrides the file beside: cub has 15 keypoints, the file 12
+    assert main(["sfm", str(tmp_path / "train.mat"), "--category", "cub", "-o", str(tmp_path / "x.mat")]) == 1
+    _one_error_line(capsys, "15 keypoints", "--category")
+    assert not (tmp_path / "x.mat").exists()
+    assert main(["init-meanshape", str(tmp_path / "sfm_train.mat"), "--category", "cub",
+                 "-o", str(tmp_path / "y.npz"), "--preview", str(tmp_path / "y.png")]) == 1
+    _one_error_line(capsys, "S has 12", "--category")
+    assert not (tmp_path / "y.npz").exists() and not (tmp_path / "y.png").exists()
 
 
 def test_too_few_images(tmp_path, capsys):

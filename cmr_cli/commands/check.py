@@ -28,7 +28,8 @@ def register(app: typer.Typer) -> None:
         images: Path = typer.Option(..., "--images", help="Folder the images' rel_path is relative to."),
         category: str | None = typer.Option(
             None, "--category",
-            help="cub | aeroplane | car | SPEC.json (default: cub when the file has 15 keypoints)."),
+            help="cub | aeroplane | car | SPEC.json (default: the category.json beside the file, else "
+                 "cub when the file has 15 keypoints)."),
         skip_bad: bool = typer.Option(False, "--skip-bad",
                                       help="Check every image and report all the bad ones instead of "
                                            "stopping at the first (it does not ignore them: the exit status "
@@ -62,6 +63,12 @@ def run_check(annotations: Path, images: Path, category: str | None, skip_bad: b
 
     if not Path(images).is_dir():
         raise CmrError("no such images folder (--images)", images)
+    from ..data.category import beside_note, choose_category
+
+    choice = choose_category(category, annotations)
+    category = choice.category
+    if beside_note(choice):
+        console.print(beside_note(choice), highlight=False, soft_wrap=True)
     if err_console.is_terminal:
         with progress() as bar:
             task = bar.add_task("checking", total=None, info="")

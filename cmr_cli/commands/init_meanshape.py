@@ -20,6 +20,28 @@ def default_output(sfm_path: Path) -> Path:
     return sfm_path.with_name(name)
 
 
+def _keypoint_names(category: Optional[str], sfm_file: Path, k: int) -> list[str]:
+    """The preview's names for the ``k`` keypoints of S: ``--category``, else the
+    ``category.json`` beside the SfM file (said in one line), else ``cub`` for 15, else
+    numbers. A named category of another keypoint count is an error."""
+    from ..data.category import beside_note, category_for_keypoints, choose_category, load_category
+    from ..ui import console
+
+    choice = choose_category(category, sfm_file)
+    if choice.category is None:
+        try:
+            return list(category_for_keypoints(k).keypoints)
+        except CmrError:
+            return [str(i) for i in range(k)]
+    if beside_note(choice):
+        console.print(beside_note(choice), highlight=False, soft_wrap=True)
+    spec = load_category(choice.category)
+    if spec.num_keypoints != k:
+        raise CmrError(f"the category '{spec.name}' ({spec.source}) has {spec.num_keypoints} keypoints but "
+                       f"S has {k}: pick the matching --category", sfm_file)
+    return list(spec.keypoints)
+
+
 def init_meanshape_cmd(
     sfm_file: Path = typer.Argument(..., metavar="SFM.mat", help="SfM file holding the mean shape S (3 x K)."),
     output: Optional[Path] = typer.Option(None, "-o", "--output",
@@ -29,6 +51,10 @@ def init_meanshape_cmd(
     obj: Optional[Path] = typer.Option(None, "--obj", help="Also write the mesh as an OBJ file."),
     preview: Optional[Path] = typer.Option(None, "--preview", help="Draw the mesh and keypoints to this picture "
                                                                     "(.png, .jpg, .webp)."),
+    category: Optional[str] = typer.Option(None, "--category",
+                                           help="cub | aeroplane | car | SPEC.json, for the preview's keypoint "
+                                                "names (default: the category.json beside the SfM file, else cub "
+                                                "when S has 15 keypoints, else numbers)."),
 ):
     """Initial mean mesh: the icosphere's vertices moved along their rays onto the convex hull of the SfM keypoint shape.
 
@@ -56,6 +82,7 @@ def init_meanshape_cmd(
     sf = read_sfm(sfm_file)
     if sf.S is None:
         raise CmrError("has no mean shape 'S' (run `cmr sfm` on the training annotations first)", sfm_file)
+    names = _keypoint_names(category, sfm_file, sf.S.shape[1]) if preview is not None else None
     ms = init_meanshape(sf.S.T, subdivisions, sf.conv_tri)
     save_meanshape(out, ms)
     dt = time.perf_counter() - t0
@@ -74,14 +101,6 @@ def init_meanshape_cmd(
     if preview is not None:
         from ..sfm.preview import draw_mesh, gap_note, hull_gaps
 
-        names = None
-        K = ms.kp_shape.shape[0]
-        try:
-            from ..data.category import category_for_keypoints
-
-            names = category_for_keypoints(K).keypoints
-        except CmrError:
-            names = [str(k) for k in range(K)]
         gaps = hull_gaps(m.verts, ms.kp_shape, ms.hull_faces)
         img = draw_mesh(m.verts, m.faces, ms.kp_shape, names,
                         title=f"initial mean shape: icosphere level {subdivisions} on the keypoint hull "

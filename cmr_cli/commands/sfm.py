@@ -143,7 +143,8 @@ def sfm(
     output: Optional[Path] = typer.Option(None, "-o", "--output",
                                           help="SfM .mat file to write (default: sfm_<name>.mat beside the input)."),
     category: Optional[str] = typer.Option(None, "--category",
-                                           help="cub | aeroplane | car | SPEC.json (default: cub when the file has 15 keypoints)."),
+                                           help="cub | aeroplane | car | SPEC.json (default: the category.json beside the "
+                                                "file, else cub when the file has 15 keypoints)."),
     shape: Optional[Path] = typer.Option(None, "--shape",
                                          help="Fit only the cameras, against the mean shape S of this SfM file "
                                               "(e.g. the train split's)."),
@@ -182,7 +183,12 @@ def sfm(
         from ..export.images import check_image_path
 
         check_image_path(preview, "--preview")
-    anns, spec, kp, bbox, bad = _load(annotations, category, skip_bad)
+    from ..data.category import beside_note, choose_category
+
+    choice = choose_category(category, annotations)
+    if beside_note(choice):
+        console.print(beside_note(choice), highlight=False, soft_wrap=True)
+    anns, spec, kp, bbox, bad = _load(annotations, choice.category, skip_bad)
     if shape is not None:
         known = read_sfm(shape)
         if known.S is None:

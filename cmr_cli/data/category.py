@@ -20,6 +20,7 @@ import os
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -155,3 +156,42 @@ def category_for_keypoints(k: int, path: str | None = None) -> CategorySpec:
         return cub
     raise CmrError(f"the file has {k} keypoints per image, not CUB's 15; say which category it is "
                    f"with --category NAME|SPEC.json (built in: {', '.join(BUILTIN)})", path)
+
+
+CATEGORY_FILE = "category.json"
+"""The category spec's file name in a collection folder (``cmr synth`` writes it)."""
+
+
+class CategoryChoice(NamedTuple):
+    """What :func:`choose_category` picked.
+
+    Attributes:
+        category: a built-in name or a spec path, for :func:`load_category`; ``None`` when
+            neither the option nor a file beside the input gives one (the caller's default
+            applies: ``cub`` for 15 keypoints).
+        beside: the ``category.json`` found beside the input when that is what was used,
+            else ``None`` (say so in one line).
+    """
+
+    category: str | None
+    beside: Path | None
+
+
+def choose_category(option: str | None, near: str | os.PathLike) -> CategoryChoice:
+    """The category for a command reading the file ``near``: ``option`` (``--category``)
+    when given, else the ``category.json`` in the folder of ``near`` when there is one, as
+    ``cmr synth`` writes it and ``cmr train`` reads it from a collection folder."""
+    if option is not None:
+        return CategoryChoice(option, None)
+    cj = Path(near).parent / CATEGORY_FILE
+    if cj.is_file():
+        return CategoryChoice(str(cj), cj)
+    return CategoryChoice(None, None)
+
+
+def beside_note(choice: CategoryChoice) -> str | None:
+    """The one line a command prints when it took the category from the file beside its
+    input (``None`` otherwise)."""
+    if choice.beside is None:
+        return None
+    return f"category: {choice.beside} (beside the input; --category overrides)"

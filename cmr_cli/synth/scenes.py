@@ -241,8 +241,8 @@ Layout (the release's CUB layout, with the PASCAL3D+ {name} keypoints):
   gt/                   ground truth: true cameras, 3D keypoints, meshes (see gt/README.txt)
   preview.png           16 images with mask outlines and keypoints
 
-Use it as any collection: `cmr sfm train.mat --category {name}` (or the category.json here),
-`cmr init-meanshape`, `cmr train`.
+Use it as any collection: `cmr sfm train.mat` (it reads the category.json here; `--category`
+overrides), `cmr init-meanshape`, `cmr train`.
 """
 
 
