@@ -11,7 +11,7 @@ the sizes ``cmr predict`` exports. Prints the median over ``--runs`` of each sta
 - ``obj`` / ``ply``: writing those formats (the OBJ with its PNG);
 
 and the total of xatlas + bake + png + glb (what ``predict -o x.glb`` spends on export).
-Target (issue 6): well under 1 s at a 1024 atlas on 2 CPU cores.
+Target: well under 1 s at a 1024 atlas on 2 CPU cores.
 
     python benchmarks/bench_export.py [--size 1024] [--runs 5] [--level 3]
 """

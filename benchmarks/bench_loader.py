@@ -4,7 +4,7 @@ Generates its own collection (JPEGs of varied sizes with masks, keypoints and Sf
 in a temporary folder, builds the cache once (timed), then times full passes over the
 data in training mode (jitter + random mirror) and prints the median crops/s over the
 runs, for bare ``dataset[i]`` and through a ``DataLoader`` with ``collate_crops``.
-Target (issue 2): >= 500 crops/s at 128 px on 2 CPU cores.
+Target: >= 500 crops/s at 128 px on 2 CPU cores.
 
     python benchmarks/bench_loader.py [--n 300] [--crop 128] [--runs 5] [--no-cache-check]
 """

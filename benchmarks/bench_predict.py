@@ -1,6 +1,6 @@
 """``cmr predict`` speed: one image to a GLB (process start included) and batch throughput.
 
-Targets (issue 6), on 2 CPU cores: ``cmr predict x.jpg -o x.glb`` in at most 3 s wall,
+Targets, on 2 CPU cores: ``cmr predict x.jpg -o x.glb`` in at most 3 s wall,
 process start included; batch prediction at least 20 images/s, export excluded.
 
 Prints, as medians over ``--runs``:

@@ -1,5 +1,5 @@
-"""``cmr predict`` on a large folder (issue 7, "Load"): flat memory, and unreadable images
-skipped with a summary; and the start-up cost of one ``cmr predict`` (issue 6's 3 s).
+"""``cmr predict`` on a large folder: flat memory, and unreadable images
+skipped with a summary; and the start-up cost of one ``cmr predict`` (its 3 s target).
 
 Part 1 -- load. Builds a folder of N readable images (re-encoded, re-cropped and resized
 copies of ``examples/images`` or of a few ``cmr synth`` images: 64 to 1,600 px, JPEG, PNG,

@@ -16,7 +16,7 @@ Chamfer distance of the full model and the mean shape; the SfM camera's median r
 error. ``--json`` writes every row. Everything runs through the ``cmr`` command line in
 subprocesses, so a row is exactly what a user gets from the same commands. A seed whose
 run has an ``eval.json`` is not trained again; ``--rescore`` scores finished runs again
-with today's ``cmr evaluate`` (since session 9 it scores the mesh's hard silhouette, where
+with today's ``cmr evaluate`` (since 2026-12-17 it scores the mesh's hard silhouette, where
 it scored the soft one before; docs/learning.md, section 9).
 """
 

@@ -1,4 +1,4 @@
-"""Speed and memory of the renderer (issue 4), next to the dense reference and ResNet-18.
+"""Speed and memory of the renderer, next to the dense reference and ResNet-18.
 
 For B meshes (default 16) of the icosphere at 1280 and 5120 faces, seen by random
 weak-perspective cameras, at 64, 128 and 256 px, it times the forward pass and the

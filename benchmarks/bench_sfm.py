@@ -21,7 +21,7 @@ Tables:
    :func:`fit_cameras` against the train shape (`--shape`), each beside the *oracle*: the
    cameras fitted to the true template shape, the best any rigid-mean-shape method can do
    (the birds' shapes vary; a bird's posture is part of its true camera, see
-   :mod:`cmr_cli.synth.bird`), and a verdict on issue 3's targets: median rotation error at
+   :mod:`cmr_cli.synth.bird`), and a verdict on the SfM targets: median rotation error at
    most 5 degrees clean and under 8 with the corruption, mean shape within 3%, the right
    handedness.
 4. *init-meanshape*: seconds for the icosphere build (cold), the hull projection and the
@@ -127,7 +127,7 @@ def _verdict(name, clean, corrupt):
     ok = (clean.rot_median <= 5.0 and corrupt.rot_median < 8.0 and clean.shape_error <= 0.03
           and clean.handedness_ok and corrupt.handedness_ok)
     word = "meets" if ok else "[red]MISSES[/]"
-    return (f"{name}: {word} issue 3's targets (median rotation {clean.rot_median:.2f} <= 5 deg clean, "
+    return (f"{name}: {word} the SfM targets (median rotation {clean.rot_median:.2f} <= 5 deg clean, "
             f"{corrupt.rot_median:.2f} < 8 deg corrupted; shape {100 * clean.shape_error:.2f}% <= 3%; "
             f"handedness {'right' if clean.handedness_ok and corrupt.handedness_ok else 'WRONG'})")
 

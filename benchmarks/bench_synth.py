@@ -1,9 +1,9 @@
 """Time ``cmr synth``: by default 1,000 bird images (800 train + 200 test) at 256 px.
 
 Runs the real command (``python -m cmr_cli synth``) in a subprocess into a temporary
-folder and prints the wall time, images per second and whether it met the target of
-issue 2 (1,000 images at 256 px in under 2 minutes on 2 CPU cores; issue 14 asks the same
-of aeroplanes and cars). Timings are noisy when other work shares the CPU; run it on an idle
+folder and prints the wall time, images per second and whether it met the target
+(1,000 images at 256 px in under 2 minutes on 2 CPU cores, for birds, aeroplanes and
+cars alike). Timings are noisy when other work shares the CPU; run it on an idle
 machine for a figure to quote.
 
     python benchmarks/bench_synth.py [--category bird|aeroplane|car|all] [--n 1000] [--image-size 256]

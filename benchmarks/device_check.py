@@ -1,6 +1,6 @@
-"""One prepared device check (issue 17): correctness and speed of cmr on a CUDA machine.
+"""One prepared device check: correctness and speed of cmr on a CUDA machine.
 
-Over ~500 lines: it is one script by design (a GPU session runs it once and reads one
+Over ~500 lines: it is one script by design (a GPU machine runs it once and reads one
 table); each part is one function below, and the parts share only the helpers at the top.
 
     python benchmarks/device_check.py --out DIR                  # on a CUDA machine, < 8 min

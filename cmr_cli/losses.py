@@ -258,7 +258,7 @@ def _ssim_parts(x: Tensor, y: Tensor, win: Tensor, data_range: float) -> tuple[T
     The five local moments are blurred together, each direction one matrix product with a
     banded matrix (the valid part of the separable Gaussian filter): on a CPU several
     times faster, forward and backward, than depthwise convolutions at these sizes
-    (benchmarks/README.md, issue 18)."""
+    (benchmarks/README.md, training throughput)."""
     C, H, W = x.shape[1:]
     t = torch.cat([x, y, x * x, y * y, x * y], dim=1)  # (B, 5 C, H, W)
     t = _blur_matrix(H, win) @ (t @ _blur_matrix(W, win).t())

@@ -1,6 +1,6 @@
 """A short learning test of the camera heads: a few hundred steps of the camera term alone
 on a tiny synthetic collection, after which the predicted rotations of the training images
-are far better than chance (issue 15: the camera must learn at all).
+are far better than chance (the camera must learn at all).
 
 The loop is the camera part of training without the renderer (the other terms are off
 anyway), so the test takes seconds: the network, the anchors fitted to the SfM cameras,

@@ -1,4 +1,4 @@
-"""CUDA against the CPU (issue 17): the renderer, the losses, the model, the checkpoint
+"""CUDA against the CPU: the renderer, the losses, the model, the checkpoint
 codec, ``cmr evaluate`` and ``cmr predict`` give the same answers on both devices.
 
 Every test here is marked ``cuda`` (``pytest -m cuda``) and is skipped without a CUDA

@@ -1,4 +1,4 @@
-"""``benchmarks/device_check.py`` (issue 17): its CPU dry run end to end, and the helpers
+"""``benchmarks/device_check.py``: its CPU dry run end to end, and the helpers
 that turn ``cmr train``'s metrics into the table's figures, on known answers."""
 
 from __future__ import annotations

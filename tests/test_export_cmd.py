@@ -386,7 +386,7 @@ def test_prediction_json_names_the_npz(tmp_path, capsys):
     assert npz.is_file() and not (tmp_path / "c.glb").exists()
 
 
-# --------------------------------------------------------------------------- review fixes
+# --------------------------------------------------------------------------- edge cases
 
 def glb_accessor(doc, binary, name: str) -> np.ndarray:
     """The first primitive's ``name`` attribute (POSITION, TEXCOORD_0, ...) as float32 rows."""

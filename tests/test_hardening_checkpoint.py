@@ -1,4 +1,4 @@
-"""Untrusted checkpoints (issue 7): a pickle that would run code runs nothing; truncated,
+"""Untrusted checkpoints: a pickle that would run code runs nothing; truncated,
 bit-flipped, other-version and other-category files give one clear line.
 
 (The basic truncated / tampered / version cases are in ``test_checkpoint.py``; these add

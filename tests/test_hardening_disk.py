@@ -1,5 +1,5 @@
-"""A full disk or an unwritable folder while writing a checkpoint, a GLB or an SfM file
-(issue 7): the previous file stays byte-identical, no temporary file is left behind, and
+"""A full disk or an unwritable folder while writing a checkpoint, a GLB or an SfM file:
+the previous file stays byte-identical, no temporary file is left behind, and
 the error is one line naming the file (through the CLI: exit status 1).
 
 The full disk is real as far as the writers can tell: the temporary file that

@@ -1,4 +1,4 @@
-"""Ctrl-C (issue 7): SIGINT to a running ``cmr synth``, ``cmr sfm`` or ``cmr train`` (sent
+"""Ctrl-C: SIGINT to a running ``cmr synth``, ``cmr sfm`` or ``cmr train`` (sent
 to the whole process group, as a terminal does) ends it with the one line "interrupted",
 exit status 130, no traceback (not even from ``cmr synth``'s worker processes), no
 temporary file, and the outputs that existed before byte-identical.

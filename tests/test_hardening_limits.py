@@ -1,4 +1,4 @@
-"""Untrusted collections (issue 7): paths in annotation files never reach outside the images
+"""Untrusted collections: paths in annotation files never reach outside the images
 folder, image sizes are bounded before decoding (decompression bombs), and a huge .mat or
 JSON is refused before it is read into memory. (The path resolver itself is unit-tested
 in ``test_data_images.py``; these go through the readers the commands use.)

@@ -1,4 +1,4 @@
-"""``cmr predict`` on messy folders (issue 7): unreadable images are skipped and named once
+"""``cmr predict`` on messy folders: unreadable images are skipped and named once
 in the summary (exit status 1), Ctrl-C ends a folder run with one "interrupted" line,
 exit 130 and no partial file, and the batch runner keeps nothing of a finished batch (so
 memory does not grow with the number of images) -- on the tiny model of test_predict.py.

@@ -1,4 +1,4 @@
-"""Killed runs (issue 7): ``cmr train`` stopped by ``--max-minutes`` and SIGKILLed at seeded
+"""Killed runs: ``cmr train`` stopped by ``--max-minutes`` and SIGKILLed at seeded
 random moments, resumed with ``--resume`` each time, ends with exactly the weights, the
 optimiser state and the per-step losses of an uninterrupted run with the same seed.
 

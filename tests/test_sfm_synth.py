@@ -1,6 +1,6 @@
 """SfM on small `cmr synth` collections, scored against their ground truth (gt/<split>.npz).
 
-The targets are issue 3's, asserted absolutely: median camera rotation error at most 5
+The targets are asserted absolutely: median camera rotation error at most 5
 degrees, under 8 degrees with 20% of the visible keypoints dropped and 5% of the images
 given a grossly wrong keypoint, the mean shape within 3% of the true one, the right
 handedness on every seed. The true camera of an image is the camera of the category's
@@ -22,9 +22,9 @@ from cmr_cli.sfm import fit_cameras, run_sfm, score_sfm
 pytest.importorskip("cmr_cli.synth")
 
 CUB = load_category("cub")
-ROT_MEDIAN_DEG = 5.0          # issue 3: clean keypoints
-ROT_MEDIAN_CORRUPT_DEG = 8.0  # issue 3: 20% dropped + 5% gross outliers (strictly under)
-SHAPE_ERROR = 0.03            # issue 3: mean shape within 3% of the true one
+ROT_MEDIAN_DEG = 5.0          # clean keypoints
+ROT_MEDIAN_CORRUPT_DEG = 8.0  # 20% dropped + 5% gross outliers (strictly under)
+SHAPE_ERROR = 0.03            # mean shape within 3% of the true one
 
 
 def _load(out, split):

@@ -199,7 +199,7 @@ pays only where few pairs pass (the cpu preset's 64 px at ``sigma`` 1e-5: 10-22%
 64 px: 26-29%, 128 px: 45-48%, 256 px: 65-68%). On
 the cpu preset's renders (64 px, ``sigma`` 1e-5) the pair lists take the renderer and
 texture loss to 0.82 of the dense time at 0.3 (0.93 at 0.2); at ``sigma`` 1e-4, where
-26-29% of the pairs pass at 64 px, 1.04 of it (benchmarks/README.md, session 11)."""
+26-29% of the pairs pass at 64 px, 1.04 of it (benchmarks/README.md, training throughput; 2026-12-18)."""
 
 
 def _few_pairs(line_min: Tensor, g: _Grid) -> _Pairs | None:

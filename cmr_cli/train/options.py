@@ -29,7 +29,7 @@ texture terms see the *predicted* camera (``render_camera="pred"``), and its los
 are :data:`CPU_WEIGHTS`: the release's with the deformation and smoothness terms weaker
 (1 and 10 instead of 10 and 30). On birds, from scratch over the whole budget, that alone
 (without the outline chamfer below) gave
-mask IoU 0.767 against 0.749 (both scored the soft way, before session 9) and PCK@0.1 0.964 against 0.944, and a full model 5.5% better
+mask IoU 0.767 against 0.749 (both scored the soft way, as evaluation did before 2026-12-17) and PCK@0.1 0.964 against 0.944, and a full model 5.5% better
 than its mean shape in Chamfer distance (1% with the release's weights), at an absolute
 Chamfer 6% higher (docs/learning.md, sections 3 and 4). The outline chamfer
 ``mask_chamfer`` (weight 10) is off for the first half of the run and ramps in over the
@@ -194,7 +194,7 @@ class TrainOptions:
         d.setdefault("max_minutes", None)
         d.setdefault("camera_head", "quat")  # runs written before the camera heads existed
         d.setdefault("mask_chamfer_from", 0.0)  # runs written before the ramp existed
-        d.setdefault("sigma", 1e-4)  # every run stores it; the default of runs before session 10
+        d.setdefault("sigma", 1e-4)  # every run stores it; the default of runs from before 2026-12-17 (commit a3e2938)
         return TrainOptions(**{k: v for k, v in d.items() if k in names})
 
     def model_config(self, num_keypoints: int):

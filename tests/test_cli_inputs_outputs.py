@@ -1,6 +1,6 @@
-"""What a new user trips on (issue 16, items 1, 2, 4, 5, 6 and 7; items 3 and 8-12 are in
-test_ux_issue16.py): exit codes, badly framed inputs, outputs cmr wrote, output formats by
-extension, folder inputs, checkpoint errors.
+"""What a new user trips on at the command line's edges: exit codes, badly framed inputs,
+outputs cmr wrote, output formats by extension, folder inputs, checkpoint errors (help and
+messages are in test_cli_messages.py, a short run's outputs in test_train_run_outputs.py).
 
 Each test runs the command line (``cmr_cli.cli.main``) on the tiny model of test_predict.py
 and asserts the exit status, the one line said (naming the file or flag), and the files
@@ -54,7 +54,7 @@ def _one_error(capsys, *words) -> str:
     return err[0]
 
 
-# --------------------------------------------------------------------------- 1: check --skip-bad
+# --------------------------------------------------------------------------- check --skip-bad
 
 def test_check_skip_bad_reports_every_bad_image_and_exits_1(tmp_path, capsys):
     c = build_collection(tmp_path, n=5)
@@ -74,7 +74,7 @@ def test_check_skip_bad_reports_every_bad_image_and_exits_1(tmp_path, capsys):
     assert "report all the bad ones" in out and "exit status is still 1" in out
 
 
-# --------------------------------------------------------------------------- 2: framing
+# --------------------------------------------------------------------------- framing
 
 def test_a_wide_image_warns_once_and_still_predicts(tmp_path, model, capsys):
     wide = tmp_path / "wide.png"
@@ -146,7 +146,7 @@ def test_an_rgba_inputs_alpha_is_its_mask(tmp_path, model, capsys):
     assert a["crop"] == b["crop"]  # the same box as --mask with that alpha
 
 
-# --------------------------------------------------------------------------- 4: outputs cmr wrote
+# --------------------------------------------------------------------------- outputs cmr wrote
 
 def test_readme_order_in_one_folder_and_force(tmp_path, model, photo, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -186,7 +186,7 @@ def test_texture_transfer_force(tmp_path, model, photo, capsys, monkeypatch):
     assert main(["texture-transfer", str(photo), "b.jpg"] + m) == 0  # its own preview now: replaced
 
 
-# --------------------------------------------------------------------------- 5: formats by extension
+# --------------------------------------------------------------------------- formats by extension
 
 def test_previews_and_turntables_honour_their_extension(tmp_path, model, photo, capsys):
     m = ["--model", str(model), "--preview-size", "32"]
@@ -265,7 +265,7 @@ def test_save_image_writes_the_format_with_the_marker(tmp_path):
     assert not written_by_cmr(tmp_path / "junk.png")
 
 
-# --------------------------------------------------------------------------- 6: folder inputs
+# --------------------------------------------------------------------------- folder inputs
 
 def test_folder_input_leaves_out_pictures_cmr_wrote(tmp_path, model, photo, capsys):
     assert main(["predict", str(photo), "-o", str(tmp_path / "x.glb"), "--preview",
@@ -285,7 +285,7 @@ def test_examples_images_holds_only_photos():
     assert written_by_cmr(REPO / "examples" / "figures" / "bird-1-preview.png")
 
 
-# --------------------------------------------------------------------------- 7: checkpoint errors
+# --------------------------------------------------------------------------- checkpoint errors
 
 def test_checkpoint_errors_say_what_the_file_is(tmp_path, model, photo, capsys, monkeypatch):
     torch.save(torch.nn.Linear(2, 2), tmp_path / "random.pt")

@@ -1,4 +1,4 @@
-"""Review fixes of ``cmr predict`` / ``cmr texture-transfer`` / prediction files: checkpoints
+"""What ``cmr predict`` / ``cmr texture-transfer`` / prediction files refuse: checkpoints
 with NaN/inf weights, non-finite predictions, texture-transfer's argument checks before any
 work, malformed prediction files, and ``--category cub`` for a model whose category is
 named ``bird`` (tiny models and images built here)."""
@@ -42,7 +42,7 @@ def _save(net: CMRNet, path: Path, state: dict | None = None, category: str = "c
 
 @pytest.fixture(scope="module")
 def assets(tmp_path_factory):
-    d = tmp_path_factory.mktemp("review")
+    d = tmp_path_factory.mktemp("checks")
     net = _net()
     rng = np.random.default_rng(5)
     Image.fromarray(rng.integers(0, 256, (40, 60, 3), dtype=np.uint8)).save(d / "a.jpg", quality=95)
