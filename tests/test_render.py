@@ -520,3 +520,30 @@ def test_dense_and_pair_list_chunks_agree(monkeypatch):
             torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
     assert torch.equal(k_pairs.pix_to_face, pairs.front.pix_to_face)
     assert torch.equal(k_dense.pix_to_face, dense.front.pix_to_face)
+
+
+def test_renders_line_up_with_the_crop_at_any_render_size():
+    """The vis grid renders at its cell size with the crop's half-pixel shift (1 / S for an
+    S px crop): the silhouette's centroid lands where the release's keypoint convention
+    (``x_n = 2 x / S - 1``, ``x`` a pixel index) puts the projected centre, at every size;
+    shifting by 1 / size instead drifts by half a crop pixel minus half a render pixel."""
+    from cmr_cli.mesh import symmetric_icosphere
+    from cmr_cli.render import RasterRenderer, to_render_ndc
+
+    m = symmetric_icosphere(3)
+    v = torch.tensor(np.asarray(m.verts), dtype=torch.float32)[None] * 0.5
+    f = torch.tensor(np.asarray(m.faces), dtype=torch.int64)
+    cam = torch.tensor([[0.8, 0.05, -0.03, 1.0, 0.0, 0.0, 0.0]])
+    S, r = 32, RasterRenderer()
+
+    def centre(size, shift):
+        a = r.coverage(to_render_ndc(v, cam, shift), f, size)[0].numpy()
+        ys, xs = np.mgrid[:size, :size]
+        return np.array([(xs * a).sum(), (ys * a).sum()]) / a.sum()  # pixel indices of `size`
+
+    want = (np.array([0.05, -0.03]) + 1) * S / 2  # pixel indices of the S crop
+    for size in (64, 128, 256):
+        got = (centre(size, S) + 0.5) * S / size - 0.5  # back to S-crop pixel indices
+        assert np.abs(got - want).max() < 0.03, (size, got, want)
+        off = (centre(size, size) + 0.5) * S / size - 0.5
+        assert np.abs(off - want).min() > 0.5 * (1 - S / size) - 0.03

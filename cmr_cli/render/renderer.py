@@ -93,8 +93,18 @@ class Renderer:
     def silhouette(self, verts: Tensor, faces: Tensor, size: int) -> Tensor:  # pragma: no cover
         raise NotImplementedError
 
-    def coverage(self, verts: Tensor, faces: Tensor, size: int) -> Tensor:  # pragma: no cover
-        raise NotImplementedError
+    @torch.no_grad()
+    def coverage(self, verts: Tensor, faces: Tensor, size: int) -> Tensor:
+        """The mesh's own silhouette ``(B, size, size)``, 1 where a face covers the pixel
+        centre, as a ray cast or a hard rasteriser (the release's Neural Mesh Renderer in
+        its forward pass) sees it: no blur, so unlike the soft silhouette it does not spread
+        past the outline. The same for every renderer (it is geometry, not shading), so
+        what the evaluation scores does not depend on the renderer a model trained with."""
+        cache = self.__dict__.setdefault("_hard_settings", {})
+        s = cache.get(size)
+        if s is None:
+            s = cache[size] = RasterSettings(image_size=int(size), faces_per_pixel=1, blur_radius=0.0)
+        return hard_silhouette(rasterize(verts, faces, s))
 
     def textured(self, verts: Tensor, faces: Tensor, face_uvs: Tensor, texture: Tensor,
                  size: int, shading: str = "none", alpha: Tensor | None = None,
@@ -134,17 +144,6 @@ class RasterRenderer(Renderer):
         :meth:`silhouette` when it renders a texture at the mask's size)."""
         r = rasterize_silhouette_front(verts, faces, self.settings(size))
         return r.alpha, r.front
-
-    @torch.no_grad()
-    def coverage(self, verts, faces, size):
-        """The mesh's own silhouette, as a ray cast or a hard rasteriser (the release's
-        Neural Mesh Renderer in its forward pass) sees it: no blur, so unlike the soft
-        silhouette it does not spread past the outline."""
-        s = self._settings.get((size, "hard"))
-        if s is None:
-            s = self._settings[(size, "hard")] = RasterSettings(image_size=int(size), faces_per_pixel=1,
-                                                                sigma=self.sigma, blur_radius=0.0)
-        return hard_silhouette(rasterize(verts, faces, s))
 
     def textured(self, verts, faces, face_uvs, texture, size, shading="none", alpha=None, fragments=None):
         r = render_textured(verts, faces, face_uvs, texture, self.settings(size, 1),
