@@ -8,6 +8,11 @@ A :class:`SynthCategory` bundles a category's shape model (``shape`` with ``samp
 and scenes (``background(rng, h, w)``, ``decorate(...)`` for a perch or a shadow), and the
 texts of the collection's README files. :func:`get` looks one up by the name of its
 built-in category spec (``cub``, ``aeroplane``, ``car``; ``bird`` is an alias of ``cub``).
+
+The registry sits above what it registers: it imports the shape, paint, view and scene
+modules (lazily, so that naming a category loads only its own), and none of them imports
+it back; :mod:`.collection`, which writes a collection of a named category, is above it
+(``pyproject.toml``'s import contract checks the order).
 """
 
 from __future__ import annotations
@@ -51,14 +56,14 @@ class SynthCategory:
 def _bird() -> SynthCategory:
     from . import appearance as A
     from . import bird as B
-    from . import collection as C
     from . import render as R
+    from . import scenes as S
 
     return SynthCategory(
         "cub", "bird", B.KEYPOINTS, B.PARTS, B.BirdShape, B.build_bird, B.template_bird,
         B.canonical_transform, lambda rng, shape: A.Palette.sample(rng), A.albedo, R.sample_view, A.background,
         R.draw_bird_perch, (0.3, 0.9), R.TRUNC_P, (0.08, 0.3), R.MIN_VISIBLE, (-20.0, 45.0), 10.0,
-        C.bird_readme, C.GT_README)
+        S.bird_readme, S.BIRD_GT_README)
 
 
 def _rigid(name: str) -> SynthCategory:

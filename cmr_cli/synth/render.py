@@ -165,12 +165,11 @@ def draw_bird_perch(rng, bg, bird, rot, scale, trans, bw, bh) -> None:
         A.draw_perch(rng, bg, foot_px, (rot @ d3)[:2], rng.uniform(0.04, 0.08) * max(bw, bh))
 
 
-def render(rng: np.random.Generator, size: int, category=None) -> Rendered:
-    """Draw an instance of ``category`` (a :class:`~cmr_cli.synth.categories.SynthCategory`;
-    birds by default), a view and a background from ``rng`` and ray-cast the image."""
-    from .categories import get
-
-    cat = get("bird") if category is None else category
+def render(rng: np.random.Generator, size: int, category) -> Rendered:
+    """Draw an instance of ``category`` (a :class:`~cmr_cli.synth.categories.SynthCategory`,
+    e.g. ``categories.get("bird")``), a view and a background from ``rng`` and ray-cast
+    the image."""
+    cat = category
     shape = cat.shape.sample(rng)
     bird = cat.build(shape)
     pal = cat.palette(rng, shape)

@@ -323,3 +323,77 @@ mean_mesh.ply               the template as a PLY file.
 
 Load a mesh:  m = np.load("gt/meshes_train.npz"); trimesh.Trimesh(m["verts"][i], m["faces"])
 """
+
+
+def bird_readme(n_train, n_test, size, seed, fmt, truncated, mean_vis) -> str:
+    return f"""Synthetic bird collection written by `cmr synth` (seed {seed}).
+
+{n_train} training and {n_test} test images of procedurally built birds (body, neck, head,
+beak, tail, two wings, two legs with toes; shape varies per bird: fat/thin body, head size,
+beak and tail length, tail fan, posture, wings folded to spread), with per-bird colour
+patterns (back, belly, breast, head, cap, throat, wings with bars, tail; streaks, spots,
+eye stripes and rings), Lambertian shading under a random light, over non-flat
+backgrounds (gradients, noise, blurred shapes, sometimes a perch). Viewpoints cover all
+azimuths, elevations -20..45 degrees and a few degrees of roll; birds fill 30-90% of the
+image and {truncated} are cut by the border. Images are non-square; the longer side is {size}
+pixels. The images and masks are ray cast (embree, or trimesh's intersector without it;
+orthographic rays), independent of the toolkit's differentiable renderer. Average visible
+keypoints per image: {mean_vis:.1f}.
+
+Layout (the release's CUB layout):
+  images/train/NNNNN.{fmt}, images/test/NNNNN.{fmt}
+  train.mat, test.mat   struct array `images`: rel_path (relative to images/), bbox.x1 y1 x2 y2
+                        (1-indexed, inclusive: the mask's extent), parts (3 x 15: 1-indexed x,
+                        y, visibility; invisible = 0 0 0; a pixel or two of annotation noise),
+                        mask (H x W, 0/1), width, height, id, class_id (1), train, test
+  category.json         the `cub` category spec (15 CUB keypoints)
+  gt/                   ground truth: true cameras, 3D keypoints, meshes (see gt/README.txt)
+  preview.png           16 images with mask outlines and keypoints
+
+The .mat files and images/ follow the release's CUB layout, so anything that reads CUB
+reads this collection unchanged; gt/ is what CUB does not have: the 3D truth.
+"""
+
+
+BIRD_GT_README = """Ground truth of this synthetic collection.
+
+Canonical frame (the release's): +X from the bird's right to its left (RLeg->LLeg and
+RWing->LWing point along +X), +Y from crown towards tail, +Z = X x Y dorsal. Every mesh is
+symmetric about x = 0. The template (mean) bird has Crown->Tail exactly along +Y, its
+keypoint centroid at the origin and largest pairwise keypoint distance 2. Each bird's
+frame is turned about X so that its keypoints best match the template's (least squares
+after centring): a bird that holds its body more upright is the mean bird seen by a
+camera tilted the other way, so `rot` is the camera of the category's mean shape.
+
+Camera (SfM file convention, pixels of the original image): a canonical 3D point X lands at
+    x_pix0 = scale * (rot @ X)[:2] + trans
+where x_pix0 = parts[:2] - 1 are 0-indexed pixel coordinates (x right, y down; pixel
+centres at integers). The camera looks along +z of rot @ X (smaller z is nearer); rays are
+orthographic (weak perspective). `rot` is exactly the rotation used to render.
+
+<split>.npz (split = train | test; N images, in the order of <split>.mat):
+  rot (N,3,3) float64, scale (N,) float64, trans (N,2) float64     the true camera
+  keypoints3d (N,15,3)      canonical 3D keypoints of each instance, on its surface
+  mean_keypoints3d (15,3)   keypoints of the template (mean) bird
+  visible (N,15) bool       visibility used in the .mat (depth test + image bounds)
+  keypoints2d (N,15,2)      exact 0-indexed projections (before annotation noise)
+  rel_path (N,)             image paths, as in the .mat
+  azimuth, elevation, roll (N,) degrees, the view in the bird's upright design frame:
+                            azimuth 0 faces the bird, 90 its right side, 180 its back,
+                            270 its left side; elevation > 0 looks down on its back
+  truncated (N,) bool       the bird was placed partly outside the image
+  posture (N,3,3)           the rotation about X that turned each bird into its canonical
+                            frame: rot = view_rotation(azimuth, elevation, roll) @ posture.T
+  shape_params (N,P), shape_param_names (P,)   the shape parameters of each bird
+  keypoint_names (15,)      CUB keypoint order
+
+meshes_<split>.npz (all birds share one topology):
+  verts (N,V,3) float32     canonical vertices of each instance's mesh (the rendered mesh)
+  faces (F,3) int32         0-based triangles, outward winding
+  face_part (F,) uint8, part_names (P,)   the part of each face
+  mean_verts (V,3) float32  the template bird
+
+mean_mesh.ply               the template bird as a PLY file.
+
+Load a mesh:  m = np.load("gt/meshes_train.npz"); trimesh.Trimesh(m["verts"][i], m["faces"])
+"""
