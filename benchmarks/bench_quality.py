@@ -16,8 +16,8 @@ Chamfer distance of the full model and the mean shape; the SfM camera's median r
 error. ``--json`` writes every row. Everything runs through the ``cmr`` command line in
 subprocesses, so a row is exactly what a user gets from the same commands. A seed whose
 run has an ``eval.json`` is not trained again; ``--rescore`` scores finished runs again
-with today's ``cmr evaluate`` (since 2026-12-17 it scores the mesh's hard silhouette, where
-it scored the soft one before; docs/learning.md, section 9).
+with today's ``cmr evaluate`` (since commit 4e1c3a4, 2026-12-17, it scores the mesh's hard silhouette, where
+it scored the soft one before; docs/learning.md, "What mask IoU can reach").
 """
 
 from __future__ import annotations

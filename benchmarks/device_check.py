@@ -537,7 +537,7 @@ PARTS = [("cuda-tests", "CUDA tests against the CPU (pytest -m cuda)", part_cuda
 # --------------------------------------------------------------------------- targets and the table
 
 def targets(ctx: dict, quick: bool) -> list:
-    """``(figure, value, target, verdict)`` of the issue's targets from the parts' figures."""
+    """``(figure, value, target, verdict)`` of the device check's targets from the parts' figures."""
     rows = []
 
     def judge(ok):

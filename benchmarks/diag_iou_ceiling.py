@@ -14,7 +14,7 @@ IoU formula) on a ``cmr synth`` collection's ground truth:
 These are reference points, not bounds: they say how fast a *rigid* true shape's IoU
 falls with the camera's error. A trained model fits the masks through its own camera, so
 its deformation can make up for part of that camera's error (the birds model of
-docs/learning.md section 9 scores above the "turned 10 deg" row with a 10-degree median
+docs/learning.md ("What mask IoU can reach") scores above the "turned 10 deg" row with a 10-degree median
 error). The SfM rows use a camera fitted to the image's keypoints with one mean shape for
 all, while each true shape has its own proportions, so the template can score above the
 true mesh there::

@@ -1,6 +1,6 @@
 """Diagnosis: does a trained mesh fall short of (or spread past) the true masks?
 
-For a checkpoint and a collection's held-out split (docs/learning.md, section 9):
+For a checkpoint and a collection's held-out split (docs/learning.md, "The silhouette's sigma"):
 
 1. at the mask loss's render size, on the first ``--images`` crops, the area inside the
    soft silhouette's 0.5 level against the hard silhouette's, for several ``sigma``, and

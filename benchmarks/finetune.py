@@ -1,6 +1,6 @@
 """Exploration: a new run that starts from another run's weights, with changed options.
 
-The loss weightings of docs/learning.md (section 3) were compared this way: every row
+The loss weightings of docs/learning.md ("Comparing weightings from one checkpoint") were compared this way: every row
 starts from the same trained checkpoint, with a fresh optimiser and the run's own
 learning-rate schedule over ``--steps``, so many weightings can be compared in a few
 minutes each. Not a way to train a model for use (``cmr train`` is)::

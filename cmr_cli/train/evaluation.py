@@ -107,7 +107,7 @@ def predict(net: CMRNet, dataset, renderer: Renderer, device: torch.device, batc
     spreads past the outline (by up to about 1 px at 256 px with ``sigma`` 1e-4, more where
     many small faces meet the outline), which cost every mesh IoU: a synthetic
     collection's true meshes through its SfM cameras scored 0.849 with it against 0.874
-    with the hard silhouette (docs/learning.md, section 9).
+    with the hard silhouette (docs/learning.md, "What mask IoU can reach").
     """
     from ..data.dataset import collate_crops
 

@@ -260,6 +260,30 @@ class Trainer:
         self.say(f"resuming {self.run_dir} at epoch {self.start_epoch + 1}, batch {self.start_batch}, "
                  f"step {self.step}")
 
+    def resumed_horizon(self) -> int:
+        """The schedule's horizon on entry (``self.total_steps`` set).
+
+        A new run: its last step. A resumed run keeps its saved horizon while its budget is
+        the one it was saved under (the same run, continued bit for bit until the next
+        epoch's estimate). A resumed run whose ``--max-minutes`` changed re-estimates it at
+        once from the saved pace (steps over training seconds), as every epoch does later:
+        otherwise a larger budget would start past the old horizon, with the schedule (the
+        learning rate, the outline chamfer's ramp) already at its end for a whole epoch. A
+        run resumed without a budget ends its schedule at its last step.
+        """
+        ckpt, opts = self.ckpt, self.opts
+        if ckpt is None or opts.max_minutes is None:
+            return self.total_steps
+        ts = ckpt.train_state
+        saved = ts.get("horizon")
+        saved_budget = (ckpt.options.get("train") or {}).get("max_minutes")
+        if saved and saved_budget == opts.max_minutes:
+            return min(self.total_steps, int(saved))
+        if self.step <= 0 or self.elapsed0 <= 0:
+            return self.total_steps
+        left = opts.max_minutes * 60 - self.elapsed0
+        return max(self.step + 1, min(self.total_steps, self.step + int(left * self.step / self.elapsed0)))
+
     def make_datasets(self) -> None:
         """The training crops, the validation crops and the (at most 4) crops of the vis grid:
         from the validation split when there is one."""
@@ -480,8 +504,7 @@ class Trainer:
         # The step the learning-rate schedule ends at: the run's last step, or with a time budget
         # (--max-minutes) the step the budget is expected to end at, re-estimated after every
         # epoch from this call's pace (validation and vis included).
-        saved_horizon = self.ckpt.train_state.get("horizon") if self.ckpt is not None else None
-        self.horizon = min(self.total_steps, int(saved_horizon or self.total_steps))
+        self.horizon = self.resumed_horizon()
         self.budget_hit = False
         self.vis_step = -1  # the step of the last vis grid
         self.steps_this_call = 0

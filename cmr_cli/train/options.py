@@ -29,16 +29,16 @@ texture terms see the *predicted* camera (``render_camera="pred"``), and its los
 are :data:`CPU_WEIGHTS`: the release's with the deformation and smoothness terms weaker
 (1 and 10 instead of 10 and 30). On birds, from scratch over the whole budget, that alone
 (without the outline chamfer below) gave
-mask IoU 0.767 against 0.749 (both scored the soft way, as evaluation did before 2026-12-17) and PCK@0.1 0.964 against 0.944, and a full model 5.5% better
+mask IoU 0.767 against 0.749 (both scored the soft way, as evaluation did before commit 4e1c3a4) and PCK@0.1 0.964 against 0.944, and a full model 5.5% better
 than its mean shape in Chamfer distance (1% with the release's weights), at an absolute
-Chamfer 6% higher (docs/learning.md, sections 3 and 4). The outline chamfer
+Chamfer 6% higher (docs/learning.md, "The objective and its weights"). The outline chamfer
 ``mask_chamfer`` (weight 10) is off for the first half of the run and ramps in over the
 next tenth (``mask_chamfer_from`` 0.5, :meth:`TrainOptions.loss_weights_at`): from a
 random start it grows spikes, and once the predicted camera frames the mesh it sharpens
-the shape (docs/learning.md, sections 7 and 8: on birds, aeroplanes and cars). Its mask
+the shape (docs/learning.md, "The outline chamfer": on birds, aeroplanes and cars). Its mask
 loss's soft silhouette is 10 times sharper than the release's renderer setting (``sigma``
 1e-5 against 1e-4): the blurrier one spreads past the outline, so the mesh learnt to fall
-short of its masks (docs/learning.md, sections 9 and 10; a step takes as long with
+short of its masks (docs/learning.md, "The silhouette's sigma"; a step takes as long with
 either). The paper preset keeps the paper's quaternion head, the SfM camera, the
 release's weights and ``sigma`` 1e-4, with no outline chamfer.
 
@@ -59,8 +59,8 @@ __all__ = ["TrainOptions", "PRESETS", "preset_options", "LR_SCHEDULES", "lr_fact
 
 CPU_WEIGHTS = LossWeights(deform=1.0, smooth=10.0, mask_chamfer=10.0).to_dict()
 """The cpu preset's loss weights: the release's, with the deformation term 10 and the
-smoothness term 3 times weaker (docs/learning.md, section 3), plus the outline chamfer
-(weight 10, ramped in from half-way: ``TrainOptions.mask_chamfer_from``, section 7)."""
+smoothness term 3 times weaker (docs/learning.md, "The objective and its weights"), plus the outline chamfer
+(weight 10, ramped in from half-way: ``TrainOptions.mask_chamfer_from``, "The outline chamfer")."""
 
 
 @dataclass
@@ -173,7 +173,7 @@ class TrainOptions:
 
         ``mask_chamfer`` is 0 before ``mask_chamfer_from``, then grows linearly to its
         weight over the next tenth of the run (so it starts once the predicted camera
-        frames the mesh: from a random start it grows spikes, docs/learning.md section 3).
+        frames the mesh: from a random start it grows spikes, docs/learning.md, "The outline chamfer").
         Every other weight is constant.
         """
         w = self.loss_weights
@@ -194,7 +194,7 @@ class TrainOptions:
         d.setdefault("max_minutes", None)
         d.setdefault("camera_head", "quat")  # runs written before the camera heads existed
         d.setdefault("mask_chamfer_from", 0.0)  # runs written before the ramp existed
-        d.setdefault("sigma", 1e-4)  # every run stores it; the default of runs from before 2026-12-17 (commit a3e2938)
+        d.setdefault("sigma", 1e-4)  # every run stores it; the default of runs from before commit a3e2938, 2026-12-18
         return TrainOptions(**{k: v for k, v in d.items() if k in names})
 
     def model_config(self, num_keypoints: int):
