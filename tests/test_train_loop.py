@@ -453,3 +453,29 @@ def test_make_optimizer_follows_the_checkpoint_implementation(collection):
     again = make_optimizer(net, opts, bool(plain.state_dict()["param_groups"][0].get("fused")))
     assert not again.param_groups[0]["fused"]
     assert [g["lr"] for g in fused.param_groups] == [opts.lr, opts.lr * opts.vert2kp_lr_mult]
+
+
+def test_resumed_horizon_follows_a_changed_budget():
+    """The schedule's horizon on entry: a new run's last step; a resume under the same
+    --max-minutes keeps the saved horizon; a larger budget re-estimates it from the saved
+    pace (not past the old one, where the schedule would already be over); no budget any
+    more: the last step."""
+    from types import SimpleNamespace
+
+    from cmr_cli.train.loop import Trainer
+
+    def horizon(saved_budget, budget, step=1000, seconds=600.0, saved_horizon=1100, total=100_000):
+        t = Trainer.__new__(Trainer)
+        t.opts = SimpleNamespace(max_minutes=budget)
+        t.ckpt = None if saved_budget == "new" else SimpleNamespace(
+            train_state={"horizon": saved_horizon, "step": step, "seconds": seconds},
+            options={"train": {"max_minutes": saved_budget}})
+        t.step, t.elapsed0, t.total_steps = (0, 0.0, total) if t.ckpt is None else (step, seconds, total)
+        return t.resumed_horizon()
+
+    assert horizon("new", 10.0) == 100_000
+    assert horizon(11.0, 11.0) == 1100                 # the same run, continued
+    assert horizon(11.0, 30.0) == 1000 + 2000          # 1000 steps in 600 s; 1200 s left
+    assert horizon(11.0, 30.0, total=2500) == 2500     # capped by the last step
+    assert horizon(11.0, 5.0) == 1001                  # already past a smaller budget
+    assert horizon(11.0, None) == 100_000
