@@ -41,6 +41,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..camera import quat_canonical, quat_conj, quat_flip, quat_mul, quat_to_rotmat, rotmat_to_quat
+from .resnet import is_meta_module
 
 __all__ = [
     "CAMERA_HEADS", "CameraHeadOutput", "CameraHead", "CameraLoss", "AnchorSet", "rot6d_to_rotmat",
@@ -223,22 +224,23 @@ class CameraHead(nn.Module):
         elif kind == "6d":
             self.rot6d = nn.Linear(nz_feat, 6)
             # start at identity-ish columns rather than at a degenerate pair
-            with torch.no_grad():
-                self.rot6d.weight.mul_(0.1)
-                self.rot6d.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
+            if not is_meta_module(self.rot6d):
+                with torch.no_grad():
+                    self.rot6d.weight.mul_(0.1)
+                    self.rot6d.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
         else:
             if num_anchors < 2 or num_anchors % 2:
                 raise ValueError(f"the number of anchors must be even and at least 2, got {num_anchors}")
             self.num_anchors = num_anchors
             self.logits = nn.Linear(nz_feat, num_anchors)
             self.residual = nn.Linear(nz_feat, num_anchors * 3)
-            with torch.no_grad():
-                self.residual.weight.mul_(0.1)
-                self.residual.bias.zero_()
-            q0 = torch.zeros(num_anchors, 4)
-            q0[:, 0] = 1.0
-            self.register_buffer("anchor_quats", q0)
-            self.register_buffer("anchor_flip", torch.arange(num_anchors))
+            if not is_meta_module(self.residual):
+                with torch.no_grad():
+                    self.residual.weight.mul_(0.1)
+                    self.residual.bias.zero_()
+            # identities until set_anchors (a constructor, not an op: cheap on the meta device too)
+            self.register_buffer("anchor_quats", torch.tensor([[1.0, 0.0, 0.0, 0.0]] * num_anchors))
+            self.register_buffer("anchor_flip", torch.tensor(list(range(num_anchors))))
             self.register_buffer("anchor_sigma", torch.tensor(math.radians(20.0)))
 
     def set_anchors(self, anchors: AnchorSet) -> None:

@@ -1,11 +1,12 @@
 """A trained network from a ``cmr train`` checkpoint, for inference (``cmr predict``,
 ``cmr evaluate``, ``cmr export``).
 
-The network is built on the CPU and the checkpoint's tensors are then copied into it
-(``load_state_dict(..., strict=True)``), so every weight and buffer is the checkpoint's.
-It is not built on the ``meta`` device: there the initialisers' ops run through PyTorch's
-Python meta kernels, which import its decompositions and sympy and cost 1-2.8 s of a
-``cmr predict`` start-up, against 0.3 s for the CPU build.
+The network is built on the ``meta`` device (no memory, no random initialisation) and the
+checkpoint's tensors are then assigned to it (``load_state_dict(..., assign=True)``), so
+every weight is the checkpoint's and nothing about ``torch.nn.init`` changes. The model's
+own initialisers skip meta modules (:func:`cmr_cli.model.resnet.is_meta_module`): an
+in-place op on a meta tensor imports PyTorch's decompositions and sympy, 1-2.8 s of a
+``cmr predict`` start-up (a CPU build takes 0.2-0.3 s, the meta build about 0.01 s).
 
 Before a file is read, :func:`checkpoint_file` says plainly what it is when it is not a
 checkpoint (a text file, an image, a prediction ``.npz``, a torch file of something
@@ -170,12 +171,15 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "auto") -> 
         bad = first_non_finite(mesh)
         if bad is not None:
             raise CmrError(f"checkpoint's mesh holds NaN/inf values: {bad}", path)
-        # On the CPU, not the meta device (the module docstring says why).
-        net = CMRNet(cfg, MeshTopology.from_dict(mesh))
-        net.load_state_dict(state, strict=True)
+        with torch.device("meta"):
+            net = CMRNet(cfg, MeshTopology.from_dict(mesh))
+        net.load_state_dict(state, strict=True, assign=True)
     except (KeyError, RuntimeError, TypeError, ValueError) as e:
         raise CmrError(f"checkpoint does not describe a model this cmr can build ({type(e).__name__}: "
                        f"{str(e).splitlines()[0][:160]})", path) from e
+    left = [n for n, t in [*net.named_parameters(), *net.named_buffers()] if t.is_meta]
+    if left:  # a tensor CMRNet makes that neither the state dict nor the CPU holds
+        raise RuntimeError(f"CMRNet left {left[0]} on the meta device")
     ck.model, ck.optimizer = {}, None  # keep the metadata only
     return LoadedModel(net.to(device).float().eval(), ck)
 

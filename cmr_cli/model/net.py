@@ -38,7 +38,7 @@ from ..errors import CmrError
 from ..mesh import SymmetricMesh, expand_free
 from .camera_head import CAMERA_HEADS, CameraHead, CameraHeadOutput
 from .conv import Conv2d
-from .resnet import IMAGENET_MEAN, IMAGENET_STD, ResNet18Trunk, trunk_output_size
+from .resnet import IMAGENET_MEAN, IMAGENET_STD, ResNet18Trunk, is_meta_module, trunk_output_size
 
 __all__ = ["MeshTopology", "ModelConfig", "ModelOutput", "Encoder", "ShapePredictor",
            "TextureFlowPredictor", "CMRNet", "mirror_uv_half",
@@ -282,8 +282,9 @@ class ShapePredictor(nn.Module):
     def __init__(self, nz_feat: int, num_free: int):
         super().__init__()
         self.pred_layer = nn.Linear(nz_feat, num_free * 3)
-        nn.init.normal_(self.pred_layer.weight, 0.0, 1e-4)
-        nn.init.zeros_(self.pred_layer.bias)
+        if not is_meta_module(self.pred_layer):
+            nn.init.normal_(self.pred_layer.weight, 0.0, 1e-4)
+            nn.init.zeros_(self.pred_layer.bias)
         self.num_free = num_free
 
     def forward(self, feat: Tensor) -> Tensor:
@@ -375,7 +376,8 @@ class CMRNet(nn.Module):
         self.texture_predictor = TextureFlowPredictor(cfg) if cfg.texture else None
         self.mean_free = nn.Parameter(torch.from_numpy(np.asarray(mesh.verts[:mesh.num_free], np.float32)).clone())
         self.vert2kp_logits = nn.Parameter(torch.zeros(cfg.num_keypoints, mesh.num_verts))
-        # Not in the state dict: made from the mesh.
+        # Not in the state dict: made on the CPU from the mesh, also when the module is built
+        # on the ``meta`` device (see :func:`cmr_cli.model.load.load_model`).
         self.register_buffer("faces", torch.from_numpy(np.asarray(mesh.faces, np.int64)).clone(), persistent=False)
         self.register_buffer("face_uvs", torch.from_numpy(np.asarray(mesh.face_uvs, np.float32)).clone(),
                              persistent=False)

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from ..errors import CmrError
 from .conv import Conv2d
 
-__all__ = ["BasicBlock", "ResNet18Trunk", "IMAGENET_MEAN", "IMAGENET_STD", "BackboneLoad",
+__all__ = ["BasicBlock", "ResNet18Trunk", "is_meta_module", "IMAGENET_MEAN", "IMAGENET_STD", "BackboneLoad",
            "load_backbone_weights", "trunk_output_size"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -76,6 +76,8 @@ class ResNet18Trunk(nn.Module):
         self.layer3 = nn.Sequential(BasicBlock(128, 256, 2), BasicBlock(256, 256))
         self.layer4 = nn.Sequential(BasicBlock(256, 512, 2), BasicBlock(512, 512))
         for m in self.modules():
+            if is_meta_module(m):
+                continue  # a shell for a checkpoint's weights (cmr_cli.model.load): nothing to draw
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
             elif isinstance(m, nn.BatchNorm2d):
@@ -85,6 +87,19 @@ class ResNet18Trunk(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         return self.layer4(self.layer3(self.layer2(self.layer1(x))))
+
+
+def is_meta_module(module: nn.Module) -> bool:
+    """Whether ``module``'s own parameters are on the ``meta`` device, as when
+    :func:`cmr_cli.model.load.load_model` builds a shell for a checkpoint's weights.
+
+    The model's own initialisers skip such modules: their values are replaced anyway, and
+    ``normal_`` or an in-place op on a meta tensor runs PyTorch's Python meta kernels,
+    whose first use imports its decompositions and sympy (1-2.8 s of a ``cmr predict``
+    start-up). ``nn.Conv2d`` and ``nn.Linear``'s own ``uniform_`` are cheap there.
+    """
+    p = next(module.parameters(recurse=False), None)
+    return p is not None and p.is_meta
 
 
 def _down(n: int, k: int, s: int, p: int) -> int:
