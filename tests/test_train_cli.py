@@ -69,3 +69,86 @@ def test_bad_input(folder, tmp_path, capsys):
     bad.write_bytes(b"PK\x03\x04 truncated")
     assert main(["evaluate", str(bad), str(folder)]) == 1
     assert "checkpoint" in capsys.readouterr().err
+
+
+def test_init_starts_from_a_checkpoint_and_refuses_a_mismatched_one(folder, tmp_path, capsys):
+    """``--init CKPT``: a new run with the checkpoint's weights (its parameters unchanged but
+    for one step at a vanishing learning rate), a fresh optimiser (one Adam step) and its own
+    schedule; a checkpoint of another category, mesh or network size is one line, exit 1,
+    and no run folder."""
+    import torch
+
+    from cmr_cli.checkpoint import load_checkpoint, save_checkpoint
+
+    a = tmp_path / "a"
+    assert main(["train", str(folder), "--out", str(a), "--epochs", "1"] + SMALL) == 0
+    b = tmp_path / "b"
+    assert main(["train", str(folder), "--out", str(b), "--init", str(a), "--max-steps", "1", "--lr", "1e-12",
+                 "--seed", "3"] + SMALL) == 0
+    out = capsys.readouterr().out
+    assert "weights: from" in out and "fresh optimiser" in out
+    ca, cb = load_checkpoint(a / "latest.pt"), load_checkpoint(b / "latest.pt")
+    assert cb.train_state["step"] == 1 and ca.train_state["step"] >= 2
+    assert json.loads((b / "options.json").read_text())["train"]["init"] == str(a)
+    opt_steps = {int(s["step"]) for s in cb.optimizer["state"].values()}
+    assert opt_steps == {1}  # fresh: one step, not the first run's count plus one
+    moved = [k for k in ca.model if ca.model[k].is_floating_point() and "running" not in k
+             and not torch.allclose(ca.model[k], cb.model[k], atol=1e-8, rtol=0)]
+    assert moved == [], moved[:3]
+
+    def refused(args, *needles):
+        r = tmp_path / f"r{len(list(tmp_path.iterdir()))}"
+        assert main(["train", str(folder), "--out", str(r), "--max-steps", "1"] + SMALL + args) == 1
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and err.startswith("error:") and "Traceback" not in err, err
+        for n in needles:
+            assert n in err, err
+        assert not r.exists() or not any(r.iterdir())
+
+    other = load_checkpoint(a / "latest.pt")
+    other.category = {**other.category, "name": "fish", "keypoints": [f"k{i}" for i in range(15)]}
+    save_checkpoint(tmp_path / "fish.pt", other)
+    refused(["--init", str(tmp_path / "fish.pt")], "--init", "another category", "fish")
+    assert main(["init-meanshape", str(folder / "sfm_train.mat"), "--subdivisions", "1",
+                 "-o", str(tmp_path / "ms1.npz")]) == 0
+    capsys.readouterr()
+    refused(["--init", str(a), "--meanshape", str(tmp_path / "ms1.npz")], "--init", "mesh", "subdivision")
+    refused(["--init", str(a), "--image-size", "64"], "--init", "image_size")
+    refused(["--init", str(tmp_path / "missing.pt")], "missing.pt")
+
+
+def test_evaluate_without_masks_gives_pck_and_the_camera_and_no_iou(folder, tmp_path, capsys):
+    """A collection without masks (photos with boxes and keypoints only): ``cmr evaluate``
+    scores PCK and the rotation against the SfM cameras, says in one line that IoU needs
+    masks, and reports no IoU; with the masks back, the same PCK and an IoU."""
+    import math
+
+    from cmr_cli.data.annotations import read_annotations, write_annotations
+
+    run = tmp_path / "run"
+    assert main(["train", str(folder), "--out", str(run), "--max-steps", "2"] + SMALL) == 0
+    recs = read_annotations(folder / "train.mat")
+    for r in recs:
+        r.mask = None
+    write_annotations(tmp_path / "nomask.mat", recs)
+    capsys.readouterr()
+    common = ["--images", str(folder / "images"), "--sfm", str(folder / "sfm_train.mat"), "--device", "cpu",
+              "--max-3d", "0"]
+    js = tmp_path / "nomask.json"
+    assert main(["evaluate", str(run), "--annotations", str(tmp_path / "nomask.mat"), "--json", str(js)]
+                + common) == 0
+    out = capsys.readouterr().out
+    assert "mask IoU needs true masks, and none of the 16 images has one" in " ".join(out.split())
+    res = json.loads(js.read_text())
+    row = res["grid"]["full/pred"]
+    assert res["num_with_mask"] == 0 and row["num_iou"] == 0 and math.isnan(row["mean_iou"])
+    assert 0 <= row["pck@0.1"] <= 1 and row["num_images"] == 16
+    r = res["rotation_vs_sfm"]
+    assert r["num_images"] == 16 and 0 <= r["median_deg"] <= 180 and 0 <= r["share_under_30deg"] <= 1
+    js2 = tmp_path / "mask.json"
+    assert main(["evaluate", str(run), "--annotations", str(folder / "train.mat"), "--json", str(js2)]
+                + common) == 0
+    res2 = json.loads(js2.read_text())
+    assert res2["grid"]["full/pred"]["pck@0.1"] == row["pck@0.1"]
+    assert res2["num_with_mask"] == 16 and 0 < res2["grid"]["full/pred"]["mean_iou"] <= 1
+    assert "needs true masks" not in capsys.readouterr().out

@@ -25,9 +25,21 @@ def print_scores(res: dict) -> None:
     names = {"full": "predicted", "mean": "mean shape", "pred": "predicted", "sfm": "SfM"}
     for key, v in res["grid"].items():
         s, c = key.split("/")
-        t.add_row(names[s], names[c], f"{v['mean_iou']:.3f}", f"{v['pck@0.1']:.3f}", f"{v['pck@0.15']:.3f}",
-                  str(v["num_images"]))
+        iou = f"{v['mean_iou']:.3f}" if v.get("num_iou", 1) else "-"
+        t.add_row(names[s], names[c], iou, f"{v['pck@0.1']:.3f}", f"{v['pck@0.15']:.3f}", str(v["num_images"]))
     console.print(t)
+    n_mask = res.get("num_with_mask", res["num_images"])
+    if n_mask < res["num_images"]:
+        console.print(f"mask IoU needs true masks, and none of the {res['num_images']} images has one (`cmr masks` "
+                      "makes them from the boxes and keypoints)" if n_mask == 0 else
+                      f"mask IoU is over the {n_mask} of {res['num_images']} images that have a true mask",
+                      highlight=False, soft_wrap=True)
+    if "rotation_vs_sfm" in res:
+        r = res["rotation_vs_sfm"]
+        console.print(f"camera rotation against the SfM cameras (one global rotation between the frames): median "
+                      f"{r['median_deg']:.1f} deg, mean {r['mean_deg']:.1f} deg, "
+                      f"{100 * r['share_under_30deg']:.0f}% under 30 deg ({r['num_images']} images)",
+                      highlight=False, soft_wrap=True)
     fa = res.get("frame_alignment")
     if "rotation" in res:
         r = res["rotation"]

@@ -58,7 +58,8 @@ def _given_options(params: dict) -> dict:
         raise CmrError(f"--checkpoint-every-steps must be at least 1, got {p['checkpoint_every_steps']}")
     p.update(weights=weights or None, uv_height=uv[0] if uv else None, uv_width=uv[1] if uv else None,
              texture=False if p.pop("no_texture") else None, amp=True if p["amp"] else None,
-             backbone_weights=str(p["backbone_weights"]) if p["backbone_weights"] else None)
+             backbone_weights=str(p["backbone_weights"]) if p["backbone_weights"] else None,
+             init=str(p["init"]) if p["init"] else None)
     not_options = {"preset"}  # a field, given to preset_options by name
     names = [f.name for f in fields(TrainOptions) if f.name not in not_options]
     return {k: p[k] for k in names if k in p}
@@ -127,6 +128,12 @@ def train_command(
     backbone_weights: Optional[Path] = typer.Option(None, "--backbone-weights",
                                                     help="torchvision resnet18 state_dict file to start the "
                                                          "encoder from (nothing is downloaded)."),
+    init: Optional[Path] = typer.Option(None, "--init", metavar="CKPT",
+                                        help="Start from this checkpoint's weights (a model of the same category "
+                                             "and mesh, e.g. one trained on synthetic images; a run folder gives "
+                                             "its latest.pt), with a fresh optimiser and this run's own "
+                                             "schedule. Its mean shape, camera anchors and texture head come "
+                                             "with it; --meanshape then fixes only the mesh's topology."),
     val_annotations: Optional[Path] = typer.Option(None, "--val-annotations",
                                                    help="Validation annotations: mask IoU and PCK every few "
                                                         "epochs (with DIR: --val uses DIR/test.mat)."),

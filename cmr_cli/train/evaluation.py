@@ -62,13 +62,15 @@ class Predictions:
 
     Attributes:
         index: ``(N,)`` file indices of the images.
-        iou: ``{(shape, camera): (N,)}`` mask IoU (NaN where the camera is missing).
+        iou: ``{(shape, camera): (N,)}`` mask IoU (NaN where the camera or the true mask
+            is missing).
         kp2d: ``{(shape, camera): (N, K, 2)}`` projected keypoints.
         kp_gt: ``(N, K, 3)`` true keypoints.
         cam: ``(N, 7)`` predicted cameras; ``sfm_cam`` ``(N, 7)``; ``has_sfm`` ``(N,)``.
         verts: ``(N, V, 3)`` predicted vertices; ``mean_verts`` ``(V, 3)``.
         kp3d: ``(N, K, 3)`` predicted 3D keypoints; ``mean_kp3d`` ``(K, 3)``.
         faces: ``(F, 3)``.
+        has_mask: ``(N,)`` whether the image has a true mask (``None``: all of them).
     """
 
     index: np.ndarray
@@ -83,6 +85,7 @@ class Predictions:
     kp3d: np.ndarray
     mean_kp3d: np.ndarray
     faces: np.ndarray
+    has_mask: np.ndarray | None = None
 
 
 EVAL_MASK_SIZE = 256
@@ -116,7 +119,7 @@ def predict(net: CMRNet, dataset, renderer: Renderer, device: torch.device, batc
     if n == 0:
         raise CmrError("there are no images to evaluate")
     faces = net.faces
-    acc: dict = {"index": [], "kp_gt": [], "cam": [], "sfm": [], "has": [], "verts": [], "kp3d": []}
+    acc: dict = {"index": [], "kp_gt": [], "cam": [], "sfm": [], "has": [], "has_mask": [], "verts": [], "kp3d": []}
     ious = {(s, c): [] for s in SHAPES for c in CAMERAS}
     kps = {(s, c): [] for s in SHAPES for c in CAMERAS}
     mean = net.mean_shape()
@@ -130,7 +133,8 @@ def predict(net: CMRNet, dataset, renderer: Renderer, device: torch.device, batc
 
         # Same records, indices and boxes; one pass, so no cache of the large crops.
         mask_ds = CropDataset(dataset.records, dataset.images_dir, dataset.spec, indices=dataset.indices,
-                              sfm=dataset.sfm, crop=CropSettings(M, padding=dataset.padding), cache=False)
+                              sfm=dataset.sfm, crop=CropSettings(M, padding=dataset.padding), cache=False,
+                              require_masks=False)
     for start in range(0, n, batch_size):
         idx = range(start, min(n, start + batch_size))
         b = collate_crops([dataset[i] for i in idx]).to(device)
@@ -151,7 +155,7 @@ def predict(net: CMRNet, dataset, renderer: Renderer, device: torch.device, batc
                     cam = torch.where(valid[:, None], cam, out.cam)
                 sil = renderer.coverage(to_render_ndc(verts, cam, shift), faces, M)
                 iou = mask_iou(gt_mask, sil)
-                iou[~valid.cpu().numpy()] = np.nan
+                iou[~(valid & b.has_mask.to(valid.device)).cpu().numpy()] = np.nan
                 ious[(s, c)].append(iou)
                 kps[(s, c)].append(project(kp3d, cam).cpu().numpy())
         acc["index"].append(b.index.cpu().numpy())
@@ -159,6 +163,7 @@ def predict(net: CMRNet, dataset, renderer: Renderer, device: torch.device, batc
         acc["cam"].append(out.cam.cpu().numpy())
         acc["sfm"].append(b.camera.cpu().numpy())
         acc["has"].append(b.has_camera.cpu().numpy())
+        acc["has_mask"].append(b.has_mask.cpu().numpy())
         acc["verts"].append(out.verts.cpu().numpy())
         acc["kp3d"].append(out.kp3d.cpu().numpy())
         if on_batch:
@@ -167,7 +172,7 @@ def predict(net: CMRNet, dataset, renderer: Renderer, device: torch.device, batc
     return Predictions(cat["index"], {k: np.concatenate(v) for k, v in ious.items()},
                        {k: np.concatenate(v) for k, v in kps.items()}, cat["kp_gt"], cat["cam"], cat["sfm"],
                        cat["has"].astype(bool), cat["verts"], mean.cpu().numpy(), cat["kp3d"],
-                       mean_kp.cpu().numpy(), net.faces.cpu().numpy())
+                       mean_kp.cpu().numpy(), net.faces.cpu().numpy(), cat["has_mask"].astype(bool))
 
 
 @dataclass
@@ -246,17 +251,32 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
         sfm_shape: ``(K, 3)`` the mean shape of the SfM file of ``pred.sfm_cam``; None: a
             rotation-only fit of the SfM cameras onto the true ones.
     """
-    res: dict = {"num_images": int(len(pred.index)), "grid": {}}
+    n_img = len(pred.index)
+    has_mask = np.ones(n_img, bool) if pred.has_mask is None else np.asarray(pred.has_mask, bool)
+    res: dict = {"num_images": int(n_img), "num_with_mask": int(has_mask.sum()), "grid": {}}
     for (s, c), iou in pred.iou.items():
-        ok = np.isfinite(iou)
+        ok = pred.has_sfm if c == "sfm" else np.ones(n_img, bool)  # a camera to score
         if not ok.any():
             continue
-        m = summarise_masks(iou[ok])
         p = pck(pred.kp2d[(s, c)][ok], pred.kp_gt[ok])
-        res["grid"][f"{s}/{c}"] = {"mean_iou": m.mean_iou, "curve": m.curve.tolist(),
-                                   **{f"pck@{t:g}": float(v) for t, v in zip(p.thresholds, p.mean)},
-                                   "num_images": int(ok.sum())}
-        res["iou_thresholds"] = m.thresholds.tolist()
+        row = {"mean_iou": float("nan"), "curve": [],
+               **{f"pck@{t:g}": float(v) for t, v in zip(p.thresholds, p.mean)}, "num_images": int(ok.sum()),
+               "num_iou": int((ok & has_mask).sum())}
+        if (ok & has_mask).any():
+            m = summarise_masks(iou[ok & has_mask])
+            row.update(mean_iou=m.mean_iou, curve=m.curve.tolist())
+            res["iou_thresholds"] = m.thresholds.tolist()
+        res["grid"][f"{s}/{c}"] = row
+    if pred.has_sfm.any():
+        # The predicted rotations against the SfM cameras of the same images, after one global
+        # rotation from the model's frame onto the SfM file's (the supervision's own frame on
+        # a training split; on photos without ground truth, the only camera to compare with).
+        R_p = quat_to_rotmat(torch.from_numpy(pred.cam[pred.has_sfm, 3:7]).double()).numpy()
+        R_s = quat_to_rotmat(torch.from_numpy(pred.sfm_cam[pred.has_sfm, 3:7]).double()).numpy()
+        a = align_rotations(R_p, R_s, "the SfM cameras")
+        e = rotation_errors(R_p, R_s @ a.sim.R)
+        res["rotation_vs_sfm"] = {"median_deg": float(np.median(e)), "mean_deg": float(e.mean()),
+                                  "share_under_30deg": share_under(e, 30.0), "num_images": int(pred.has_sfm.sum())}
     if gt is None:
         return res
     idx = pred.index
@@ -373,7 +393,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, files, device: str = "aut
                        f"the model's ({ck.category.get('name')}, {len(want)} keypoints)", files.annotations)
     opts = ck.options.get("train", {})
     S = int(ck.model_config["image_size"])
-    ds = data.crops(files.images, CropSettings(S, padding=float(opts.get("padding", 0.05))))
+    ds = data.crops(files.images, CropSettings(S, padding=float(opts.get("padding", 0.05))), require_masks=False)
     rend = renderer or RasterRenderer(int(opts.get("faces_per_pixel", 8)), float(opts.get("sigma", 1e-4)))
     n = len(ds) if max_images is None else min(len(ds), max_images)
     done = [0]

@@ -183,6 +183,9 @@ class Trainer:
             if ckpt.category.get("keypoints") != list(spec.keypoints):
                 raise CmrError(f"the category ({spec.name}) does not match the run's ({ckpt.category.get('name')})",
                                run_dir / "latest.pt")
+        self.init_ckpt = None
+        if ckpt is None and opts.init:
+            self.init_ckpt = self.check_init(opts.init, topo)
         self.topo = topo
         if kp_shape is None and getattr(self.data.sfm, "S", None) is not None:
             kp_shape = np.asarray(self.data.sfm.S).T
@@ -198,6 +201,32 @@ class Trainer:
         if info.active and opts.batch_size % info.world:
             raise CmrError(f"--batch-size {opts.batch_size} (the total over all processes) is not a multiple of "
                            f"the {info.world} processes")
+
+    def check_init(self, path: str, topo: MeshTopology):
+        """The checkpoint ``--init`` names, checked against this run before anything is
+        written: the same category (keypoint names), the same mesh topology and a network of
+        the same shape (the options that size it: crop size, camera head, texture head)."""
+        from ..model.load import checkpoint_file
+
+        src = checkpoint_file(path)
+        ck = load_checkpoint(src)
+        spec = self.spec
+        if ck.category.get("keypoints") != list(spec.keypoints):
+            raise CmrError(f"--init: the checkpoint is a model of another category ({ck.category.get('name')}, "
+                           f"{len(ck.category.get('keypoints') or [])} keypoints; this run's is {spec.name}, "
+                           f"{spec.num_keypoints})", src)
+        old = MeshTopology.from_dict(ck.mesh)
+        if old.subdivisions != topo.subdivisions or not np.array_equal(old.faces, topo.faces):
+            raise CmrError(f"--init: the checkpoint's mesh (subdivision {old.subdivisions}, {old.num_faces} faces) "
+                           f"is not this run's (subdivision {topo.subdivisions}, {topo.num_faces} faces)", src)
+        want = self.opts.model_config(spec.num_keypoints).to_dict()
+        have = dict(ck.model_config)
+        diff = [k for k in want if k in have and want[k] != have[k]]
+        if diff:
+            k = diff[0]
+            raise CmrError(f"--init: the checkpoint's network differs from this run's ({k} {have[k]!r} there, "
+                           f"{want[k]!r} here; give the run the checkpoint's options)", src)
+        return ck
 
     def fit_camera_anchors(self) -> None:
         """A new run's ``anchors`` camera head: anchors fitted to the training images' SfM
@@ -215,14 +244,22 @@ class Trainer:
         opts, dev, info, say = self.opts, self.dev, self.info, self.say
         torch.manual_seed(opts.seed)
         self.net = net = build_model(opts, self.topo, self.spec.num_keypoints).to(dev)
-        if self.ckpt is None and opts.camera_head == "anchors":
-            self.fit_camera_anchors()
-        if self.ckpt is None and opts.backbone_weights:
-            rep = load_backbone_weights(net.encoder.resnet, opts.backbone_weights)
-            self.backbone = str(opts.backbone_weights)
-            say(f"encoder: ResNet-18 from {self.backbone} ({rep.loaded} tensors)")
+        if self.init_ckpt is not None:
+            # Every weight and buffer of the checkpoint (its mean shape and camera anchors too);
+            # the optimiser and the schedule are this run's own.
+            net.load_state_dict({k: v.to(dev) for k, v in self.init_ckpt.model.items()}, strict=True)
+            self.backbone = f"init:{opts.init}"
+            say(f"weights: from {opts.init} ({self.init_ckpt.train_state.get('step', 0)} steps there); "
+                "fresh optimiser, this run's schedule")
         elif self.ckpt is None:
-            say("encoder: ResNet-18 from random weights (no --backbone-weights given)")
+            if opts.camera_head == "anchors":
+                self.fit_camera_anchors()
+            if opts.backbone_weights:
+                rep = load_backbone_weights(net.encoder.resnet, opts.backbone_weights)
+                self.backbone = str(opts.backbone_weights)
+                say(f"encoder: ResNet-18 from {self.backbone} ({rep.loaded} tensors)")
+            else:
+                say("encoder: ResNet-18 from random weights (no --backbone-weights given)")
         self.forward = None
         if info.active:
             from torch.nn.parallel import DistributedDataParallel

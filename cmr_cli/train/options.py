@@ -116,6 +116,7 @@ class TrainOptions:
     amp: bool = False
     objective_threads: int = 0
     backbone_weights: str | None = None
+    init: str | None = None  # a checkpoint whose weights a new run starts from (cmr train --init)
     max_steps: int | None = None
     max_minutes: float | None = 55.0
 
