@@ -152,3 +152,27 @@ def test_evaluate_without_masks_gives_pck_and_the_camera_and_no_iou(folder, tmp_
     assert res2["grid"]["full/pred"]["pck@0.1"] == row["pck@0.1"]
     assert res2["num_with_mask"] == 16 and 0 < res2["grid"]["full/pred"]["mean_iou"] <= 1
     assert "needs true masks" not in capsys.readouterr().out
+
+
+def test_training_without_masks(folder, tmp_path, capsys):
+    """A collection without masks: ``cmr train`` stops with one line that names
+    ``cmr masks`` and ``--allow-missing-masks`` (no Python parameter); with the flag a short
+    run trains on keypoints, camera and priors, and its mask terms are 0."""
+    from cmr_cli.data.annotations import read_annotations, write_annotations
+
+    recs = read_annotations(folder / "train.mat")
+    for r in recs:
+        r.mask = None
+    write_annotations(tmp_path / "nomask.mat", recs)
+    args = ["train", "--annotations", str(tmp_path / "nomask.mat"), "--images", str(folder / "images"),
+            "--sfm", str(folder / "sfm_train.mat"), "--meanshape", str(folder / "meanshape_train.npz"),
+            "--max-steps", "2"] + SMALL
+    capsys.readouterr()
+    assert main(args + ["--out", str(tmp_path / "r1")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "cmr masks" in err and "--allow-missing-masks" in err, err
+    assert "require_masks" not in err and "has_mask" not in err
+    assert main(args + ["--out", str(tmp_path / "r2"), "--allow-missing-masks"]) == 0
+    steps = [json.loads(x) for x in (tmp_path / "r2" / "metrics.jsonl").read_text().splitlines()]
+    epochs = [x for x in steps if x["type"] == "epoch"]
+    assert epochs and all(x["mask"] == 0 and x["tex"] == 0 and x["kp"] > 0 for x in epochs), epochs

@@ -58,6 +58,7 @@ def _given_options(params: dict) -> dict:
         raise CmrError(f"--checkpoint-every-steps must be at least 1, got {p['checkpoint_every_steps']}")
     p.update(weights=weights or None, uv_height=uv[0] if uv else None, uv_width=uv[1] if uv else None,
              texture=False if p.pop("no_texture") else None, amp=True if p["amp"] else None,
+             allow_missing_masks=True if p["allow_missing_masks"] else None,
              backbone_weights=str(p["backbone_weights"]) if p["backbone_weights"] else None,
              init=str(p["init"]) if p["init"] else None)
     not_options = {"preset"}  # a field, given to preset_options by name
@@ -150,6 +151,11 @@ def train_command(
                                                      "(default: cpu 55, paper none)."),
     num_workers: Optional[int] = typer.Option(None, "--num-workers", help="DataLoader worker processes (default: 0)."),
     amp: bool = typer.Option(False, "--amp", help="Mixed precision for the network (CUDA only)."),
+    allow_missing_masks: bool = typer.Option(False, "--allow-missing-masks",
+                                             help="Train images without a mask on their keypoints, camera and "
+                                                  "the shape priors alone (the mask and texture terms see only "
+                                                  "the images with one). Without it such an image is an error; "
+                                                  "`cmr masks` makes masks from the boxes and keypoints."),
     objective_threads: Optional[int] = typer.Option(None, "--objective-threads",
                                                     help="1: run the renderer and losses on one intra-op thread "
                                                          "(their chunks still split between the threads); faster "

@@ -353,9 +353,9 @@ class CropDataset(torch.utils.data.Dataset):
                 raise DataError(f"has {rec.num_keypoints} keypoints but the category {self.spec.name!r} has {K}",
                                 src, i, rec.rel_path)
             if rec.mask is None and self.require_masks:
-                raise DataError("has no mask, and training needs one for every image: make them from the boxes "
-                                "and keypoints with `cmr masks ANNOTATIONS.mat --images DIR -o WITH_MASKS.mat`",
-                                src, i, rec.rel_path)
+                raise DataError("has no mask: make masks from the boxes and keypoints with `cmr masks "
+                                "ANNOTATIONS.mat --images DIR -o WITH_MASKS.mat`, or train without them "
+                                "(`cmr train --allow-missing-masks`)", src, i, rec.rel_path)
             self._bbox0[i] = rec.bbox0()
             self._kp0[i] = rec.keypoints0()
 

@@ -235,6 +235,16 @@ class ModelOutput(NamedTuple):
     uv_image: Tensor | None
     cam_head: CameraHeadOutput | None = None
 
+    def select(self, keep: Tensor) -> "ModelOutput":
+        """The outputs of the images ``keep`` (``(B,)`` bool or indices) picks; the shared
+        ``mean_verts`` and ``vert2kp`` as they are, ``cam_head`` dropped (None)."""
+        def pick(t):
+            return None if t is None else t[keep]
+
+        return self._replace(latent=self.latent[keep], delta=self.delta[keep], verts=self.verts[keep],
+                             cam=self.cam[keep], kp3d=self.kp3d[keep], tex_flow=pick(self.tex_flow),
+                             uv_image=pick(self.uv_image), cam_head=None)
+
 
 # --------------------------------------------------------------------------- blocks
 

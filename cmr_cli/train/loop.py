@@ -332,16 +332,19 @@ class Trainer:
                                   color=opts.color)
         # seed None: each evaluation-mode dataset draws one from torch's generator, in this order.
         view_crop = CropSettings(opts.image_size, padding=opts.padding)
-        self.ds = ds = data.crops(self.files.images, train_crop)
+        need = not opts.allow_missing_masks
+        self.ds = ds = data.crops(self.files.images, train_crop, require_masks=need)
         n = len(ds)
         if n < opts.batch_size:
             raise CmrError(f"only {n} usable training images, fewer than the batch size {opts.batch_size}")
-        self.vis_ds = data.crops(self.files.images, view_crop, data.indices[:4])
+        self.vis_ds = data.crops(self.files.images, view_crop, data.indices[:4], require_masks=need)
         self.val_ds = None
         if self.val_data is not None:
             vi = self.val_data.indices[:opts.val_max_images]
-            self.val_ds = self.val_data.crops(self.val_files.images, view_crop, vi, spec=self.spec)
-            self.vis_ds = self.val_data.crops(self.val_files.images, view_crop, vi[:4], spec=self.spec)
+            self.val_ds = self.val_data.crops(self.val_files.images, view_crop, vi, spec=self.spec,
+                                              require_masks=False)
+            self.vis_ds = self.val_data.crops(self.val_files.images, view_crop, vi[:4], spec=self.spec,
+                                              require_masks=False)
         if data.skipped:
             self.say(f"training on {n} images ({', '.join(f'{v} {k}' for k, v in data.skipped.items())} skipped)")
         else:

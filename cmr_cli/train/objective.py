@@ -87,7 +87,7 @@ class Objective(nn.Module):
         self.texture_fn: Callable | None = make_texture_loss(texture_loss) if need_tex else None
 
     def forward(self, out: ModelOutput, image: Tensor, mask: Tensor, keypoints: Tensor, sfm_cam: Tensor,
-                dt: Tensor | None = None) -> LossResult:
+                dt: Tensor | None = None, has_mask: Tensor | None = None) -> LossResult:
         """Evaluate the terms.
 
         Args:
@@ -97,7 +97,13 @@ class Objective(nn.Module):
             keypoints: ``(B, K, 3)`` normalised keypoints with visibility.
             sfm_cam: ``(B, 7)`` SfM cameras.
             dt: ``(B, S, S)`` distance-transform barrier of ``mask`` (computed if None).
+            has_mask: ``(B,)`` bool, whether each image has a true mask (None: all). The
+                terms that read the mask (``mask``, ``mask_chamfer``, ``tex``, ``tex_dt``)
+                are then means over the images that have one, and 0 (with a gradient of 0)
+                when none has; the keypoint, camera and prior terms see every image.
         """
+        if has_mask is not None and not bool(has_mask.all()):
+            return self._partial_masks(out, image, mask, keypoints, sfm_cam, dt, has_mask)
         S = image.shape[-1]
         w = self.weights
         cam = out.cam if self.render_camera == "pred" else sfm_cam
@@ -143,3 +149,24 @@ class Objective(nn.Module):
                     dt = dt_barrier_batch(mask)
                 terms["tex_dt"] = texture_dt_loss(out.tex_flow, dt)
         return LossResult(weighted_total(terms, w), terms, mask_pred, tex_pred)
+
+    def _partial_masks(self, out: ModelOutput, image: Tensor, mask: Tensor, keypoints: Tensor, sfm_cam: Tensor,
+                       dt: Tensor | None, has_mask: Tensor) -> LossResult:
+        """:meth:`forward` for a batch where some images have no true mask: every term on the
+        whole batch, then the mask-reading terms again on the images with one (or 0)."""
+        full = self.forward(out, image, mask, keypoints, sfm_cam, dt)
+        terms = dict(full.terms)
+        keep = has_mask.to(image.device)
+        masked = ("mask", "mask_chamfer", "tex", "tex_dt")
+        if bool(keep.any()):
+            sub = out.select(keep)
+            part = self.forward(sub, image[keep], mask[keep], keypoints[keep], sfm_cam[keep],
+                                None if dt is None else dt[keep])
+            for k in masked:
+                if k in terms:
+                    terms[k] = part.terms[k]
+        else:
+            for k in masked:
+                if k in terms:
+                    terms[k] = terms[k] * 0.0
+        return LossResult(weighted_total(terms, self.weights), terms, full.mask_pred, full.tex_pred)

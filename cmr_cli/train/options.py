@@ -114,6 +114,7 @@ class TrainOptions:
     max_nan_steps: int = 5
     grad_clip: float = 0.0
     amp: bool = False
+    allow_missing_masks: bool = False  # images without a mask train on keypoints, camera and priors only
     objective_threads: int = 0
     backbone_weights: str | None = None
     init: str | None = None  # a checkpoint whose weights a new run starts from (cmr train --init)

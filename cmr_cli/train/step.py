@@ -108,9 +108,9 @@ def train_step(net: CMRNet, objective: Objective, optimizer: torch.optim.Optimiz
     if split:
         cut_out, outputs, leaves = _cut_outputs(out)
         with one_thread_ops():
-            res = objective(cut_out, batch.image, batch.mask, batch.keypoints, batch.camera, dt)
+            res = objective(cut_out, batch.image, batch.mask, batch.keypoints, batch.camera, dt, batch.has_mask)
     else:
-        res = objective(out, batch.image, batch.mask, batch.keypoints, batch.camera, dt)
+        res = objective(out, batch.image, batch.mask, batch.keypoints, batch.camera, dt, batch.has_mask)
     t = tick("losses", t)
     names = list(res.terms)
     vals = all_mean(torch.stack([res.terms[k].detach() for k in names] + [res.total.detach()]).float()).tolist()
