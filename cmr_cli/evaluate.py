@@ -21,10 +21,23 @@
 - :func:`align_frames`: the similarity between a model's (SfM) frame and the true frame,
   fitted on the two *mean* keypoint shapes, with its residual (:class:`FrameAlignment`);
   :func:`align_rotations` is the rotation-only fit used when no shape is at hand.
-- :func:`chamfer_distance`: symmetric mean nearest-neighbour distance of surface samples.
+- :func:`chamfer_distance`: symmetric mean nearest-neighbour distance of surface samples
+  (:func:`nearest_distances`).
 - :func:`voxelize` / :func:`voxel_iou`: solid occupancy of closed meshes on a ``32^3`` grid
   by ray parity (a vertical ray per voxel column, crossings sorted and filled pairwise),
   and the IoU of two occupancies on a shared grid that covers both meshes.
+- :func:`fscore` / :func:`fscore_from_distances`: F-score of two surface samplings at
+  distances that are fractions (1 %, 2 %, 5 %) of the true mesh's bounding-box diagonal
+  (Tatarchenko et al., CVPR 2019).
+- :func:`angle_deficits` / :func:`spike_share`: the discrete Gaussian curvature (angle
+  deficit) of each vertex, and the share of vertices where its magnitude exceeds
+  :data:`SPIKE_DEG` degrees (a needle or a crumple fails, a smooth surface passes).
+- :func:`axis_extents` / :func:`extent_ratios`: the trimmed extent of a surface sampling
+  along x, y and z, and the predicted over the true extents (a shape that is flat seen
+  from the side shows a small ratio on one axis).
+
+Conventions: vertices ``(V, 3)`` float, faces ``(F, 3)`` integer vertex indices (0-based
+triangles), point samples ``(N, 3)``; distances are in the units of the vertices.
 """
 
 from __future__ import annotations
@@ -39,7 +52,9 @@ __all__ = ["IOU_THRESHOLDS", "PCK_THRESHOLDS", "PCK_SCALE", "mask_iou", "iou_cur
            "keypoint_errors", "rotation_errors", "Similarity", "fit_similarity", "apply_similarity",
            "FrameAlignment", "align_frames", "align_rotations", "share_under",
            "chamfer_distance", "sample_surface", "mesh_chamfer", "mesh_components", "voxelize", "voxel_grid", "voxel_iou",
-           "MaskScores", "summarise_masks"]
+           "MaskScores", "summarise_masks", "nearest_distances", "FSCORE_THRESHOLDS", "FScore", "bbox_diagonal",
+           "fscore", "fscore_from_distances",
+           "SPIKE_DEG", "angle_deficits", "spike_share", "EXTENT_TRIM", "axis_extents", "extent_ratios"]
 
 IOU_THRESHOLDS = np.linspace(0.0, 1.0, 50)
 PCK_THRESHOLDS = (0.1, 0.15)
@@ -246,14 +261,23 @@ def share_under(errors_deg, limit: float = 30.0) -> float:
     return float((e < limit).mean()) if e.size else float("nan")
 
 
+def nearest_distances(a, b) -> tuple[np.ndarray, np.ndarray]:
+    """``(d_a (N,), d_b (M,))``: the distance from each point of ``a (N, 3)`` to its nearest
+    point of ``b (M, 3)``, and from each of ``b`` to its nearest of ``a`` (scipy cKDTree)."""
+    from scipy.spatial import cKDTree
+
+    A, B = _np(a).reshape(-1, 3), _np(b).reshape(-1, 3)
+    if len(A) == 0 or len(B) == 0:
+        return np.full(len(A), np.inf), np.full(len(B), np.inf)
+    da, _ = cKDTree(B).query(A)
+    db, _ = cKDTree(A).query(B)
+    return da, db
+
+
 def chamfer_distance(a, b) -> float:
     """Symmetric Chamfer distance ``mean_a min_b |a - b| + mean_b min_a |b - a|`` (not
     squared) of point sets ``(N, 3)`` and ``(M, 3)``."""
-    from scipy.spatial import cKDTree
-
-    A, B = _np(a), _np(b)
-    da, _ = cKDTree(B).query(A)
-    db, _ = cKDTree(A).query(B)
+    da, db = nearest_distances(a, b)
     return float(da.mean() + db.mean())
 
 
@@ -364,3 +388,174 @@ def voxel_iou(verts_a, faces_a, verts_b, faces_b, res: int = 32) -> float:
     B = voxelize(verts_b, faces_b, origin, spacing, res)
     union = np.logical_or(A, B).sum()
     return float(np.logical_and(A, B).sum() / union) if union else 1.0
+
+
+# --------------------------------------------------------------------------- F-score
+
+FSCORE_THRESHOLDS = (0.01, 0.02, 0.05)
+"""F-score distances as fractions of the true mesh's bounding-box diagonal."""
+
+
+class FScore(NamedTuple):
+    """F-score of a predicted against a true surface sampling at several distances.
+
+    Attributes:
+        thresholds: ``(T,)`` the distances as fractions of ``diagonal``.
+        distances: ``(T,)`` the distances themselves (``thresholds * diagonal``).
+        precision: ``(T,)`` share of predicted samples within the distance of a true one.
+        recall: ``(T,)`` share of true samples within the distance of a predicted one.
+        fscore: ``(T,)`` ``2 P R / (P + R)`` (0 where both are 0).
+        diagonal: the length the thresholds are fractions of.
+    """
+
+    thresholds: np.ndarray
+    distances: np.ndarray
+    precision: np.ndarray
+    recall: np.ndarray
+    fscore: np.ndarray
+    diagonal: float
+
+
+def bbox_diagonal(verts) -> float:
+    """Length of the diagonal of the axis-aligned bounding box of ``verts (V, 3)``."""
+    v = _np(verts)
+    return float(np.linalg.norm(v.max(0) - v.min(0))) if len(v) else 0.0
+
+
+def fscore(pred_points, gt_points, thresholds: Sequence[float] = FSCORE_THRESHOLDS,
+           diagonal: float | None = None) -> FScore:
+    """F-score of ``pred_points (N, 3)`` against ``gt_points (M, 3)`` (Tatarchenko et al.,
+    "What do single-view 3D reconstruction networks learn?", CVPR 2019).
+
+    With ``d = t * diagonal`` for each ``t`` of ``thresholds``: precision is the share of
+    predicted points whose nearest true point is at most ``d`` away, recall the share of
+    true points whose nearest predicted point is at most ``d`` away, and ``F = 2 P R / (P +
+    R)`` (0 when ``P + R = 0``, e.g. when either set is empty). Nearest neighbours are taken
+    among the points (both sets are surface samples, e.g. the ones :func:`chamfer_distance`
+    is computed on), so two independent samplings of one surface score below 1 at
+    distances near the sample spacing.
+
+    Args:
+        diagonal: the length the thresholds are fractions of; None: :func:`bbox_diagonal`
+            of ``gt_points`` (pass the true mesh's vertices' diagonal to follow the paper).
+    """
+    B = _np(gt_points).reshape(-1, 3)
+    d_pred, d_gt = nearest_distances(pred_points, B)
+    return fscore_from_distances(d_pred, d_gt, thresholds, bbox_diagonal(B) if diagonal is None else diagonal)
+
+
+def fscore_from_distances(d_pred, d_gt, thresholds: Sequence[float] = FSCORE_THRESHOLDS,
+                          diagonal: float = 1.0) -> FScore:
+    """:func:`fscore` from the nearest-neighbour distances of :func:`nearest_distances`
+    (``d_pred (N,)``: predicted to true; ``d_gt (M,)``: true to predicted), e.g. the ones a
+    Chamfer distance was computed from."""
+    da, db = _np(d_pred).ravel(), _np(d_gt).ravel()
+    t = np.asarray(thresholds, dtype=np.float64).ravel()
+    diag = float(diagonal)
+    d = t * diag
+    prec = (da[None, :] <= d[:, None]).mean(1) if da.size else np.zeros_like(t)
+    rec = (db[None, :] <= d[:, None]).mean(1) if db.size else np.zeros_like(t)
+    f = np.where(prec + rec > 0, 2 * prec * rec / np.maximum(prec + rec, 1e-300), 0.0)
+    return FScore(t, d, prec, rec, f, diag)
+
+
+# --------------------------------------------------------------------------- spikes
+
+SPIKE_DEG = 30.0
+"""Angle-deficit magnitude, in degrees, above which a vertex counts as a spike (or crumple)."""
+
+
+def angle_deficits(verts, faces) -> np.ndarray:
+    """Discrete Gaussian curvature of each vertex: ``2 pi - sum of the incident triangle
+    angles at it``, in radians, ``(V,)`` float64.
+
+    Positive at a cone tip (a needle's tip nears ``2 pi``), negative at a saddle (the ring
+    around a needle's base), near 0 on a smooth, finely meshed surface: on a closed genus-0
+    mesh the deficits sum to ``4 pi`` (Gauss-Bonnet), so a smooth one with ``V`` vertices
+    averages ``4 pi / V`` (about 1.1 degrees at 642 vertices). Angles only, so the value is
+    unchanged by any similarity (scale, rotation, translation) of the vertices. NaN for a
+    vertex no face uses, or one on an edge that does not have exactly two faces (an open
+    boundary, whose deficit would be ``pi - sum``, or a non-manifold edge). A degenerate
+    triangle contributes angles that sum to at most ``pi`` (``atan2``, 0 at a zero-length
+    edge), never NaN.
+
+    Args:
+        verts: ``(V, 3)``; faces: ``(F, 3)`` 0-based vertex indices.
+    """
+    v, f = _np(verts), np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    nv = len(v)
+    if len(f) == 0:
+        return np.full(nv, np.nan)
+    tri = v[f]  # (F, 3, 3)
+    ang = np.empty(f.shape, dtype=np.float64)
+    for k in range(3):
+        u = tri[:, (k + 1) % 3] - tri[:, k]
+        w = tri[:, (k + 2) % 3] - tri[:, k]
+        ang[:, k] = np.arctan2(np.linalg.norm(np.cross(u, w), axis=1), (u * w).sum(1))
+    deficit = 2 * np.pi - np.bincount(f.ravel(), ang.ravel(), minlength=nv)
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    key = edges[:, 0] * nv + edges[:, 1]
+    uk, cnt = np.unique(key, return_counts=True)
+    bad = uk[cnt != 2]
+    ok = np.zeros(nv, dtype=bool)
+    ok[f.ravel()] = True
+    ok[bad // nv] = False
+    ok[bad % nv] = False
+    deficit[~ok] = np.nan
+    return deficit
+
+
+def spike_share(verts, faces, threshold_deg: float = SPIKE_DEG) -> float:
+    """The spike measure: the share of vertices whose angle deficit
+    (:func:`angle_deficits`) has a magnitude above ``threshold_deg`` degrees (default
+    :data:`SPIKE_DEG`, 30), over the vertices where it is defined (NaN if none is).
+
+    30 degrees is the deficit of a cone tip with a half-angle of about 66 degrees
+    (``2 pi (1 - sin 66) = 30`` degrees for a smooth cone), or of a vertex raised above a
+    flat ring of six neighbours by about 0.42 of the ring's radius. A smooth, evenly meshed
+    surface of 600-2600 vertices stays far below it everywhere (an icosphere: 1.3 degrees
+    at 642 vertices, 0.3 at 2,562) and scores 0; a needle fails at its tip (near 360
+    degrees) and at the saddles around its base, so moving 5 % of an icosphere's vertices
+    out by half the radius scores about 0.29. A mesh's genuine corners count too: a box's
+    8 corners (90 degrees each), a bird's beak tip. Scale- and rotation-invariant (angles
+    only); it depends on the meshing, so compare meshes of similar vertex counts.
+
+    Args:
+        verts: ``(V, 3)``; faces: ``(F, 3)`` 0-based vertex indices.
+    """
+    d = angle_deficits(verts, faces)
+    d = d[np.isfinite(d)]
+    return float((np.abs(d) > np.radians(threshold_deg)).mean()) if d.size else float("nan")
+
+
+# --------------------------------------------------------------------------- thickness
+
+EXTENT_TRIM = 0.02
+"""Share of the samples left out at each end of an axis by :func:`axis_extents`."""
+
+
+def axis_extents(points, trim: float = EXTENT_TRIM) -> np.ndarray:
+    """``(3,)`` extent of ``points (N, 3)`` along x, y and z: the spread between the
+    ``trim`` and ``1 - trim`` quantiles of each coordinate (default 2 % and 98 %;
+    ``trim=0``: the bounding box). On area-uniform surface samples
+    (:func:`sample_surface`) the trim drops the outermost 2 % of the surface at each end,
+    so a few needles do not stretch the extent the way they stretch a bounding box."""
+    p = _np(points).reshape(-1, 3)
+    if len(p) == 0:
+        return np.full(3, np.nan)
+    lo, hi = np.quantile(p, [trim, 1.0 - trim], axis=0)
+    return hi - lo
+
+
+def extent_ratios(pred_points, gt_points, trim: float = EXTENT_TRIM) -> np.ndarray:
+    """``(3,)`` :func:`axis_extents` of ``pred_points (N, 3)`` over those of ``gt_points
+    (M, 3)`` per axis (x, y, z), both in one frame (NaN where the true extent is 0): 1
+    where the prediction is as thick as the truth along that axis, 0.1 where it is ten
+    times flatter. Being quantiles of the surface, trimmed extents depend a little on how
+    the area is spread, not only on the size: an ellipsoid flattened to a quarter of its
+    height comes out about 4 % short of the round one across (its area thins out towards
+    the rim); a box's faces hold the trim whatever its proportions, so a box flattened to
+    10 % along z gives exactly ``(1, 1, 0.1)`` against the unit box."""
+    a, b = axis_extents(pred_points, trim), axis_extents(gt_points, trim)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(b > 0, a / np.where(b > 0, b, 1.0), np.nan)

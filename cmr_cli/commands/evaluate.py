@@ -65,6 +65,52 @@ def print_scores(res: dict) -> None:
         for s in ("full", "mean"):
             t3.add_row(names[s], f"{s3[s]['chamfer']:.4f}", f"{s3[s]['voxel_iou']:.3f}")
         console.print(t3)
+        if "spike" in s3["full"]:
+            _print_surface(s3, names)
+
+
+def _print_surface(s3: dict, names: dict) -> None:
+    """The second 3D table: F-scores, the spike share and the extent ratios (see
+    :mod:`cmr_cli.evaluate`), with a reference row for the true meshes."""
+    from rich.table import Table
+
+    from ..evaluate import SPIKE_DEG
+    from ..ui import console
+
+    fkeys = [k for k in s3["full"] if k.startswith("fscore@")]
+    t = Table(title="3D surface and thickness vs ground truth", title_justify="left")
+    t.add_column("shape", justify="left")
+    for k in fkeys:
+        t.add_column(f"F@{100 * float(k.split('@')[1]):g}%", justify="right")
+    t.add_column("spike", justify="right")
+    for a in "xyz":
+        t.add_column(f"extent {a}", justify="right")
+
+    def num(x, fmt=".3f"):
+        return "-" if x is None or x != x else format(x, fmt)
+
+    for s in ("full", "mean"):
+        r = s3[s]
+        t.add_row(names[s], *(num(r[k]) for k in fkeys), num(r["spike"]),
+                  *(num(x, ".2f") for x in r["extent_ratio"]))
+    g = s3.get("gt")
+    if g is not None:
+        t.add_row("true mesh", *(num(g.get(k)) for k in fkeys), num(g.get("spike")), "-", "-", "-")
+    console.print(t)
+    nv = s3.get("num_verts")
+    verts = f" ({nv} vertices)" if nv else ""
+    notes = [f"F@d: F-score of the surface samples, matched within d of the true mesh's box diagonal; spike: share "
+             f"of vertices with |angle deficit| > {SPIKE_DEG:g} deg{verts}, 0 when smooth; extent: predicted / true "
+             "size along the canonical axis (median; small: flat)"]
+    if "extent_ratio_view" in s3["full"]:
+        views = "; ".join(f"{names[s]} " + " ".join(num(x, ".2f") for x in s3[s]["extent_ratio_view"])
+                          for s in ("full", "mean"))
+        notes.append(f"extent along the true camera's image x, image y and depth (median): {views}")
+    if g is not None:
+        notes.append(f"true mesh: a second sampling of itself (the F-score a perfect shape reaches) and its own "
+                     f"spike share ({g['num_verts']} vertices)")
+    for line in notes:
+        console.print(line, highlight=False, soft_wrap=True)
 
 
 def evaluate_command(

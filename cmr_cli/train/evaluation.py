@@ -26,7 +26,17 @@ the alignment's rotation; also the unaligned median and the share under 30 degre
 3D error of image i: the predicted (and the mean) mesh mapped by the same alignment into
 the true mean frame, then by the similarity that maps the true mean keypoints onto image
 i's true keypoints (ground truth only), against the true mesh: Chamfer distance and
-32^3 voxel IoU.
+32^3 voxel IoU, and on the same aligned surface samples (``chamfer_points`` of each mesh)
+the F-score at 1, 2 and 5 % of the true mesh's bounding-box diagonal
+(:func:`cmr_cli.evaluate.fscore`) and the extent ratios along the canonical x, y and z
+(:func:`cmr_cli.evaluate.extent_ratios`) and along the true camera's axes (image x, image
+y, depth: ``extent_ratio_view``, where a shape that is only right from the camera shows a
+small depth ratio); and the spike measure of the mesh itself
+(:func:`cmr_cli.evaluate.spike_share`, unchanged by the alignment). F-score and spike are
+means over the images, the extent ratios medians. For reference the true meshes get the
+spike measure as they are (their own vertex count, ``shape3d["gt"]["num_verts"]``) and the
+F-score of a second, independent sampling of themselves: the best a perfect prediction
+can score with that many samples.
 """
 
 from __future__ import annotations
@@ -41,9 +51,10 @@ import torch
 
 from ..camera import project, quat_to_rotmat
 from ..errors import CmrError
-from ..evaluate import (FrameAlignment, align_frames, align_rotations, apply_similarity, fit_similarity,
-                        mask_iou, mesh_chamfer, pck, rotation_errors, share_under, summarise_masks, voxel_grid,
-                        voxelize)
+from ..evaluate import (FSCORE_THRESHOLDS, FrameAlignment, align_frames, align_rotations, apply_similarity,
+                        bbox_diagonal, extent_ratios, fit_similarity, fscore_from_distances, mask_iou,
+                        nearest_distances, pck, rotation_errors, sample_surface, share_under, spike_share,
+                        summarise_masks, voxel_grid, voxelize)
 from ..model import CMRNet
 from ..model.load import load_model  # noqa: F401 (importable from here for cmr export)
 from ..render import Renderer, to_render_ndc
@@ -243,7 +254,12 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
     ``{"num_images", "grid": {"full/pred": {"mean_iou", "curve": [...], "pck@0.1", "pck@0.15",
     "num_images"}, ...}, "iou_thresholds": [...], "frame_alignment": {...}, "rotation": {...},
     "shape3d": {...}}``; the 3D parts only with ground truth, over at most ``max_3d`` images
-    (evenly spread).
+    (evenly spread). ``shape3d`` has, for ``"full"`` and ``"mean"``: ``"chamfer"``,
+    ``"voxel_iou"``, ``"fscore@0.01"``, ``"fscore@0.02"``, ``"fscore@0.05"``, ``"spike"``
+    (means over the images), ``"extent_ratio"`` ``[x, y, z]`` and ``"extent_ratio_view"``
+    ``[image x, image y, depth]`` (medians); ``"gt"``: the true meshes' ``"spike"``,
+    ``"num_verts"`` and the ``"fscore@..."`` of a second sampling of themselves; and
+    ``"num_verts"`` (of the predicted mesh), ``"num_images"``, ``"voxel_res"``.
 
     Args:
         model_shape: ``(K, 3)`` the SfM mean keypoint shape of the model's frame (see the
@@ -308,7 +324,11 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
         return res
     n = len(idx)
     pick = np.arange(n) if max_3d is None or n <= max_3d else np.linspace(0, n - 1, max_3d).round().astype(int)
-    out = {s: {"chamfer": [], "voxel_iou": []} for s in SHAPES}
+    fkeys = [f"fscore@{t:g}" for t in FSCORE_THRESHOLDS]
+    out = {s: {"chamfer": [], "voxel_iou": [], "spike": [], "extent_ratio": [], "extent_ratio_view": [],
+               **{k: [] for k in fkeys}} for s in SHAPES}
+    ref = {"spike": [], **{k: [] for k in fkeys}}  # the true meshes themselves
+    mean_spike = spike_share(pred.mean_verts, pred.faces)  # a similarity leaves it unchanged
     for j in pick:
         i = idx[j]
         gv = gt.verts[i].astype(np.float64)
@@ -318,15 +338,35 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
                    for s, v in (("full", pred.verts[j]), ("mean", pred.mean_verts))}
         origin, spacing = voxel_grid(gv, *aligned.values(), res=voxel_res)
         occ_gt = voxelize(gv, gt.faces, origin, spacing, voxel_res)
+        gt_pts = sample_surface(gv, gt.faces, chamfer_points, int(i) + 1)
+        diag = bbox_diagonal(gv)
         for s, v in aligned.items():
             occ = voxelize(v, pred.faces, origin, spacing, voxel_res)
             union = np.logical_or(occ, occ_gt).sum()
             out[s]["voxel_iou"].append(float(np.logical_and(occ, occ_gt).sum() / union) if union else 1.0)
-            out[s]["chamfer"].append(mesh_chamfer(v, pred.faces, gv, gt.faces, n=chamfer_points, seed=int(i)))
+            pts = sample_surface(v, pred.faces, chamfer_points, int(i))
+            d_pred, d_gt = nearest_distances(pts, gt_pts)
+            out[s]["chamfer"].append(float(d_pred.mean() + d_gt.mean()))  # = chamfer_distance(pts, gt_pts)
+            for k, f in zip(fkeys, fscore_from_distances(d_pred, d_gt, FSCORE_THRESHOLDS, diag).fscore):
+                out[s][k].append(float(f))
+            out[s]["extent_ratio"].append(extent_ratios(pts, gt_pts))
+            out[s]["extent_ratio_view"].append(extent_ratios(pts @ R_gt[j].T, gt_pts @ R_gt[j].T))
+            out[s]["spike"].append(spike_share(pred.verts[j], pred.faces) if s == "full" else mean_spike)
+        ref["spike"].append(spike_share(gv, gt.faces))
+        again = sample_surface(gv, gt.faces, chamfer_points, int(i) + 2)
+        ceiling = fscore_from_distances(*nearest_distances(again, gt_pts), FSCORE_THRESHOLDS, diag)
+        for k, f in zip(fkeys, ceiling.fscore):
+            ref[k].append(float(f))
         if on_item:
             on_item(1)
-    res["shape3d"] = {s: {"chamfer": _nanmean(v["chamfer"]), "voxel_iou": _nanmean(v["voxel_iou"])}
+    res["shape3d"] = {s: {"chamfer": _nanmean(v["chamfer"]), "voxel_iou": _nanmean(v["voxel_iou"]),
+                          **{k: _nanmean(v[k]) for k in fkeys}, "spike": _nanmean(v["spike"]),
+                          **{k: [float(x) for x in np.nanmedian(np.stack(v[k]), axis=0)]
+                             for k in ("extent_ratio", "extent_ratio_view")}}
                       for s, v in out.items()}
+    res["shape3d"]["gt"] = {"spike": _nanmean(ref["spike"]), "num_verts": int(gt.verts.shape[1]),
+                            **{k: _nanmean(ref[k]) for k in fkeys}}
+    res["shape3d"]["num_verts"] = int(pred.mean_verts.shape[0])
     res["shape3d"]["num_images"] = int(len(pick))
     res["shape3d"]["voxel_res"] = int(voxel_res)
     return res
