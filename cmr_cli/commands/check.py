@@ -51,6 +51,22 @@ def register(app: typer.Typer) -> None:
         return 0
 
 
+def mask_hint(missing: int, total: int, annotations: Path, images: Path) -> str:
+    """The line that says how many images have no mask (`cmr train` needs one per image)
+    and the `cmr masks` command that makes them."""
+    from shlex import quote
+
+    out = Path(annotations).with_name(f"{Path(annotations).stem}_masks.mat")
+    if total == 1:
+        some = "the image has no mask"
+    elif missing == total:
+        some = f"none of the {total} images has a mask"
+    else:
+        some = f"{missing} of {total} images have no mask"
+    return (f"{some} (`cmr train` needs one per image): make {'it' if missing == 1 else 'them'} with "
+            f"`cmr masks {quote(str(annotations))} --images {quote(str(images))} -o {quote(str(out))}`")
+
+
 def run_check(annotations: Path, images: Path, category: str | None, skip_bad: bool, min_visible: int):
     """Validate and print the summary; raises CmrError (exit 1) on the first problem
     without ``skip_bad``, or when no image is usable. With ``skip_bad`` every bad image is
@@ -89,6 +105,8 @@ def run_check(annotations: Path, images: Path, category: str | None, skip_bad: b
     t.add_row("bad", styled((str(result.num_bad), "red")) if result.num_bad else "0")
     for r, n in result.counts().items():
         t.add_row(f"  {REASONS[r]}", str(n))
+    no_mask = [i for i, r in enumerate(records) if r is not None and r.mask_shape is None]
+    t.add_row("without a mask", styled((str(len(no_mask)), "yellow")) if no_mask else "0")
     good = np.asarray(result.good, dtype=np.int64)
     if good.size:
         nv = result.num_visible[good]
@@ -109,6 +127,9 @@ def run_check(annotations: Path, images: Path, category: str | None, skip_bad: b
     for b in result.bad:  # every one: --skip-bad promises the full list
         console.print(styled(("bad", "yellow"), f" {b.message}"), soft_wrap=True)
     console.print(result.summary(), highlight=False)
+    if no_mask:
+        console.print(mask_hint(len(no_mask), result.num_images, annotations, images), highlight=False,
+                      soft_wrap=True)
     if not good.size:
         raise CmrError(f"no usable images: {result.summary()}", annotations)
     return result
