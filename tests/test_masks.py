@@ -274,7 +274,7 @@ def test_check_reports_the_images_without_a_mask(tmp_path, capsys):
     out = capsys.readouterr().out
     assert re.search(rf"without a mask\s*│\s*{N_IMAGES}\s", out)
     hint = [ln for ln in _lines(out) if "cmr masks" in ln]
-    assert hint == [f"none of the {N_IMAGES} images has a mask (`cmr train` needs one per image): make them with "
+    assert hint == [f"none of the {N_IMAGES} images has a mask (`cmr train` needs one per image, or --allow-missing-masks): make them with "
                     f"`cmr masks {ann} --images {images} -o {tmp_path / 'train_masks.mat'}`"]
     recs = read_annotations(ann)
     recs[0].mask = np.ones((SIZE[1], SIZE[0]), np.uint8)

@@ -63,7 +63,8 @@ def mask_hint(missing: int, total: int, annotations: Path, images: Path) -> str:
         some = f"none of the {total} images has a mask"
     else:
         some = f"{missing} of {total} images have no mask"
-    return (f"{some} (`cmr train` needs one per image): make {'it' if missing == 1 else 'them'} with "
+    them = "it" if missing == 1 else "them"
+    return (f"{some} (`cmr train` needs one per image, or --allow-missing-masks): make {them} with "
             f"`cmr masks {quote(str(annotations))} --images {quote(str(images))} -o {quote(str(out))}`")
 
 
