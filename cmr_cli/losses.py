@@ -51,14 +51,14 @@ __all__ = ["LossWeights", "TERMS", "keypoint_loss", "mask_loss", "camera_loss", 
            "make_texture_loss", "texture_loss", "dt_barrier", "dt_barrier_batch", "texture_dt_loss",
            "weighted_total", "TEXTURE_LOSSES", "mask_outline", "mask_chamfer_loss"]
 
-TERMS = ("kp", "mask", "cam", "deform", "smooth", "vert2kp", "tex", "tex_dt", "mask_chamfer")
+TERMS = ("kp", "mask", "cam", "deform", "smooth", "vert2kp", "tex", "tex_dt", "mask_chamfer", "normal")
 TEXTURE_LOSSES = ("perceptual", "l1-ssim")
 
 
 @dataclass
 class LossWeights:
     """Weights of the terms; defaults are the release's (``mask_chamfer``, not in the
-    release, is off)."""
+    release, is off, and so is ``normal``, the normal consistency)."""
 
     kp: float = 30.0
     mask: float = 2.0
@@ -69,6 +69,7 @@ class LossWeights:
     tex: float = 0.5
     tex_dt: float = 0.5
     mask_chamfer: float = 0.0
+    normal: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -227,6 +228,37 @@ def deform_loss(delta: Tensor) -> Tensor:
 def smoothness_loss(laplacian: Laplacian, verts: Tensor) -> Tensor:
     """Mean ``||(L V)_i||`` of ``verts (B, V, 3)`` (:func:`cmr_cli.mesh.smoothness_energy`)."""
     return smoothness_energy(laplacian, verts)
+
+
+def face_adjacency(faces) -> Tensor:
+    """``(P, 2)`` int64: the pairs of faces of ``faces (F, 3)`` (0-based vertex indices)
+    that share an edge, each pair once (an edge of more than two faces gives every pair)."""
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    owner = np.repeat(np.arange(len(f)), 3)
+    key = e[:, 0] * (int(f.max()) + 1 if len(f) else 1) + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    key, owner = key[order], owner[order]
+    _, first, count = np.unique(key, return_index=True, return_counts=True)
+    two = first[count == 2]
+    pairs = [np.stack([owner[two], owner[two + 1]], 1)]
+    for s0, c in zip(first[count > 2], count[count > 2]):  # non-manifold edges
+        run = owner[s0:s0 + c]
+        pairs.append(np.array([(run[a], run[b]) for a in range(c) for b in range(a + 1, c)]))
+    return torch.from_numpy(np.concatenate(pairs).reshape(-1, 2).astype(np.int64))
+
+
+def normal_consistency_loss(verts: Tensor, faces: Tensor, pairs: Tensor, eps: float = 1e-12) -> Tensor:
+    """Mean over the face pairs ``pairs (P, 2)`` that share an edge of ``1 - cos`` of the
+    angle between their normals, for ``verts (B, V, 3)`` and ``faces (F, 3)``: 0 for a flat
+    surface, small for a smooth one, near 2 at a needle's tip or a fold (not in the
+    release; PyTorch3D's ``mesh_normal_consistency`` is the same idea). Degenerate faces
+    count with a zero normal (their pairs add 1)."""
+    v = verts[:, faces]  # (B, F, 3, 3)
+    n = torch.cross(v[:, :, 1] - v[:, :, 0], v[:, :, 2] - v[:, :, 0], dim=-1)
+    n = n / (n.norm(dim=-1, keepdim=True) + eps)
+    cos = (n[:, pairs[:, 0]] * n[:, pairs[:, 1]]).sum(-1)
+    return (1.0 - cos).mean()
 
 
 def vert2kp_entropy(A: Tensor, eps: float = 1e-12) -> Tensor:

@@ -30,7 +30,8 @@ from torch import Tensor, nn
 
 from ..camera import project
 from ..losses import (LossWeights, camera_loss, deform_loss, dt_barrier_batch, keypoint_loss,
-                      make_texture_loss, mask_chamfer_loss, mask_loss, mask_outline, smoothness_loss,
+                      face_adjacency, make_texture_loss, mask_chamfer_loss, mask_loss, mask_outline,
+                      normal_consistency_loss, smoothness_loss,
                       texture_dt_loss, vert2kp_entropy, weighted_total)
 from ..mesh import Laplacian
 from ..model import MeshTopology, ModelOutput
@@ -77,6 +78,7 @@ class Objective(nn.Module):
         self.laplacian = Laplacian(mesh.verts, mesh.faces)
         self.register_buffer("faces", torch.from_numpy(mesh.faces).long(), persistent=False)
         self.register_buffer("face_uvs", torch.from_numpy(mesh.face_uvs).float(), persistent=False)
+        self.register_buffer("face_pairs", face_adjacency(mesh.faces), persistent=False)
         if render_camera not in ("sfm", "pred", "both"):
             raise ValueError(f"render_camera must be 'sfm', 'pred' or 'both', got {render_camera!r}")
         self.render_camera = render_camera
@@ -133,6 +135,8 @@ class Objective(nn.Module):
                         else camera_head_loss(head, sfm_cam).total)
         terms["deform"] = deform_loss(out.delta)
         terms["smooth"] = smoothness_loss(self.laplacian, out.verts)
+        if w.normal > 0:
+            terms["normal"] = normal_consistency_loss(out.verts, self.faces, self.face_pairs)
         terms["vert2kp"] = vert2kp_entropy(out.vert2kp)
         tex_pred = None
         if out.uv_image is not None:
