@@ -18,7 +18,7 @@ Prints, as medians over ``--runs``:
 
     python benchmarks/bench_predict.py [--model CKPT] [--images DIR] [--runs 5] [--batch 64]
 
-Without ``--model`` the default model (``$CMR_MODEL`` or ``models/synth-birds-cpu.pt``) is
+Without ``--model`` the default model (``$CMR_MODEL`` or ``models/cub-photos-cpu.pt``) is
 used; without ``--images`` the images under ``examples/`` (or a few ``cmr synth`` images
 made in a temporary folder).
 """

@@ -22,7 +22,7 @@ are the steadier figure on a shared machine; wall is what the 3 s target is abou
     python benchmarks/bench_predict_load.py [--model CKPT] [--n 100 1000] [--modes glb npz]
                                             [--runs 3] [--startup] [--keep DIR]
 
-Without ``--model`` the default model (``$CMR_MODEL`` or ``models/synth-birds-cpu.pt``).
+Without ``--model`` the default model (``$CMR_MODEL`` or ``models/cub-photos-cpu.pt``).
 Compare two trees' start-up by running the script with ``PYTHONPATH=OTHER_TREE``.
 """
 

@@ -44,7 +44,7 @@ def predict(
                                      "with several images, a folder (with one, end it with / for a folder)."),
     model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint, or a run folder (its latest.pt) "
                                                                "(default: $CMR_MODEL, else "
-                                                               "models/synth-birds-cpu.pt)."),
+                                                               "models/cub-photos-cpu.pt)."),
     bbox: Optional[str] = typer.Option(None, "--bbox", help="x1,y1,x2,y2: the object's box, 0-indexed inclusive "
                                                             "pixels (one image only)."),
     mask: Optional[Path] = typer.Option(None, "--mask", help="The object's mask, the size of the image (one image "

@@ -20,7 +20,7 @@ def texture_transfer(
     preview: Optional[Path] = typer.Option(None, "--preview", help="Picture (.png, .jpg, .webp): A, B and the "
                                                                    "result."),
     model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint for both images (default: $CMR_MODEL, "
-                                                               "else models/synth-birds-cpu.pt)."),
+                                                               "else models/cub-photos-cpu.pt)."),
     model_b: Optional[Path] = typer.Option(None, "--model-b", help="Another checkpoint for B (same category "
                                                                    "and mesh)."),
     category: Optional[str] = typer.Option(None, "--category", help="Refuse a checkpoint of any other category "

@@ -5,7 +5,7 @@ Typical use::
     from cmr_cli.predict.predictor import Predictor
     from cmr_cli.predict.preprocess import prepare_image
 
-    pr = Predictor.load("models/synth-birds-cpu.pt", device="auto")
+    pr = Predictor.load("models/cub-photos-cpu.pt", device="auto")
     crop = prepare_image("bird.jpg", pr.crop_size)
     [pred] = pr.predict([crop], ["bird.jpg"])          # list of Prediction
 
@@ -46,7 +46,7 @@ __all__ = ["MODEL_ENV", "DEFAULT_MODEL_NAME", "HOLE_COLOUR", "SAMPLED_DETAIL_SIZ
            "Predictor", "TexelTable", "texel_table", "sampled_uv_image", "mirror_texel_index"]
 
 MODEL_ENV = "CMR_MODEL"
-DEFAULT_MODEL_NAME = "synth-birds-cpu.pt"
+DEFAULT_MODEL_NAME = "cub-photos-cpu.pt"
 SAMPLED_DETAIL_SIZE = 256
 """Crop size the ``sampled`` texture paints from (the release's input size)."""
 HOLE_COLOUR = (1.0, 0.0, 1.0)
@@ -54,7 +54,7 @@ HOLE_COLOUR = (1.0, 0.0, 1.0)
 
 
 def default_model_path() -> Path:
-    """``<repo>/models/synth-birds-cpu.pt``, found relative to the package."""
+    """``<repo>/models/cub-photos-cpu.pt`` (the bird model for photos), found relative to the package."""
     import cmr_cli
 
     return Path(cmr_cli.__file__).resolve().parents[1] / "models" / DEFAULT_MODEL_NAME
