@@ -361,7 +361,8 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
             on_item(1)
     res["shape3d"] = {s: {"chamfer": _nanmean(v["chamfer"]), "voxel_iou": _nanmean(v["voxel_iou"]),
                           **{k: _nanmean(v[k]) for k in fkeys}, "spike": _nanmean(v["spike"]),
-                          **{k: [float(x) for x in np.nanmedian(np.stack(v[k]), axis=0)]
+                          **{k: ([float(x) for x in np.nanmedian(np.stack(v[k]), axis=0)] if v[k]
+                                 else [float("nan")] * 3)
                              for k in ("extent_ratio", "extent_ratio_view")}}
                       for s, v in out.items()}
     res["shape3d"]["gt"] = {"spike": _nanmean(ref["spike"]), "num_verts": int(gt.verts.shape[1]),

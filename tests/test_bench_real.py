@@ -1,0 +1,33 @@
+"""``benchmarks/bench_real.py``: it skips cleanly without a photo sample, and, where the
+CUB sample in the release's layout is present beside the repository, the shipped photo
+model scores on its val photos what its card says."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import bench_real  # noqa: E402
+
+SAMPLE = ROOT.parent / "shared" / "data" / "cub-sample"
+
+
+def test_skips_without_a_sample(tmp_path, capsys):
+    assert bench_real.main([str(tmp_path / "nowhere"), "--model", str(ROOT / "models" / "cub-photos-cpu.pt")]) == 0
+    assert "skipped" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(not (SAMPLE / "val_cub_cleaned.mat").is_file(), reason="no CUB sample beside the repository")
+def test_the_photo_model_scores_its_card_on_the_val_photos(tmp_path):
+    js = tmp_path / "row.json"
+    assert bench_real.main([str(SAMPLE), "--model", str(ROOT / "models" / "cub-photos-cpu.pt"),
+                            "--work", str(tmp_path), "--json", str(js)]) == 0
+    row = json.loads(js.read_text())
+    assert row["images"] == 114
+    assert row["pck@0.1"] == pytest.approx(0.569, abs=0.005)
+    assert row["rot_median_deg"] == pytest.approx(43.0, abs=0.5)
