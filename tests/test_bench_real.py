@@ -1,10 +1,11 @@
-"""``benchmarks/bench_real.py``: it skips cleanly without a photo sample, and, where the
-CUB sample in the release's layout is present beside the repository, the shipped photo
-model scores on its val photos what its card says."""
+"""``benchmarks/bench_real.py``: it skips cleanly without a photo sample, and, given the
+CUB sample of the photo model's card (a folder in the release's layout, named by
+``$CMR_CUB_SAMPLE``), the shipped photo model scores on its val photos what its card says."""
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -14,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import bench_real  # noqa: E402
 
-SAMPLE = ROOT.parent / "shared" / "data" / "cub-sample"
+SAMPLE = Path(os.environ.get("CMR_CUB_SAMPLE", "/nonexistent"))
 
 
 def test_skips_without_a_sample(tmp_path, capsys):
@@ -22,7 +23,7 @@ def test_skips_without_a_sample(tmp_path, capsys):
     assert "skipped" in capsys.readouterr().out
 
 
-@pytest.mark.skipif(not (SAMPLE / "val_cub_cleaned.mat").is_file(), reason="no CUB sample beside the repository")
+@pytest.mark.skipif(not (SAMPLE / "val_cub_cleaned.mat").is_file(), reason="no CUB sample: set CMR_CUB_SAMPLE to its folder")
 def test_the_photo_model_scores_its_card_on_the_val_photos(tmp_path):
     js = tmp_path / "row.json"
     assert bench_real.main([str(SAMPLE), "--model", str(ROOT / "models" / "cub-photos-cpu.pt"),
