@@ -139,8 +139,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, help="OMP threads of the training (default: all)")
     ap.add_argument("--work", type=Path, help="folder for the recipe's files (default: a temporary one)")
     ap.add_argument("--json", type=Path)
-    ap.add_argument("extra", nargs="*", help="more `cmr train` options (after --)")
-    a = ap.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []  # more `cmr train` options, after --
+    a = ap.parse_args(argv[:argv.index("--")] if "--" in argv else argv)
+    a.extra = extra
     ann, sfm, images = sample_files(a.sample, a.split)
     if not (ann.is_file() and sfm.is_file() and images.is_dir()):
         print(f"skipped: {a.sample} is not a sample in the release's CUB layout (no {ann.name}, {sfm.name} "
