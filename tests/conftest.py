@@ -91,3 +91,16 @@ def synth_training_folder(d: Path, n_train: int, n_test: int, image_size: int, s
     assert main(["sfm", str(d / "train.mat")]) == 0
     assert main(["init-meanshape", str(d / "sfm_train.mat"), "--subdivisions", str(subdivisions)]) == 0
     return d
+
+
+SMALL = ["--image-size", "48", "--mask-size", "48", "--tex-render-size", "48", "--uv-size", "16x32",
+         "--tex-upconv", "2", "--batch-size", "8", "--device", "cpu"]
+"""`cmr train` options for the tiny runs of the tests (48 px, small texture, batch 8, CPU)."""
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    """A tiny bird collection (16 train, 4 test at 80 px) with its SfM and mean shape, for the
+    training tests (one per test module)."""
+    return synth_training_folder(tmp_path_factory.mktemp("coll") / "birds", n_train=16, n_test=4, image_size=80,
+                                 seed=5, subdivisions=2)

@@ -3,19 +3,10 @@
 
 import json
 
-import pytest
 
 from cmr_cli.cli import main
-from conftest import synth_training_folder
+from conftest import SMALL
 
-SMALL = ["--image-size", "48", "--mask-size", "48", "--tex-render-size", "48", "--uv-size", "16x32",
-         "--tex-upconv", "2", "--batch-size", "8", "--device", "cpu"]
-
-
-@pytest.fixture(scope="module")
-def folder(tmp_path_factory):
-    return synth_training_folder(tmp_path_factory.mktemp("coll") / "birds", n_train=16, n_test=4, image_size=80,
-                                 seed=5, subdivisions=2)
 
 
 def test_train_then_evaluate(folder, tmp_path, capsys):
