@@ -13,7 +13,10 @@ Columns: training steps and minutes; the predicted camera's median rotation erro
 the frame alignment ``cmr evaluate`` fits) and the share of images under 30 degrees; mask
 IoU and PCK@0.1 through the predicted camera for the full model and the mean shape;
 Chamfer distance of the full model and the mean shape; the SfM camera's median rotation
-error. ``--json`` writes every row. Everything runs through the ``cmr`` command line in
+error; then the 3D scores of docs/learning.md, "The 3D scores": voxel IoU and F-score at 2%
+of the full model and the mean shape, the spike share of the full model, the mean shape
+and the true meshes (resampled to the model's vertex count where evaluate gives that),
+the median extent ratios along x / y / z and along the true camera's depth. ``--json`` writes every row. Everything runs through the ``cmr`` command line in
 subprocesses, so a row is exactly what a user gets from the same commands. A seed whose
 run has an ``eval.json`` is not trained again; ``--rescore`` scores finished runs again
 with today's ``cmr evaluate`` (since commit 4e1c3a4, 2026-12-17, it scores the mesh's hard silhouette, where
@@ -87,16 +90,39 @@ def row_of(res: dict, steps: int, minutes: float, seed: int) -> dict:
         "pck_full": g["full/pred"]["pck@0.1"], "pck_mean": g["mean/pred"]["pck@0.1"],
         "chamfer_full": s3.get("full", {}).get("chamfer"), "chamfer_mean": s3.get("mean", {}).get("chamfer"),
         "rot_sfm": rot.get("median_deg_sfm"),
+        "vox_full": _get(s3, "full", "voxel_iou"), "vox_mean": _get(s3, "mean", "voxel_iou"),
+        "f2_full": _get(s3, "full", "fscore@0.02"), "f2_mean": _get(s3, "mean", "fscore@0.02"),
+        "spike_full": _get(s3, "full", "spike"), "spike_mean": _get(s3, "mean", "spike"),
+        "spike_gt": _get(s3, "gt", "spike_resampled") or _get(s3, "gt", "spike"),
+        "ext_xyz": _get(s3, "full", "extent_ratio"), "ext_depth": (_get(s3, "full", "extent_ratio_view") or [None] * 3)[2],
     }
+
+
+def _get(d: dict, *keys):
+    for k in keys:
+        d = d.get(k) if isinstance(d, dict) else None
+    return d
 
 
 COLS = [("seed", "{}"), ("steps", "{}"), ("minutes", "{:.1f}"), ("rot_median", "{:.1f}"), ("under30", "{:.0%}"),
         ("iou_full", "{:.3f}"), ("iou_mean", "{:.3f}"), ("pck_full", "{:.3f}"), ("pck_mean", "{:.3f}"),
-        ("chamfer_full", "{:.4f}"), ("chamfer_mean", "{:.4f}"), ("rot_sfm", "{:.1f}")]
+        ("chamfer_full", "{:.4f}"), ("chamfer_mean", "{:.4f}"), ("rot_sfm", "{:.1f}"),
+        ("vox_full", "{:.3f}"), ("vox_mean", "{:.3f}"), ("f2_full", "{:.3f}"), ("f2_mean", "{:.3f}"),
+        ("spike_full", "{:.3f}"), ("spike_mean", "{:.3f}"), ("spike_gt", "{:.3f}"), ("ext_xyz", "{:.2f}"),
+        ("ext_depth", "{:.2f}")]
 
 
 def fmt(v, f):
+    if isinstance(v, (list, tuple)):
+        return "/".join(fmt(x, f) for x in v)
     return "-" if v is None else f.format(v)
+
+
+def _median(values: list):
+    """The median of numbers, or per position of equal-length lists."""
+    if isinstance(values[0], (list, tuple)):
+        return [statistics.median(col) for col in zip(*values)]
+    return statistics.median(values)
 
 
 def print_table(category: str, rows: list[dict], train_args: list[str]) -> None:
@@ -106,7 +132,7 @@ def print_table(category: str, rows: list[dict], train_args: list[str]) -> None:
     for r in rows:
         print("| " + " | ".join(fmt(r[c], f) for c, f in COLS) + " |")
     if len(rows) > 1:
-        med = {c: (statistics.median([r[c] for r in rows if r[c] is not None])
+        med = {c: (_median([r[c] for r in rows if r[c] is not None])
                    if any(r[c] is not None for r in rows) else None) for c, _ in COLS[1:]}
         print("| median | " + " | ".join(fmt(med[c], f) for c, f in COLS[1:]) + " |")
         rots = [r["rot_median"] for r in rows if r["rot_median"] is not None]

@@ -54,7 +54,7 @@ __all__ = ["IOU_THRESHOLDS", "PCK_THRESHOLDS", "PCK_SCALE", "mask_iou", "iou_cur
            "chamfer_distance", "sample_surface", "mesh_chamfer", "mesh_components", "voxelize", "voxel_grid", "voxel_iou",
            "MaskScores", "summarise_masks", "nearest_distances", "FSCORE_THRESHOLDS", "FScore", "bbox_diagonal",
            "fscore", "fscore_from_distances",
-           "SPIKE_DEG", "angle_deficits", "spike_share", "EXTENT_TRIM", "axis_extents", "extent_ratios"]
+           "SPIKE_DEG", "angle_deficits", "spike_share", "decimate", "EXTENT_TRIM", "axis_extents", "extent_ratios"]
 
 IOU_THRESHOLDS = np.linspace(0.0, 1.0, 50)
 PCK_THRESHOLDS = (0.1, 0.15)
@@ -526,6 +526,25 @@ def spike_share(verts, faces, threshold_deg: float = SPIKE_DEG) -> float:
     d = angle_deficits(verts, faces)
     d = d[np.isfinite(d)]
     return float((np.abs(d) > np.radians(threshold_deg)).mean()) if d.size else float("nan")
+
+
+def decimate(verts, faces, num_verts: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(verts (V', 3), faces (F', 3))``: the mesh ``verts (V, 3)`` / ``faces (F, 3)``
+    simplified by quadric edge collapse (Garland and Heckbert 1997; trimesh's
+    ``simplify_quadric_decimation``, the fast-simplification package) to
+    ``2 num_verts - 4`` faces, the face count of a closed genus-0 mesh of ``num_verts``
+    vertices, so ``V'`` comes out near ``num_verts`` (more for a mesh of several parts or
+    with open boundaries). A mesh at or below that size is returned as it is. The way to
+    put a true mesh at a predicted mesh's vertex count before comparing their
+    :func:`spike_share`, which depends on the meshing."""
+    import trimesh
+
+    v, f = _np(verts).astype(np.float64), np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    target = max(2 * int(num_verts) - 4, 4)
+    if len(f) <= target:
+        return v, f
+    m = trimesh.Trimesh(v, f, process=False).simplify_quadric_decimation(face_count=target)
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
 
 
 # --------------------------------------------------------------------------- thickness

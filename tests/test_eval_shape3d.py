@@ -148,6 +148,28 @@ def test_spike_corners_and_open_boundaries():
 
 # --------------------------------------------------------------------------- thickness
 
+def test_decimate_to_the_predicted_vertex_count():
+    from cmr_cli.evaluate import decimate
+
+    v, f = _sphere(4)  # 2,562 vertices
+    dv, df = decimate(v, f, 642)
+    assert len(df) == 2 * 642 - 4
+    assert len(dv) == 642  # closed genus 0: V = F / 2 + 2
+    m = trimesh.Trimesh(dv, df, process=False)
+    assert m.is_watertight and m.euler_number == 2
+    # Still the unit sphere, and still smooth at the coarser meshing.
+    np.testing.assert_allclose(np.linalg.norm(dv, axis=1), 1.0, atol=0.02)
+    assert spike_share(dv, df) == 0.0
+    # Needles survive the decimation (it keeps what moves the surface most).
+    nv, _ = _needled(v, share=0.02, height=0.5)
+    assert spike_share(*decimate(nv, f, 642)) > 0.02
+    # A mesh at or below the target is returned as it is.
+    v3, f3 = _sphere(3)
+    out_v, out_f = decimate(v3, f3, 642)
+    np.testing.assert_array_equal(out_f, f3)
+    np.testing.assert_array_equal(out_v, v3)
+
+
 def test_extent_ratios_flat_box():
     unit = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
     flat = trimesh.creation.box(extents=(1.0, 1.0, 0.1))
@@ -234,14 +256,16 @@ def test_score_reports_fscore_spike_and_extent(capsys):
     assert s3["mean"]["fscore@0.05"] < 0.99
     # The true mesh: smooth, and a second sampling of itself matches at 5 %.
     assert s3["gt"]["spike"] == 0.0 and s3["gt"]["num_verts"] == 642 and s3["num_verts"] == 642
+    assert s3["gt"]["spike_resampled"] == 0.0  # already at the predicted vertex count
     assert s3["gt"]["fscore@0.05"] == 1.0 and 0.0 < s3["gt"]["fscore@0.01"] <= 1.0
     res.update(annotations="a.mat")
     print_scores(res)
     out = capsys.readouterr().out
     assert "F@1%" in out and "F@5%" in out and "spike" in out and "extent z" in out and "true mesh" in out
     assert "0.25" in out and "642 vertices" in out and "depth" in out
-    table = [ln for ln in out.splitlines() if ln[:1] in "┃│" and ("extent x" in ln or "true mesh" in ln)]
-    assert len(table) == 2
+    table = [ln for ln in out.splitlines() if ln[:1] in "┃│" and ("extent x" in ln or "true mesh" in ln or "resampled" in ln)]
+    assert len(table) == 3  # the header, the true mesh, and the true mesh at the predicted vertex count
+    assert any("resampled" in ln for ln in table)
     assert table and all(len(ln) <= 80 for ln in table)
     # A result from before these measures (no "spike") still prints.
     for s in ("full", "mean"):

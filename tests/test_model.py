@@ -188,3 +188,69 @@ def test_config_and_topology_validation():
         MeshTopology.from_symmetric_mesh({"verts": m.verts})
     with pytest.raises(CmrError, match="num_indep"):
         MeshTopology(m.verts, m.faces, m.num_indep + 1, m.num_sym, m.face_uvs, m.mirror)
+
+
+def test_smoothing_operator_known_answers():
+    from cmr_cli.model.net import smoothing_operator
+
+    topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(2), 2)
+    V = topo.num_verts
+    S = smoothing_operator(topo.faces, V, 2.0)
+    assert S.shape == (V, V) and S.dtype == np.float32
+    np.testing.assert_allclose(S, S.T, atol=1e-6)
+    np.testing.assert_allclose(S.sum(1), 1.0, atol=1e-5)  # a constant offset passes unchanged
+    # (I + lam L) S = I, with L = D - A built here from the edges by a set.
+    edges = {tuple(sorted((int(f[i]), int(f[(i + 1) % 3])))) for f in topo.faces for i in range(3)}
+    L = np.zeros((V, V))
+    for a, b in edges:
+        L[a, b] = L[b, a] = -1.0
+    L[np.diag_indices(V)] = -L.sum(1)
+    np.testing.assert_allclose((np.eye(V) + 2.0 * L) @ S, np.eye(V), atol=1e-4)
+    # A needle (one vertex moved) keeps about an eighth of its height at lam 2 (0.13),
+    # spread over its neighbours; a smooth, low-frequency field (x itself, nearly an
+    # eigenvector of L on a sphere) keeps most of it.
+    needle = S[:, 0]
+    assert 0.1 < needle[0] < 0.15 and needle.min() >= 0
+    x = topo.verts[:, 0].astype(np.float64)
+    assert np.dot(S @ x, x) / np.dot(x, x) > 0.5
+    assert np.allclose(smoothing_operator(topo.faces, V, 0.0), np.eye(V))
+
+
+def test_smooth_shape_basis_keeps_symmetry_and_smooths_updates():
+    topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(2), 2)
+    kw = dict(image_size=48, uv_height=8, uv_width=16, num_keypoints=3, tex_upconv=1, tex_channels=8,
+              tex_fc_layers=1, tex_convs=1)
+    torch.manual_seed(0)
+    plain = CMRNet(ModelConfig(**kw), topo)
+    torch.manual_seed(0)
+    smooth = CMRNet(ModelConfig(**kw, shape_smoothing=4.0), topo)
+    assert set(plain.state_dict()) == set(smooth.state_dict())  # the operator is not stored
+    with torch.no_grad():  # a large, random deformation head, so the basis has work to do
+        plain.shape_predictor.pred_layer.weight.normal_(0.0, 0.1)
+    smooth.load_state_dict(plain.state_dict())
+    img = torch.rand(2, 3, 48, 48)
+    a, b = plain(img, texture=False), smooth(img, texture=False)
+    ni, ns = topo.num_indep, topo.num_sym
+    v = b.verts
+    assert torch.allclose(v[:, ni + ns:], v[:, ni:ni + ns] * torch.tensor([-1.0, 1, 1]))
+    assert torch.all(v[:, :ni, 0] == 0)
+    # The deformation is the plain one through the operator (mirrored, smoothed, folded back).
+    S = smooth.smoother.double()
+    want = (S @ a.delta.double())[:, :topo.num_free]
+    assert torch.allclose(b.delta[:, :topo.num_free].double(), want, atol=1e-5)
+    # Smoother: the Laplacian's energy falls by far more than the deformation's size.
+    from cmr_cli._mesh_torch import Laplacian
+    lap = Laplacian(topo.verts, topo.faces)
+    rough = lambda d: (lap(d).norm(dim=-1).mean() / d.norm(dim=-1).mean()).item()  # noqa: E731
+    assert rough(b.delta) < 0.5 * rough(a.delta)
+    # The mean shape's gradient passes through the same operator.
+    for net in (plain, smooth):
+        net.zero_grad()
+        w = torch.zeros(topo.num_verts, 3)
+        w[ni + 3, 1] = 1.0  # pull one vertex: a needle's gradient
+        (net.mean_shape() * w).sum().backward()
+    g0, g1 = plain.mean_free.grad, smooth.mean_free.grad
+    assert g0.abs().gt(0).sum() == 1 and g1.abs().gt(1e-6).sum() > 10
+    assert torch.allclose(g1, smooth.smooth_free(g0), atol=1e-7)
+    with pytest.raises(CmrError, match="shape smoothing"):
+        ModelConfig(**kw, shape_smoothing=-1.0).validate()

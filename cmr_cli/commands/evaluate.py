@@ -94,8 +94,12 @@ def _print_surface(s3: dict, names: dict) -> None:
         t.add_row(names[s], *(num(r[k]) for k in fkeys), num(r["spike"]),
                   *(num(x, ".2f") for x in r["extent_ratio"]))
     g = s3.get("gt")
+    nv_pred = s3.get("num_verts")
     if g is not None:
         t.add_row("true mesh", *(num(g.get(k)) for k in fkeys), num(g.get("spike")), "-", "-", "-")
+        if g.get("spike_resampled") is not None:
+            t.add_row("resampled", *("-" for _ in fkeys), num(g["spike_resampled"]),
+          "-", "-", "-")
     console.print(t)
     nv = s3.get("num_verts")
     verts = f" ({nv} vertices)" if nv else ""
@@ -108,7 +112,10 @@ def _print_surface(s3: dict, names: dict) -> None:
         notes.append(f"extent along the true camera's image x, image y and depth (median): {views}")
     if g is not None:
         notes.append(f"true mesh: a second sampling of itself (the F-score a perfect shape reaches) and its own "
-                     f"spike share ({g['num_verts']} vertices)")
+                     f"spike share ({g['num_verts']} vertices)"
+                     + ("; resampled: the true mesh decimated to the predicted vertex count, whose spike share is the "
+                        "one to compare with"
+                        if g.get("spike_resampled") is not None else ""))
     for line in notes:
         console.print(line, highlight=False, soft_wrap=True)
 

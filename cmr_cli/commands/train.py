@@ -107,6 +107,11 @@ def train_command(
                                                    "residual each)."),
     num_anchors: Optional[int] = typer.Option(None, "--num-anchors", help="Anchor rotations of --camera-head "
                                               "anchors, an even number (default: 32)."),
+    shape_smoothing: Optional[float] = typer.Option(None, "--shape-smoothing", metavar="LAMBDA",
+                                                    help="Smooth shape basis: the predicted deformation and "
+                                                         "the mean shape's updates pass through (I + LAMBDA L)^-1, "
+                                                         "L the mesh's graph Laplacian; 0: none, the release "
+                                                         "(default: cpu 0, paper 0)."),
     texture_loss: Optional[str] = typer.Option(None, "--texture-loss",
                                                help="l1-ssim (needs nothing) or perceptual (LPIPS, the paper's; "
                                                     "needs the lpips package and local weights) (default: l1-ssim)."),

@@ -165,6 +165,13 @@ class ModelConfig:
         camera_head: ``quat`` (the paper's), ``6d`` or ``anchors``
             (:mod:`cmr_cli.model.camera_head`).
         num_anchors: anchor rotations of the ``anchors`` head (even).
+        shape_smoothing: ``lam`` of the smooth shape basis (0: none, the release). Above 0 the
+            predicted deformation is passed through ``(I + lam L)^-1``, ``L`` the mesh's
+            graph Laplacian (:func:`smoothing_operator`), and the mean shape's gradient
+            through the same operator, so neither can move one vertex without its
+            neighbours (at ``lam`` 2 a one-vertex push keeps 13% of its height at that
+            vertex, a sphere's smoothest fields over half) (the preconditioning of Nicolet et al., "Large Steps in Inverse Rendering of
+            Geometry", SIGGRAPH Asia 2021). Not a loss: it changes what one step can do.
     """
 
     image_size: int = 256
@@ -180,6 +187,7 @@ class ModelConfig:
     tex_convs: int = 2
     camera_head: str = "quat"
     num_anchors: int = 32
+    shape_smoothing: float = 0.0
 
     def validate(self) -> "ModelConfig":
         if self.image_size < 48:
@@ -188,6 +196,8 @@ class ModelConfig:
             raise CmrError("a model needs at least one keypoint")
         if self.camera_head not in CAMERA_HEADS:
             raise CmrError(f"unknown camera head {self.camera_head!r} (heads: {', '.join(CAMERA_HEADS)})")
+        if not (math.isfinite(self.shape_smoothing) and self.shape_smoothing >= 0):
+            raise CmrError(f"shape smoothing must be 0 or more, got {self.shape_smoothing}")
         if self.camera_head == "anchors" and (self.num_anchors < 2 or self.num_anchors % 2):
             raise CmrError(f"the number of camera anchors must be even and at least 2, got {self.num_anchors}")
         if self.texture:
@@ -205,6 +215,20 @@ class ModelConfig:
     def from_dict(d: Mapping) -> "ModelConfig":
         names = {f.name for f in fields(ModelConfig)}
         return ModelConfig(**{k: v for k, v in d.items() if k in names})
+
+
+def smoothing_operator(faces, num_verts: int, lam: float) -> np.ndarray:
+    """``(V, V)`` float32 ``(I + lam L)^-1``, ``L = D - A`` the graph Laplacian of the
+    mesh's edges (``faces (F, 3)``, 0-based; topology only, so the operator does not
+    depend on the mesh's size or pose). Rows sum to 1, so it keeps a constant offset; it
+    is symmetric and commutes with any symmetry of the mesh's graph, the mirror included."""
+    f = np.asarray(faces, np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    A = np.zeros((num_verts, num_verts))
+    A[e[:, 0], e[:, 1]] = A[e[:, 1], e[:, 0]] = 1.0
+    L = np.diag(A.sum(1)) - A
+    return np.linalg.inv(np.eye(num_verts) + lam * L).astype(np.float32)
 
 
 class ModelOutput(NamedTuple):
@@ -391,12 +415,26 @@ class CMRNet(nn.Module):
         self.register_buffer("faces", torch.from_numpy(np.asarray(mesh.faces, np.int64)).clone(), persistent=False)
         self.register_buffer("face_uvs", torch.from_numpy(np.asarray(mesh.face_uvs, np.float32)).clone(),
                              persistent=False)
+        self.register_buffer("smoother", torch.from_numpy(
+            smoothing_operator(mesh.faces, mesh.num_verts, cfg.shape_smoothing)) if cfg.shape_smoothing > 0
+            else None, persistent=False)
+        if cfg.shape_smoothing > 0 and not is_meta_module(self):
+            self.mean_free.register_hook(self.smooth_free)
         self.register_buffer("pix_mean", torch.tensor(IMAGENET_MEAN, device="cpu").view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pix_std", torch.tensor(IMAGENET_STD, device="cpu").view(1, 3, 1, 1), persistent=False)
 
     @property
     def num_indep(self) -> int:
         return self.mesh.num_indep
+
+    def smooth_free(self, free: Tensor) -> Tensor:
+        """``free (..., num_free, 3)`` through the smooth shape basis (unchanged without one):
+        mirrored to all vertices, smoothed, and the free vertices taken back, so the result
+        stays exactly symmetric."""
+        if self.smoother is None:
+            return free
+        full = expand_free(free, self.mesh.num_indep)
+        return torch.matmul(self.smoother.to(full.dtype), full)[..., :self.mesh.num_free, :]
 
     def mean_shape(self) -> Tensor:
         """``(V, 3)`` the learned mean shape, symmetric."""
@@ -416,7 +454,7 @@ class CMRNet(nn.Module):
         """Predict for ``image (B, 3, S, S)`` in [0, 1]; ``texture=False`` skips the
         texture head (its outputs are None)."""
         feat = self.encode(image)
-        delta = expand_free(self.shape_predictor(feat), self.mesh.num_indep)
+        delta = expand_free(self.smooth_free(self.shape_predictor(feat)), self.mesh.num_indep)
         mean = self.mean_shape()
         verts = mean[None] + delta
         head = self.cam_predictor(feat)

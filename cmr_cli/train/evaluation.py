@@ -34,8 +34,10 @@ y, depth: ``extent_ratio_view``, where a shape that is only right from the camer
 small depth ratio); and the spike measure of the mesh itself
 (:func:`cmr_cli.evaluate.spike_share`, unchanged by the alignment). F-score and spike are
 means over the images, the extent ratios medians. For reference the true meshes get the
-spike measure as they are (their own vertex count, ``shape3d["gt"]["num_verts"]``) and the
-F-score of a second, independent sampling of themselves: the best a perfect prediction
+spike measure as they are (their own vertex count, ``shape3d["gt"]["num_verts"]``) and
+decimated to the predicted mesh's vertex count (:func:`cmr_cli.evaluate.decimate`,
+``"spike_resampled"``: the measure depends on the meshing, so this is the one to compare a
+prediction with), and the F-score of a second, independent sampling of themselves: the best a perfect prediction
 can score with that many samples.
 """
 
@@ -52,7 +54,7 @@ import torch
 from ..camera import project, quat_to_rotmat
 from ..errors import CmrError
 from ..evaluate import (FSCORE_THRESHOLDS, FrameAlignment, align_frames, align_rotations, apply_similarity,
-                        bbox_diagonal, extent_ratios, fit_similarity, fscore_from_distances, mask_iou,
+                        bbox_diagonal, decimate, extent_ratios, fit_similarity, fscore_from_distances, mask_iou,
                         nearest_distances, pck, rotation_errors, sample_surface, share_under, spike_share,
                         summarise_masks, voxel_grid, voxelize)
 from ..model import CMRNet
@@ -258,7 +260,7 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
     ``"voxel_iou"``, ``"fscore@0.01"``, ``"fscore@0.02"``, ``"fscore@0.05"``, ``"spike"``
     (means over the images), ``"extent_ratio"`` ``[x, y, z]`` and ``"extent_ratio_view"``
     ``[image x, image y, depth]`` (medians); ``"gt"``: the true meshes' ``"spike"``,
-    ``"num_verts"`` and the ``"fscore@..."`` of a second sampling of themselves; and
+    ``"spike_resampled"`` (decimated to the predicted vertex count), ``"num_verts"`` and the ``"fscore@..."`` of a second sampling of themselves; and
     ``"num_verts"`` (of the predicted mesh), ``"num_images"``, ``"voxel_res"``.
 
     Args:
@@ -327,7 +329,7 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
     fkeys = [f"fscore@{t:g}" for t in FSCORE_THRESHOLDS]
     out = {s: {"chamfer": [], "voxel_iou": [], "spike": [], "extent_ratio": [], "extent_ratio_view": [],
                **{k: [] for k in fkeys}} for s in SHAPES}
-    ref = {"spike": [], **{k: [] for k in fkeys}}  # the true meshes themselves
+    ref = {"spike": [], "spike_resampled": [], **{k: [] for k in fkeys}}  # the true meshes themselves
     mean_spike = spike_share(pred.mean_verts, pred.faces)  # a similarity leaves it unchanged
     for j in pick:
         i = idx[j]
@@ -353,6 +355,7 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
             out[s]["extent_ratio_view"].append(extent_ratios(pts @ R_gt[j].T, gt_pts @ R_gt[j].T))
             out[s]["spike"].append(spike_share(pred.verts[j], pred.faces) if s == "full" else mean_spike)
         ref["spike"].append(spike_share(gv, gt.faces))
+        ref["spike_resampled"].append(spike_share(*decimate(gv, gt.faces, len(pred.mean_verts))))
         again = sample_surface(gv, gt.faces, chamfer_points, int(i) + 2)
         ceiling = fscore_from_distances(*nearest_distances(again, gt_pts), FSCORE_THRESHOLDS, diag)
         for k, f in zip(fkeys, ceiling.fscore):
@@ -365,7 +368,8 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
                                  else [float("nan")] * 3)
                              for k in ("extent_ratio", "extent_ratio_view")}}
                       for s, v in out.items()}
-    res["shape3d"]["gt"] = {"spike": _nanmean(ref["spike"]), "num_verts": int(gt.verts.shape[1]),
+    res["shape3d"]["gt"] = {"spike": _nanmean(ref["spike"]), "spike_resampled": _nanmean(ref["spike_resampled"]),
+                            "num_verts": int(gt.verts.shape[1]),
                             **{k: _nanmean(ref[k]) for k in fkeys}}
     res["shape3d"]["num_verts"] = int(pred.mean_verts.shape[0])
     res["shape3d"]["num_images"] = int(len(pick))

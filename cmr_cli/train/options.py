@@ -93,6 +93,7 @@ class TrainOptions:
     render_camera: str = "pred"
     camera_head: str = "anchors"
     num_anchors: int = 32
+    shape_smoothing: float = 0.0
     texture_loss: str = "l1-ssim"
     texture: bool = True
     weights: dict = field(default_factory=lambda: dict(CPU_WEIGHTS))
@@ -196,6 +197,7 @@ class TrainOptions:
         d.setdefault("max_minutes", None)
         d.setdefault("camera_head", "quat")  # runs written before the camera heads existed
         d.setdefault("mask_chamfer_from", 0.0)  # runs written before the ramp existed
+        d.setdefault("shape_smoothing", 0.0)  # runs written before the smooth shape basis existed
         d.setdefault("sigma", 1e-4)  # every run stores it; the default of runs from before commit a3e2938, 2026-12-18
         return TrainOptions(**{k: v for k, v in d.items() if k in names})
 
@@ -207,7 +209,7 @@ class TrainOptions:
                            tex_upconv=self.tex_upconv, tex_channels=self.tex_channels,
                            tex_min_channels=self.tex_min_channels, tex_fc_layers=self.tex_fc_layers,
                            tex_convs=self.tex_convs, camera_head=self.camera_head,
-                           num_anchors=self.num_anchors).validate()
+                           num_anchors=self.num_anchors, shape_smoothing=self.shape_smoothing).validate()
 
 
 LR_SCHEDULES = ("constant", "cosine")
