@@ -243,14 +243,18 @@ def test_smooth_shape_basis_keeps_symmetry_and_smooths_updates():
     lap = Laplacian(topo.verts, topo.faces)
     rough = lambda d: (lap(d).norm(dim=-1).mean() / d.norm(dim=-1).mean()).item()  # noqa: E731
     assert rough(b.delta) < 0.5 * rough(a.delta)
-    # The mean shape's gradient passes through the same operator.
-    for net in (plain, smooth):
-        net.zero_grad()
-        w = torch.zeros(topo.num_verts, 3)
-        w[ni + 3, 1] = 1.0  # pull one vertex: a needle's gradient
-        (net.mean_shape() * w).sum().backward()
-    g0, g1 = plain.mean_free.grad, smooth.mean_free.grad
-    assert g0.abs().gt(0).sum() == 1 and g1.abs().gt(1e-6).sum() > 10
-    assert torch.allclose(g1, smooth.smooth_free(g0), atol=1e-7)
+    # An optimiser step's change of the mean shape passes through the same operator.
+    before = smooth.mean_free.detach().clone()
+    with torch.no_grad():
+        smooth.mean_free[ni + 3, 1] += 1.0  # a needle's update
+        plain.mean_free[ni + 3, 1] += 1.0
+    change = torch.zeros_like(before)
+    change[ni + 3, 1] = 1.0
+    smooth.smooth_mean_update(before)
+    assert torch.allclose(smooth.mean_free - before, smooth.smooth_free(change), atol=1e-7)
+    assert (smooth.mean_free - before).abs().gt(1e-6).sum() > 10 and (smooth.mean_free - before).max() < 0.3
+    p0 = plain.mean_free.detach().clone()
+    plain.smooth_mean_update(before)  # no basis: unchanged
+    assert torch.equal(plain.mean_free, p0)
     with pytest.raises(CmrError, match="shape smoothing"):
         ModelConfig(**kw, shape_smoothing=-1.0).validate()

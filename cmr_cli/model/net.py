@@ -167,8 +167,10 @@ class ModelConfig:
         num_anchors: anchor rotations of the ``anchors`` head (even).
         shape_smoothing: ``lam`` of the smooth shape basis (0: none, the release). Above 0 the
             predicted deformation is passed through ``(I + lam L)^-1``, ``L`` the mesh's
-            graph Laplacian (:func:`smoothing_operator`), and the mean shape's gradient
-            through the same operator, so neither can move one vertex without its
+            graph Laplacian (:func:`smoothing_operator`), and so is each optimiser step's
+            change of the mean shape (:meth:`CMRNet.smooth_mean_update`, called by the
+            training step after the optimiser: smoothing the gradient instead would be
+            undone by Adam's per-coordinate scaling), so neither can move one vertex without its
             neighbours (at ``lam`` 2 a one-vertex push keeps 13% of its height at that
             vertex, a sphere's smoothest fields over half) (the preconditioning of Nicolet et al., "Large Steps in Inverse Rendering of
             Geometry", SIGGRAPH Asia 2021). Not a loss: it changes what one step can do.
@@ -418,14 +420,20 @@ class CMRNet(nn.Module):
         self.register_buffer("smoother", torch.from_numpy(
             smoothing_operator(mesh.faces, mesh.num_verts, cfg.shape_smoothing)) if cfg.shape_smoothing > 0
             else None, persistent=False)
-        if cfg.shape_smoothing > 0 and not is_meta_module(self):
-            self.mean_free.register_hook(self.smooth_free)
         self.register_buffer("pix_mean", torch.tensor(IMAGENET_MEAN, device="cpu").view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pix_std", torch.tensor(IMAGENET_STD, device="cpu").view(1, 3, 1, 1), persistent=False)
 
     @property
     def num_indep(self) -> int:
         return self.mesh.num_indep
+
+    @torch.no_grad()
+    def smooth_mean_update(self, before: Tensor) -> None:
+        """Replace the mean shape's change since ``before (num_free, 3)`` (its value before
+        an optimiser step) by that change through the smooth shape basis
+        (:meth:`smooth_free`); nothing without one."""
+        if self.smoother is not None:
+            self.mean_free.copy_(before + self.smooth_free(self.mean_free - before))
 
     def smooth_free(self, free: Tensor) -> Tensor:
         """``free (..., num_free, 3)`` through the smooth shape basis (unchanged without one):

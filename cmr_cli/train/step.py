@@ -140,11 +140,14 @@ def train_step(net: CMRNet, objective: Objective, optimizer: torch.optim.Optimiz
         return StepOutcome(False, total, terms, ("gradient",))
     if opts.grad_clip > 0:
         torch.nn.utils.clip_grad_norm_(net.parameters(), opts.grad_clip)
+    mean_before = net.mean_free.detach().clone() if getattr(net, "smoother", None) is not None else None
     if scaler is not None:
         scaler.step(optimizer)
         scaler.update()
     else:
         optimizer.step()
+    if mean_before is not None:
+        net.smooth_mean_update(mean_before)
     tick("optimiser", t)
     return StepOutcome(True, total, terms, ())
 
