@@ -122,7 +122,8 @@ def test_steps_finite_and_loss_falls(collection):
         r = train_step(net, obj, optim, batch, opts)
         assert r.applied
         # the cpu preset's full weights (its outline chamfer at the weight it ramps up to)
-        assert set(r.terms) == {"kp", "mask", "cam", "deform", "smooth", "vert2kp", "tex", "tex_dt", "mask_chamfer"}
+        assert set(r.terms) == {"kp", "mask", "cam", "deform", "smooth", "vert2kp", "tex", "tex_dt", "mask_chamfer",
+                                "normal"}
         assert all(math.isfinite(v) for v in r.terms.values()), r.terms
         totals.append(r.total)
     assert totals[-1] < 0.9 * totals[0], totals

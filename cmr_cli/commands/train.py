@@ -111,7 +111,7 @@ def train_command(
                                                     help="Smooth shape basis: the predicted deformation and "
                                                          "the mean shape's updates pass through (I + LAMBDA L)^-1, "
                                                          "L the mesh's graph Laplacian; 0: none, the release "
-                                                         "(default: cpu 0, paper 0)."),
+                                                         "(default: cpu 2, paper 0)."),
     texture_loss: Optional[str] = typer.Option(None, "--texture-loss",
                                                help="l1-ssim (needs nothing) or perceptual (LPIPS, the paper's; "
                                                     "needs the lpips package and local weights) (default: l1-ssim)."),

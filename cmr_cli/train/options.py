@@ -57,10 +57,11 @@ from ..losses import TEXTURE_LOSSES, LossWeights
 
 __all__ = ["TrainOptions", "PRESETS", "preset_options", "LR_SCHEDULES", "lr_factor", "CPU_WEIGHTS"]
 
-CPU_WEIGHTS = LossWeights(deform=1.0, smooth=10.0, mask_chamfer=10.0).to_dict()
+CPU_WEIGHTS = LossWeights(deform=1.0, smooth=10.0, mask_chamfer=10.0, normal=10.0).to_dict()
 """The cpu preset's loss weights: the release's, with the deformation term 10 and the
 smoothness term 3 times weaker (docs/learning.md, "The objective and its weights"), plus the outline chamfer
-(weight 10, ramped in from half-way: ``TrainOptions.mask_chamfer_from``, "The outline chamfer")."""
+(weight 10, ramped in from half-way: ``TrainOptions.mask_chamfer_from``, "The outline chamfer")
+and the normal consistency (weight 10: docs/learning.md, "Shapes without spikes")."""
 
 
 @dataclass
@@ -93,7 +94,7 @@ class TrainOptions:
     render_camera: str = "pred"
     camera_head: str = "anchors"
     num_anchors: int = 32
-    shape_smoothing: float = 0.0
+    shape_smoothing: float = 2.0
     texture_loss: str = "l1-ssim"
     texture: bool = True
     weights: dict = field(default_factory=lambda: dict(CPU_WEIGHTS))
@@ -238,7 +239,8 @@ PRESETS: dict[str, dict] = {
     "paper": dict(image_size=256, batch_size=16, epochs=500, max_minutes=None, lr=1e-4, lr_schedule="constant", vert2kp_lr_mult=1.0, uv_height=128, uv_width=256, tex_upconv=5,
                   tex_channels=256, tex_fc_layers=2, tex_convs=2, mask_size=256, tex_render_size=256,
                   faces_per_pixel=8, save_every=20, vis_every=10, val_every=10, camera_head="quat",
-                  render_camera="sfm", weights=LossWeights().to_dict(), mask_chamfer_from=0.0, sigma=1e-4),
+                  render_camera="sfm", weights=LossWeights().to_dict(), mask_chamfer_from=0.0, sigma=1e-4,
+                  shape_smoothing=0.0),
 }
 
 
