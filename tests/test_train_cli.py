@@ -86,6 +86,10 @@ def test_init_starts_from_a_checkpoint_and_refuses_a_mismatched_one(folder, tmp_
     moved = [k for k in ca.model if ca.model[k].is_floating_point() and "running" not in k
              and not torch.allclose(ca.model[k], cb.model[k], atol=1e-8, rtol=0)]
     assert moved == [], moved[:3]
+    # The smooth shape basis has no weights: a run without it may start from one with it.
+    assert main(["train", str(folder), "--out", str(tmp_path / "c"), "--init", str(a), "--max-steps", "1",
+                 "--shape-smoothing", "0"] + SMALL) == 0
+    capsys.readouterr()
 
     def refused(args, *needles):
         r = tmp_path / f"r{len(list(tmp_path.iterdir()))}"
