@@ -58,7 +58,8 @@ TEXTURE_LOSSES = ("perceptual", "l1-ssim")
 @dataclass
 class LossWeights:
     """Weights of the terms; defaults are the release's (``mask_chamfer``, not in the
-    release, is off, and so is ``normal``, the normal consistency)."""
+    release, is off, and so is ``normal``, the normal consistency; the cpu preset's are
+    :data:`cmr_cli.train.options.CPU_WEIGHTS`)."""
 
     kp: float = 30.0
     mask: float = 2.0

@@ -1,4 +1,4 @@
-"""The normal-consistency term (``--weight normal=W``, off by default): its face pairs,
+"""The normal-consistency term (``--weight normal=W``; 10 in the cpu preset, off in the paper one): its face pairs,
 its value where the answer is known, and its gradient against finite differences."""
 
 from __future__ import annotations

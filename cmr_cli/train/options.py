@@ -39,8 +39,13 @@ the shape (docs/learning.md, "The outline chamfer": on birds, aeroplanes and car
 loss's soft silhouette is 10 times sharper than the release's renderer setting (``sigma``
 1e-5 against 1e-4): the blurrier one spreads past the outline, so the mesh learnt to fall
 short of its masks (docs/learning.md, "The silhouette's sigma"; a step takes as long with
-either). The paper preset keeps the paper's quaternion head, the SfM camera, the
-release's weights and ``sigma`` 1e-4, with no outline chamfer.
+either). Its shapes are kept from spikes by two things the release has not
+(docs/learning.md, "Shapes without spikes"): the smooth shape basis
+(``shape_smoothing`` 2: the deformation and the mean shape's steps through ``(I + 2 L)^-1``,
+:class:`cmr_cli.model.ModelConfig`) and the normal consistency of neighbouring faces
+(weight 10). The paper preset keeps the paper's quaternion head, the SfM camera, the
+release's weights and ``sigma`` 1e-4, with no outline chamfer, no smooth basis and no
+normal consistency.
 
 Every field can be overridden on the command line; the resolved options are stored in
 the checkpoint and in ``RUN_DIR/options.json``.
