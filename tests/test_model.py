@@ -235,7 +235,8 @@ def test_smooth_shape_basis_keeps_symmetry_and_smooths_updates():
     assert torch.allclose(v[:, ni + ns:], v[:, ni:ni + ns] * torch.tensor([-1.0, 1, 1]))
     assert torch.all(v[:, :ni, 0] == 0)
     # The deformation is the plain one through the operator (mirrored, smoothed, folded back).
-    S = smooth.smoother.double()
+    from cmr_cli.model.net import smoothing_operator
+    S = torch.from_numpy(smoothing_operator(topo.faces, topo.num_verts, 4.0)).double()
     want = (S @ a.delta.double())[:, :topo.num_free]
     assert torch.allclose(b.delta[:, :topo.num_free].double(), want, atol=1e-5)
     # Smoother: the Laplacian's energy falls by far more than the deformation's size.

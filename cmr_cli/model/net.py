@@ -233,6 +233,22 @@ def smoothing_operator(faces, num_verts: int, lam: float) -> np.ndarray:
     return np.linalg.inv(np.eye(num_verts) + lam * L).astype(np.float32)
 
 
+def free_smoothing_operators(mesh: "MeshTopology", lam: float) -> np.ndarray:
+    """``(2, nf, nf)`` float32: :func:`smoothing_operator` acting on the free vertices
+    (``nf = num_free``, ``[independent | left]``) of a mirror-symmetric mesh, for the x
+    coordinate (``[0]``) and for y and z (``[1]``): mirroring the free vertices to all of
+    them, smoothing, and keeping the free rows is one linear map per coordinate, since the
+    mirror flips x (and zeroes the independent vertices' x) and keeps y and z."""
+    S = smoothing_operator(mesh.faces, mesh.num_verts, lam).astype(np.float64)
+    ni, nf = mesh.num_indep, mesh.num_free
+    ns = nf - ni
+    top = S[:nf]
+    left, right = top[:, ni:nf], top[:, nf:nf + ns]
+    Px = np.concatenate([np.zeros((nf, ni)), left - right], axis=1)
+    Pyz = np.concatenate([top[:, :ni], left + right], axis=1)
+    return np.stack([Px, Pyz]).astype(np.float32)
+
+
 class ModelOutput(NamedTuple):
     """What :meth:`CMRNet.forward` returns (B images, V vertices, K keypoints).
 
@@ -417,9 +433,8 @@ class CMRNet(nn.Module):
         self.register_buffer("faces", torch.from_numpy(np.asarray(mesh.faces, np.int64)).clone(), persistent=False)
         self.register_buffer("face_uvs", torch.from_numpy(np.asarray(mesh.face_uvs, np.float32)).clone(),
                              persistent=False)
-        self.register_buffer("smoother", torch.from_numpy(
-            smoothing_operator(mesh.faces, mesh.num_verts, cfg.shape_smoothing)) if cfg.shape_smoothing > 0
-            else None, persistent=False)
+        self.register_buffer("smoother", torch.from_numpy(free_smoothing_operators(mesh, cfg.shape_smoothing))
+                             if cfg.shape_smoothing > 0 else None, persistent=False)
         self.register_buffer("pix_mean", torch.tensor(IMAGENET_MEAN, device="cpu").view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pix_std", torch.tensor(IMAGENET_STD, device="cpu").view(1, 3, 1, 1), persistent=False)
 
@@ -441,8 +456,13 @@ class CMRNet(nn.Module):
         stays exactly symmetric."""
         if self.smoother is None:
             return free
-        full = expand_free(free, self.mesh.num_indep)
-        return torch.matmul(self.smoother.to(full.dtype), full)[..., :self.mesh.num_free, :]
+        P = self.smoother.to(free.dtype)  # (2, nf, nf): the x operator, the y / z operator
+        nf = free.shape[-2]
+        cols = free.movedim(-2, 0).reshape(nf, -1, 3)  # (nf, N, 3)
+        x = P[0] @ cols[..., 0]
+        yz = (P[1] @ cols[..., 1:].reshape(nf, -1)).reshape(nf, -1, 2)
+        out = torch.cat([x[..., None], yz], dim=-1)  # (nf, N, 3)
+        return out.reshape(nf, *free.shape[:-2], 3).movedim(0, -2)
 
     def mean_shape(self) -> Tensor:
         """``(V, 3)`` the learned mean shape, symmetric."""
