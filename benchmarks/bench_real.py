@@ -12,7 +12,9 @@ such a sample comes, the scores are the ones that need none:
   where it is visible, then over the keypoints);
 - the predicted camera's rotation against the release's SfM cameras of the same photos
   after one global rotation between the two frames: the median and the share under 30
-  degrees.
+  degrees;
+- the spike share of the predicted meshes (``cmr_cli.evaluate.spike_share``, a mean over
+  the photos), the one 3D score that needs no ground truth.
 
 Everything runs through the ``cmr`` command line in subprocesses, so a row is what a user
 gets from the same commands::
@@ -74,6 +76,31 @@ def score(model: Path, sample: Path, split: str, work: Path) -> dict:
     return {"images": row["num_images"], "pck@0.1": row["pck@0.1"], "pck@0.15": row["pck@0.15"],
             "rot_median_deg": rot.get("median_deg"), "rot_under_30": rot.get("share_under_30deg"),
             "train_steps": res.get("train_steps")}
+
+
+def predicted_spike(model: Path, sample: Path, split: str) -> float:
+    """The mean spike share (``cmr_cli.evaluate.spike_share``) of the meshes the model
+    predicts for the split's photos, cropped by their boxes: the one 3D score that needs no
+    ground truth."""
+    import numpy as np
+
+    from cmr_cli.data.annotations import read_annotations
+    from cmr_cli.evaluate import spike_share
+    from cmr_cli.predict.predictor import Predictor
+    from cmr_cli.predict.preprocess import prepare_image
+
+    ann, _, images = sample_files(sample, split)
+    recs = read_annotations(ann)
+    pr = Predictor.load(model, device="cpu")
+    shares = []
+    for start in range(0, len(recs), 16):
+        part = recs[start:start + 16]
+        crops = [prepare_image(images / r.rel_path, pr.crop_size,
+                               bbox=np.array([float(v) - 1 for v in r.bbox]))  # the files' boxes are 1-indexed
+                 for r in part]
+        for p in pr.predict(crops, [r.rel_path for r in part]):
+            shares.append(spike_share(p.verts, p.faces))
+    return float(np.mean(shares))
 
 
 def contact_sheet(model: Path, sample: Path, split: str, out: Path, n: int = 16) -> None:
@@ -158,16 +185,17 @@ def main(argv: list[str] | None = None) -> int:
         else:
             model = a.model
         work.mkdir(parents=True, exist_ok=True)
-        row = {"model": str(model), "split": a.split, **score(model, a.sample, a.split, work)}
+        row = {"model": str(model), "split": a.split, **score(model, a.sample, a.split, work),
+               "spike": predicted_spike(model, a.sample, a.split)}
         if minutes is not None:
             row.update(seed=a.seed, minutes=round(minutes, 1), init=str(a.init))
-        print("| model | split | images | PCK@0.1 | PCK@0.15 | rotation median | under 30 deg | steps |")
-        print("|---|---|---:|---:|---:|---:|---:|---:|")
+        print("| model | split | images | PCK@0.1 | PCK@0.15 | rotation median | under 30 deg | spike | steps |")
+        print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
         rot, under = row["rot_median_deg"], row["rot_under_30"]
         rot_s = "-" if rot is None else f"{rot:.1f}"
         under_s = "-" if under is None else f"{100 * under:.0f}%"
         print(f"| {model} | {a.split} | {row['images']} | {row['pck@0.1']:.3f} | {row['pck@0.15']:.3f} | "
-              f"{rot_s} | {under_s} | {row['train_steps']} |")
+              f"{rot_s} | {under_s} | {row['spike']:.3f} | {row['train_steps']} |")
         if a.json:
             a.json.write_text(json.dumps(row, indent=2) + "\n")
         if a.sheet:
