@@ -27,6 +27,10 @@ gets from the same commands::
     python benchmarks/bench_real.py SAMPLE --train --init models/synth-birds-cpu.pt \\
         --minutes 30 --seed 0 --work /tmp/real --sheet sheet.png
 
+    # the shipped photo model's recipe exactly: the shape settings of its day
+    python benchmarks/bench_real.py SAMPLE --train --minutes 40 --threads 1 --seed 0 \\
+        -- --shape-smoothing 0 --weight normal=0
+
 ``--split val`` (default) or ``train`` picks the annotation file scored; ``--json`` writes
 the row.
 """
