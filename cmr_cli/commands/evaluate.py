@@ -94,12 +94,10 @@ def _print_surface(s3: dict, names: dict) -> None:
         t.add_row(names[s], *(num(r[k]) for k in fkeys), num(r["spike"]),
                   *(num(x, ".2f") for x in r["extent_ratio"]))
     g = s3.get("gt")
-    nv_pred = s3.get("num_verts")
     if g is not None:
         t.add_row("true mesh", *(num(g.get(k)) for k in fkeys), num(g.get("spike")), "-", "-", "-")
         if g.get("spike_resampled") is not None:
-            t.add_row("resampled", *("-" for _ in fkeys), num(g["spike_resampled"]),
-          "-", "-", "-")
+            t.add_row("resampled", *("-" for _ in fkeys), num(g["spike_resampled"]), "-", "-", "-")
     console.print(t)
     nv = s3.get("num_verts")
     verts = f" ({nv} vertices)" if nv else ""

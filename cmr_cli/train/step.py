@@ -140,7 +140,7 @@ def train_step(net: CMRNet, objective: Objective, optimizer: torch.optim.Optimiz
         return StepOutcome(False, total, terms, ("gradient",))
     if opts.grad_clip > 0:
         torch.nn.utils.clip_grad_norm_(net.parameters(), opts.grad_clip)
-    mean_before = net.mean_free.detach().clone() if getattr(net, "smoother", None) is not None else None
+    mean_before = net.mean_free.detach().clone() if net.smoother is not None else None
     if scaler is not None:
         scaler.step(optimizer)
         scaler.update()
