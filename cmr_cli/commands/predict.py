@@ -66,6 +66,21 @@ def predict(
     preview_size: int = typer.Option(256, "--preview-size", help="Panel size of --preview and --turntable."),
     force: bool = typer.Option(False, "--force", help="Replace an existing .mtl / .png beside an OBJ output that cmr "
                                                       "did not write (never an input)."),
+    refine: bool = typer.Option(False, "--refine/--no-refine",
+                                help="Fit the mesh and camera to the photo: a few dozen steps on the silhouette "
+                                     "of a target mask (--mask, else GrabCut from the box, as cmr masks makes "
+                                     "them), with the training priors; the texture is taken again after."),
+    refine_steps: int = typer.Option(40, "--refine-steps", help="Optimiser steps of --refine (more: a closer "
+                                                                "fit, slower)."),
+    keypoints: Optional[Path] = typer.Option(None, "--keypoints", help="With --refine (one image): a JSON "
+                                                                       "object of named 2D keypoints in the "
+                                                                       "image's 0-indexed pixels, e.g. "
+                                                                       "{\"beak\": [120, 80]}; they also pick "
+                                                                       "the camera's hypothesis."),
+    mirror_scores: Optional[bool] = typer.Option(None, "--mirror-scores/--no-mirror-scores",
+                                                 help="Choose the camera's anchor by the scores of the image "
+                                                      "and its mirror averaged (one more encoder pass; "
+                                                      "anchors camera head only)."),
 ):
     """Predict a textured 3D mesh and a camera for each image.
 
@@ -89,10 +104,18 @@ def predict(
     files, skipped = collect_images(images)
     many = len(files) > 1 or any(Path(p).is_dir() for p in images)
     box = parse_bbox(bbox) if bbox is not None else None
-    if many and (box is not None or mask is not None):
-        raise CmrError("--bbox and --mask describe one image; give a single image with them")
-    if box is not None and mask is not None:
-        raise CmrError("give --bbox or --mask, not both")
+    if many and (box is not None or mask is not None or keypoints is not None):
+        raise CmrError("--bbox, --mask and --keypoints describe one image; give a single image with them")
+    if box is not None and mask is not None and not refine:
+        raise CmrError("give --bbox or --mask, not both (with --refine, --bbox cuts the crop and --mask is the "
+                       "target)")
+    if keypoints is not None and not refine:
+        raise CmrError("--keypoints is for --refine: add --refine")
+    settings = None
+    if refine:
+        from ..predict.refine import RefineSettings
+
+        settings = RefineSettings(steps=refine_steps).validate()
     fmt = "." + output_format.lower().lstrip(".")
     if fmt not in OUTPUT_FORMATS:
         raise CmrError(f"--format must be one of {', '.join(f[1:] for f in OUTPUT_FORMATS)}, got {output_format!r}")
@@ -125,7 +148,7 @@ def predict(
     stems = unique_stems(files)
     jobs = [PredictJob(f, o, _targets(preview, s, ".png", many), _targets(turntable, s, ".gif", many),
                        _targets(json_out, s, ".json", many)) for f, s, o in zip(files, stems, many_out)]
-    inputs = list(files) + ([mask] if mask else []) + ([model] if model else [])
+    inputs = list(files) + ([mask] if mask else []) + ([model] if model else []) + ([keypoints] if keypoints else [])
     seen: dict = {}
     all_outs = []
     for job in jobs:
@@ -151,11 +174,16 @@ def predict(
         ui.err_console.print(ui.styled(("note:", "bold"), f" left out {len(skipped)} picture(s) cmr wrote "
                                                          f"(previews, textures): {names}"), soft_wrap=True)
 
+    if keypoints is not None and not keypoints.is_file():
+        raise CmrError("no such keypoints file" if not keypoints.is_dir() else "--keypoints names a folder",
+                       keypoints)
     pr = Predictor.load(model, device)
+    if mirror_scores is not None:
+        pr.mirror_scores = mirror_scores
     atlas_size = atlas_size or pr.auto_atlas_size
     res = run_predictions(pr, jobs, box=box, mask=mask, texture_mode=texture_mode, batch_size=batch_size,
                           atlas_size=atlas_size, markers=markers, preview_size=preview_size, show_progress=many,
-                          stop_on_error=not many)
+                          stop_on_error=not many, refine=settings, keypoints=keypoints)
     report_messages(res.messages)
     if not many:
         for p in res.written:

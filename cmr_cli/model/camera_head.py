@@ -46,6 +46,7 @@ from .resnet import is_meta_module
 __all__ = [
     "CAMERA_HEADS", "CameraHeadOutput", "CameraHead", "CameraLoss", "AnchorSet", "rot6d_to_rotmat",
     "rotmat_to_rot6d", "rot6d_flip", "quat_angle", "geodesic_loss", "fit_anchors", "camera_head_loss",
+    "mirror_averaged",
 ]
 
 CAMERA_HEADS = ("quat", "6d", "anchors")
@@ -321,3 +322,35 @@ def camera_head_loss(out: CameraHeadOutput, cam_gt: Tensor) -> CameraLoss:
         rot = geodesic_loss(hq, q_gt)
     return CameraLoss(rot + cls + st, rot, cls, st)
 
+
+
+def mirror_averaged(out: CameraHeadOutput, flipped: CameraHeadOutput) -> CameraHeadOutput:
+    """The anchors head's output with its scores averaged over an image and its mirror.
+
+    A horizontally flipped crop sees ``D R D`` (``D = diag(-1, 1, 1)``), which anchor
+    ``flip_index[k]`` represents for anchor ``k`` (the anchors come in mirror pairs), so
+    anchor ``k``'s score for the image is also read from anchor ``flip_index[k]``'s score
+    for its mirror. The log-softmax scores of the two are averaged and the camera is the
+    image's own hypothesis (and scale and translation) of the best anchor of the average.
+
+    Args:
+        out: the head's output for the images ``(B, ...)``.
+        flipped: its output for the same images flipped left-right.
+
+    Returns:
+        ``out`` with ``logits`` the averaged log-probabilities ``(B, K)`` and ``cam`` the
+        camera of their best anchor; other heads' outputs unchanged.
+    """
+    if out.kind != "anchors" or out.logits is None or flipped.logits is None:
+        return out
+    # anchor_flip is a buffer of the head; the output carries only the anchors, so the
+    # mirror pairs are found from them: D q D for q = [w, x, y, z] is [w, x, -y, -z]
+    a = out.anchor_quats.to(out.logits.dtype)
+    am = a * a.new_tensor([1.0, 1.0, -1.0, -1.0])
+    flip = (am @ a.T).abs().argmax(dim=1)
+    avg = 0.5 * (F.log_softmax(out.logits, dim=1) + F.log_softmax(flipped.logits, dim=1)[:, flip])
+    best = avg.argmax(dim=1)
+    B = out.cam.shape[0]
+    q = out.hyp_quats[torch.arange(B, device=out.cam.device), best]
+    cam = torch.cat([out.cam[:, :3], q], dim=-1)
+    return out._replace(cam=cam, logits=avg)

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..errors import CmrError
 from .preprocess import prepare_image
+from .refine import fit_target, silhouette_box
 from .result import write_prediction_json
 from .run import write_prediction
 
@@ -72,15 +73,20 @@ class BatchResult:
 def run_predictions(predictor, jobs: Sequence[PredictJob], *, box: np.ndarray | None = None, mask=None,
                     texture_mode: str = "predicted", batch_size: int = 16, atlas_size: int = 1024,
                     markers: bool = False, preview_size: int = 256, show_progress: bool = False,
-                    stop_on_error: bool | None = None) -> BatchResult:
+                    stop_on_error: bool | None = None, refine=None, keypoints=None) -> BatchResult:
     """Predict and write every job.
 
     Args:
         predictor: a :class:`~cmr_cli.predict.predictor.Predictor`.
         jobs: the images and their outputs (:class:`PredictJob`; plain 5-tuples in that
             order work too).
-        box, mask: ``--bbox`` / ``--mask`` (only with one job).
+        box, mask: ``--bbox`` / ``--mask`` (only with one job). With ``refine`` both may be
+            given: the box cuts the crop, the mask is the fit's target.
         stop_on_error: raise on the first bad image (default: when there is one job).
+        refine: a :class:`~cmr_cli.predict.refine.RefineSettings` to fit each prediction to
+            its image (``--refine``), or None: one pass.
+        keypoints: ``--keypoints``, a JSON file of named 2D keypoints (only with one job and
+            ``refine``; :func:`cmr_cli.predict.refine.read_keypoints_json`).
     """
     from .. import ui
 
@@ -90,7 +96,10 @@ def run_predictions(predictor, jobs: Sequence[PredictJob], *, box: np.ndarray | 
     stop = len(jobs) == 1 if stop_on_error is None else stop_on_error
     from .predictor import SAMPLED_DETAIL_SIZE
 
-    detail = SAMPLED_DETAIL_SIZE if texture_mode == "sampled" else None
+    # a refined texture is painted from the larger crop too
+    detail = SAMPLED_DETAIL_SIZE if texture_mode == "sampled" or refine is not None else None
+    if refine is not None:
+        refine = refine.validate()
     shared_atlas = None
     if len(jobs) > 1:
         from ..export import compute_atlas
@@ -104,7 +113,8 @@ def run_predictions(predictor, jobs: Sequence[PredictJob], *, box: np.ndarray | 
         for start in range(0, len(jobs), batch_size):
             _run_batch(predictor, jobs[start:start + batch_size], res, stop, bar, task, box=box, mask=mask,
                        texture_mode=texture_mode, atlas_size=atlas_size, shared_atlas=shared_atlas,
-                       markers=markers, preview_size=preview_size, detail=detail)
+                       markers=markers, preview_size=preview_size, detail=detail, refine=refine,
+                       keypoints=keypoints)
     finally:
         if bar:
             bar.stop()
@@ -114,7 +124,7 @@ def run_predictions(predictor, jobs: Sequence[PredictJob], *, box: np.ndarray | 
 
 def _run_batch(predictor, chunk: Sequence[PredictJob], res: BatchResult, stop: bool, bar, task, *, box, mask,
                texture_mode: str, atlas_size: int, shared_atlas, markers: bool, preview_size: int,
-               detail: int | None) -> None:
+               detail: int | None, refine=None, keypoints=None) -> None:
     """Decode, predict and write one batch into ``res``. Everything of the batch (crops,
     predictions, meshes) is local to this call, so nothing of it outlives the batch: the
     memory of a run does not grow with the number of images."""
@@ -124,8 +134,10 @@ def _run_batch(predictor, chunk: Sequence[PredictJob], res: BatchResult, stop: b
     for job in chunk:
         need_view = job.preview is not None
         try:
-            crop = prepare_image(job.image, predictor.crop_size, bbox=box, mask=mask,
-                                 view_size=preview_size if need_view else None, detail_size=detail)
+            crop = prepare_image(job.image, predictor.crop_size, bbox=box,
+                                 mask=None if (refine is not None and box is not None) else mask,
+                                 view_size=preview_size if need_view else None,
+                                 detail_size=detail)
             crops.append(crop)
             ok.append(job)
             res.messages += [(job.image, "note", t) for t in crop.notes]
@@ -136,15 +148,46 @@ def _run_batch(predictor, chunk: Sequence[PredictJob], res: BatchResult, stop: b
             res.failed.append((job.image, str(e)))
             if bar:
                 bar.advance(task)
+    fits: list = []
+    if refine is not None and crops:
+        # A whole image has no box to seed GrabCut with: the one pass's silhouette gives one.
+        whole = [i for i, c in enumerate(crops) if c.box.source == "image" and mask is None]
+        seed_box = {}
+        if whole:
+            firsts = predictor.predict([crops[i] for i in whole], [str(ok[i].image) for i in whole], errors="keep")
+            seed_box = {i: silhouette_box(p) for i, p in zip(whole, firsts) if not isinstance(p, CmrError)}
+        keep = []
+        for i, (crop, job) in enumerate(zip(crops, ok)):
+            try:
+                fit = fit_target(job.image, crop, mask, keypoints, predictor.keypoint_names, refine.iou_size,
+                                 preview_size if job.preview is not None else None, box=seed_box.get(i))
+            except CmrError as e:
+                if stop:
+                    raise
+                res.failed.append((job.image, str(e)))
+                if bar:
+                    bar.advance(task)
+                continue
+            res.messages += [(job.image, "warning", t) for t in fit.warnings]
+            fits.append(fit)
+            keep.append(i)
+        crops, ok = [crops[i] for i in keep], [ok[i] for i in keep]
+    targets = [f.target for f in fits]
+    kps = [f.keypoints for f in fits]
     t1 = time.perf_counter()
     tm["decode"] += t1 - t0
-    preds = predictor.predict(crops, [str(j.image) for j in ok], texture_mode, errors="keep") if crops else []
+    preds = predictor.predict(crops, [str(j.image) for j in ok], texture_mode, errors="keep",
+                              targets=targets if refine is not None else None,
+                              keypoints=kps if refine is not None else None, refine=refine) if crops else []
     tm["network"] += time.perf_counter() - t1
-    for crop, job, pred in zip(crops, ok, preds):
+    for k, (crop, job, pred) in enumerate(zip(crops, ok, preds)):
         image, out, pv, tt, js = job
+        fit = fits[k] if refine is not None else None
         try:
             if isinstance(pred, CmrError):  # no valid prediction for this image
                 raise pred
+            if fit is not None and pred.refine:
+                pred.refine.update(mask_source=fit.source, mask_seconds=round(fit.seconds, 4))
             files = {}
             t2 = time.perf_counter()
             written = write_prediction(pred, Path(out), atlas_size, atlas=shared_atlas, markers=markers)
@@ -158,7 +201,8 @@ def _run_batch(predictor, chunk: Sequence[PredictJob], res: BatchResult, stop: b
                 from .views import preview_image, turntable_frames
 
             if pv is not None:
-                save_image(preview_image(pred, crop.view, predictor.device), pv, "--preview", "preview")
+                save_image(preview_image(pred, crop.view, predictor.device,
+                                         outline=None if fit is None else fit.view_mask), pv, "--preview", "preview")
                 written.append(Path(pv))
                 files["preview"] = str(pv)
             if tt is not None:

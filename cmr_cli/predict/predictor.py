@@ -47,6 +47,8 @@ __all__ = ["MODEL_ENV", "DEFAULT_MODEL_NAME", "HOLE_COLOUR", "SAMPLED_DETAIL_SIZ
 
 MODEL_ENV = "CMR_MODEL"
 DEFAULT_MODEL_NAME = "cub-photos-cpu.pt"
+DEFAULT_MIRROR_SCORES = False
+"""Whether :meth:`Predictor.run` averages the anchor scores of an image and its mirror by default."""
 SAMPLED_DETAIL_SIZE = 256
 """Crop size the ``sampled`` texture paints from (the release's input size)."""
 HOLE_COLOUR = (1.0, 0.0, 1.0)
@@ -221,6 +223,7 @@ class Predictor:
         with torch.no_grad():
             self.mean_verts_np = net.mean_shape().float().cpu().numpy()
         self._table: TexelTable | None = None
+        self.mirror_scores = DEFAULT_MIRROR_SCORES
 
     @classmethod
     def load(cls, checkpoint: str | os.PathLike | None = None, device: str = "auto") -> "Predictor":
@@ -270,13 +273,25 @@ class Predictor:
         return t.permute(0, 3, 1, 2).float().div_(255.0)
 
     @torch.no_grad()
-    def run(self, image: Tensor, texture_mode: str = "predicted", detail: Tensor | None = None):
+    def run(self, image: Tensor, texture_mode: str = "predicted", detail: Tensor | None = None,
+            mirror: bool | None = None):
         """The network on ``image (B, 3, S, S)``: ``(ModelOutput, uv_image (B, 3, Huv, Wuv))``
         with the texture of ``texture_mode`` (``predicted`` | ``sampled``); ``sampled``
-        paints from ``detail (B, 3, T, T)`` (the same crops, larger) when given."""
+        paints from ``detail (B, 3, T, T)`` (the same crops, larger) when given.
+
+        ``mirror`` (None: :attr:`mirror_scores`): with an ``anchors`` camera head, the
+        anchor is chosen by the scores of the image and of its mirror averaged
+        (:func:`cmr_cli.model.camera_head.mirror_averaged`; one more pass of the encoder)."""
         if texture_mode not in ("predicted", "sampled"):
             raise CmrError(f"unknown texture mode {texture_mode!r}: use predicted or sampled")
         out = self.net(image, texture=texture_mode == "predicted")
+        use_mirror = self.mirror_scores if mirror is None else bool(mirror)
+        if use_mirror and out.cam_head is not None and out.cam_head.kind == "anchors":
+            from ..model.camera_head import mirror_averaged
+
+            flipped = self.net.cam_predictor(self.net.encode(image.flip(-1)))
+            head = mirror_averaged(out.cam_head, flipped)
+            out = out._replace(cam=head.cam, cam_head=head)
         if texture_mode == "predicted":
             uv = out.uv_image
         else:
@@ -286,9 +301,20 @@ class Predictor:
 
     @torch.no_grad()
     def predict(self, crops: Sequence[InputCrop], sources: Sequence[str], texture_mode: str = "predicted",
-                errors: str = "raise") -> list:
+                errors: str = "raise", targets: Sequence[np.ndarray | None] | None = None,
+                keypoints: Sequence[np.ndarray | None] | None = None, refine=None) -> list:
         """One :class:`Prediction` per crop (one batch through the network); ``sampled``
         paints from the crops' ``detail`` images when they all have one.
+
+        With ``refine`` (a :class:`~cmr_cli.predict.refine.RefineSettings`), each crop
+        whose ``targets[i]`` is a ``(M, M)`` mask in [0, 1] in the crop's pixels is fitted
+        to it (:func:`cmr_cli.predict.refine.refine`; ``keypoints[i]``, a ``(K, 3)``
+        array of normalised crop coordinates and visibility, or None, adds the user's
+        keypoints), and its texture is taken again from the image: every texel whose
+        point of the refined mesh (or its mirror's) is visible from the refined camera
+        takes the pixel it lands on (from the crop's ``detail`` image when it has one),
+        the others keep the predicted texture. The Prediction's :attr:`refine` says what
+        the fit did.
 
         An image whose prediction is not valid (NaN or infinite outputs) is a
         :class:`CmrError` naming its source: raised (``errors="raise"``), or put in the
@@ -302,9 +328,12 @@ class Predictor:
             return []
         image = self.batch_tensor(crops)
         detail = None
-        if texture_mode == "sampled" and all(c.detail is not None for c in crops):
+        if all(c.detail is not None for c in crops) and (texture_mode == "sampled" or refine is not None):
             detail = self.batch_tensor(crops, "detail")
         out, uv = self.run(image, texture_mode, detail)
+        infos: list[dict] = [{} for _ in crops]
+        if refine is not None and targets is not None:
+            out, uv, infos = self._refine(out, uv, image if detail is None else detail, targets, keypoints, refine)
         kp_n = project(out.kp3d, out.cam)
         # One device -> host copy per tensor.
         verts, cam, kp3, kpn, uvn = (t.float().cpu().numpy() for t in (out.verts, out.cam, out.kp3d, kp_n, uv))
@@ -317,10 +346,50 @@ class Predictor:
                     crop=box, uv_image=uvn[i], kp3d=kp3[i], kp2d=crop_to_image(kpn[i], box),
                     keypoint_names=self.keypoint_names, category=self.category, mean_verts=self.mean_verts_np,
                     texture_mode=texture_mode, image_size=np.array(c.image_size, np.int64),
-                    crop_size=self.crop_size, crop_from=c.box.source, model=str(self.path)))
+                    crop_size=self.crop_size, crop_from=c.box.source, model=str(self.path), refine=infos[i]))
             except ValueError as e:
                 err = CmrError(f"the model ({self.path.name}) gave no valid prediction for this image: {e}", src)
                 if errors == "raise":
                     raise err from e
                 res.append(err)
         return res
+
+    def _refine(self, out, uv: Tensor, src: Tensor, targets, keypoints, settings):
+        """:meth:`predict`'s fit of the images that have a target: ``(out, uv, infos)``
+        with those images' vertices, cameras, keypoints and textures replaced."""
+        from .refine import refine
+
+        keep = [i for i, t in enumerate(targets) if t is not None]
+        infos: list[dict] = [{} for _ in targets]
+        if not keep:
+            return out, uv, infos
+        idx = torch.tensor(keep, device=self.device)
+        tgt = torch.from_numpy(np.stack([np.asarray(targets[i], np.float32) for i in keep])).to(self.device)
+        kp = None
+        if keypoints is not None and any(keypoints[i] is not None for i in keep):
+            K = len(self.keypoint_names)
+            kp = torch.zeros(len(keep), K, 3)
+            for j, i in enumerate(keep):
+                if keypoints[i] is not None:
+                    kp[j] = torch.from_numpy(np.asarray(keypoints[i], np.float32))
+            kp = kp.to(self.device)
+        head = out.cam_head
+        sub = out._replace(verts=out.verts[idx], cam=out.cam[idx], kp3d=out.kp3d[idx], delta=out.delta[idx],
+                           cam_head=None if head is None else head._replace(
+                               cam=head.cam[idx], logits=None if head.logits is None else head.logits[idx],
+                               hyp_quats=None if head.hyp_quats is None else head.hyp_quats[idx]))
+        with torch.enable_grad():
+            r = refine(self.net, sub, tgt, kp, settings)
+        verts, cam, kp3d = out.verts.clone(), out.cam.clone(), out.kp3d.clone()
+        verts[idx], cam[idx], kp3d[idx] = r.verts, r.cam, r.kp3d
+        sampled, painted = sampled_uv_image(src[idx], r.verts, r.cam, self.net.faces, self.texel_table())
+        uv = uv.clone()
+        uv[idx] = torch.where(painted[:, None], sampled.clamp(0.0, 1.0), uv[idx])
+        per = r.seconds / len(keep)
+        for j, i in enumerate(keep):
+            infos[i] = {"steps": int(r.steps), "iou_before": float(r.iou_before[j]),
+                        "iou_after": float(r.iou_after[j]), "hypothesis": int(r.hypothesis[j]),
+                        "network_hypothesis": int(r.network_hypothesis[j]),
+                        "keypoints": bool(kp is not None and bool((kp[j, :, 2] > 0).any())),
+                        "seconds": round(per, 4)}
+        return out._replace(verts=verts, cam=cam, kp3d=kp3d), uv, infos

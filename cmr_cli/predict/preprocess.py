@@ -89,6 +89,9 @@ class InputCrop(NamedTuple):
         notes: one-line notes for the user (e.g. that the alpha channel gave the box).
         warnings: one-line warnings: the crop is far from what the model trained on
             (:func:`framing_warning`).
+        object_box: ``(4,)`` float64 the object's box before any growth, 0-indexed
+            inclusive ``[x1, y1, x2, y2]`` original pixels (the bbox, the mask's tight box
+            or the whole image), or None.
     """
 
     image: np.ndarray
@@ -98,6 +101,7 @@ class InputCrop(NamedTuple):
     detail: np.ndarray | None = None
     notes: tuple[str, ...] = ()
     warnings: tuple[str, ...] = ()
+    object_box: np.ndarray | None = None
 
 
 def parse_bbox(text: str) -> np.ndarray:
@@ -383,4 +387,5 @@ def prepare_image(path: str | os.PathLike, crop_size: int, *, bbox: np.ndarray |
     crop = crop_square(img, rbox, crop_size)
     view = crop_square(img, rbox, view_size) if view_size else None
     detail = crop_square(img, rbox, detail_size) if detail_size else None
-    return InputCrop(crop, box, (W, H), view, detail, tuple(notes), (warning,) if warning else ())
+    return InputCrop(crop, box, (W, H), view, detail, tuple(notes), (warning,) if warning else (),
+                     np.asarray(b, np.float64).copy())

@@ -89,6 +89,10 @@ class Prediction:
         crop_from: how the box was chosen: ``bbox``, ``mask`` or ``image`` (whole image).
         model: the checkpoint the prediction came from.
         texture_source: for ``transferred`` textures, the image the texture came from.
+        refine: what ``--refine`` did (:meth:`~cmr_cli.predict.predictor.Predictor.predict`:
+            ``steps``, ``iou_before``, ``iou_after``, ``hypothesis``, ``network_hypothesis``,
+            ``keypoints``, ``seconds``, and the target's ``mask_source``), or empty: a one-pass
+            prediction.
     """
 
     source: str
@@ -109,6 +113,7 @@ class Prediction:
     crop_from: str = "image"
     model: str = ""
     texture_source: str = ""
+    refine: dict = field(default_factory=dict)
 
     def __post_init__(self):
         """Coerce the arrays and check them (raises ValueError naming the field: shapes
@@ -133,6 +138,7 @@ class Prediction:
         self.mean_verts = np.asarray(self.mean_verts, np.float32)
         self.image_size = np.asarray(self.image_size, np.int64).reshape(-1)
         self.keypoint_names = [str(n) for n in self.keypoint_names]
+        self.refine = dict(self.refine or {})
         V, F, K = (a.shape[0] if a.ndim else 0 for a in (self.verts, self.faces, self.kp3d))
         # Lazy checks, in order: a later one may assume the earlier ones hold.
         checks = [
@@ -186,7 +192,8 @@ def save_prediction(pred: Prediction, path: str | os.PathLike) -> Path:
     stored as numpy unicode arrays, so ``np.load(path, allow_pickle=False)`` reads it).
 
     Keys: the array attributes of :class:`Prediction` under their names, the string
-    attributes, ``keypoint_names`` ``(K,)`` unicode, ``crop_size`` and ``format`` /
+    attributes, ``keypoint_names`` ``(K,)`` unicode, ``crop_size``, ``refine_json`` (only for
+    a refined prediction: :attr:`Prediction.refine` as a JSON string) and ``format`` /
     ``format_version`` (``cmr-prediction`` / 1).
 
     Raises:
@@ -201,6 +208,8 @@ def save_prediction(pred: Prediction, path: str | os.PathLike) -> Path:
         data[k] = np.array(str(getattr(pred, k)))
     data["keypoint_names"] = np.array(pred.keypoint_names, dtype=np.str_).reshape(-1)
     data["crop_size"] = np.array(int(pred.crop_size), np.int64)
+    if pred.refine:
+        data["refine_json"] = np.array(json.dumps(pred.refine))
     data["format"] = np.array(PREDICTION_FORMAT)
     data["format_version"] = np.array(PREDICTION_FORMAT_VERSION, np.int64)
     with atomic_path(path) as tmp:
@@ -242,6 +251,13 @@ def load_prediction(path: str | os.PathLike) -> Prediction:
             kw.update({k: str(z[k][()]) for k in _STRINGS})
             kw["keypoint_names"] = [str(s) for s in np.atleast_1d(z["keypoint_names"]).tolist()]
             kw["crop_size"] = int(z["crop_size"][()])
+            if "refine_json" in files:
+                try:
+                    kw["refine"] = json.loads(str(z["refine_json"][()]))
+                except ValueError:
+                    raise CmrError("prediction file's refine_json entry is not JSON", p) from None
+                if not isinstance(kw["refine"], dict):
+                    raise CmrError("prediction file's refine_json entry is not a JSON object", p)
     except CmrError:
         raise
     except (zipfile.BadZipFile, EOFError) as e:
@@ -317,6 +333,7 @@ def prediction_json(pred: Prediction, files: dict | None = None) -> dict:
         "keypoints_3d": {n: [float(v) for v in p] for n, p in zip(pred.keypoint_names, pred.kp3d)},
         "keypoints_3d_frame": "canonical (+X right->left, +Y crown->tail, +Z dorsal)",
         "num_verts": pred.num_verts, "num_faces": int(len(pred.faces)),
+        "refine": dict(pred.refine) if pred.refine else None,
         "files": dict(files or {}),
     }
 

@@ -25,7 +25,7 @@ from PIL import Image, ImageDraw
 
 from .result import Prediction, image_to_crop
 
-__all__ = ["PREVIEW_VIEWS", "render_views", "preview_image", "transfer_preview", "turntable_frames"]
+__all__ = ["PREVIEW_VIEWS", "render_views", "preview_image", "draw_outline", "transfer_preview", "turntable_frames"]
 
 PREVIEW_VIEWS = (60.0, 180.0, -60.0)
 """Novel-view angles (degrees about the vertical axis) of the preview, as in the paper."""
@@ -125,17 +125,36 @@ def _draw_keypoints(view: np.ndarray, pred: Prediction) -> np.ndarray:
     return np.asarray(im)
 
 
+def draw_outline(view: np.ndarray, mask: np.ndarray, colour=(0, 200, 255), thickness: int = 0) -> np.ndarray:
+    """``view (P, P, 3)`` uint8 with the outline of ``mask (P, P)`` (in [0, 1], binarised at
+    0.5) drawn over it (``thickness`` 0: about P / 128 pixels)."""
+    import cv2
+
+    m = (np.asarray(mask) > 0.5).astype(np.uint8)
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    out = np.ascontiguousarray(view.copy())
+    cv2.drawContours(out, contours, -1, colour, thickness or max(1, view.shape[0] // 128), lineType=cv2.LINE_AA)
+    return out
+
+
 def preview_image(pred: Prediction, view: np.ndarray, device: str | torch.device = "cpu",
-                  keypoints: bool = True) -> Image.Image:
+                  keypoints: bool = True, outline: np.ndarray | None = None) -> Image.Image:
     """The paper's figure row for one image: the input (``view``, the crop at the panel
-    size, with the predicted keypoints), the predicted shape and the textured shape from
-    the predicted camera, and the textured shape from novel views (60, 180, -60 degrees)."""
+    size, with the predicted keypoints and, for a refined prediction, the outline of the
+    target mask ``outline (P, P)`` it was fitted to), the predicted shape and the textured
+    shape from the predicted camera, and the textured shape from novel views (60, 180, -60
+    degrees)."""
     P = int(view.shape[0])
     views = [(None, "lambert", False), (None, "none", True)] + [(a, "lambert", True) for a in PREVIEW_VIEWS]
     renders = render_views(pred, views, P, device)
-    first = _draw_keypoints(view, pred) if keypoints else view
-    labels = ["input", "shape (predicted camera)", "textured"] + [f"{a:+.0f} deg" for a in PREVIEW_VIEWS]
+    first = draw_outline(view, outline) if outline is not None else view
+    first = _draw_keypoints(first, pred) if keypoints else first
+    labels = ["input" + (" (target outline)" if outline is not None else ""), "shape (predicted camera)",
+              "textured"] + [f"{a:+.0f} deg" for a in PREVIEW_VIEWS]
     title = f"{os.path.basename(pred.source)}  --  {pred.category} model, texture {pred.texture_mode}"
+    if pred.refine:
+        r = pred.refine
+        title += f", refined ({r.get('steps', 0)} steps, IoU {r.get('iou_before', 0):.2f} -> {r.get('iou_after', 0):.2f})"
     return _label_row([first] + renders, labels, title)
 
 
