@@ -80,7 +80,7 @@ def test_a_wide_image_warns_once_and_still_predicts(tmp_path, model, capsys):
     wide = tmp_path / "wide.png"
     Image.new("RGB", (1600, 256), (90, 120, 200)).save(wide)
     out = tmp_path / "w.glb"
-    assert main(["predict", str(wide), "-o", str(out), "--model", str(model)]) == 0
+    assert main(["predict", str(wide), "-o", str(out), "--model", str(model), "--no-refine"]) == 0
     err = _lines(capsys.readouterr().err)
     assert len(err) == 1 and err[0].startswith(f"warning: {wide}:"), err
     assert "6.2:1" in err[0] and "fills 16% of the square crop" in err[0] and "--bbox" in err[0]
@@ -88,7 +88,7 @@ def test_a_wide_image_warns_once_and_still_predicts(tmp_path, model, capsys):
     # A well framed image says nothing.
     sq = tmp_path / "sq.png"
     Image.new("RGB", (64, 60), (90, 120, 200)).save(sq)
-    assert main(["predict", str(sq), "-o", str(tmp_path / "s.glb"), "--model", str(model)]) == 0
+    assert main(["predict", str(sq), "-o", str(tmp_path / "s.glb"), "--model", str(model), "--no-refine"]) == 0
     assert capsys.readouterr().err.strip() == ""
 
 
@@ -112,7 +112,7 @@ def test_tiny_images_and_boxes_are_refused(tmp_path, model, photo, capsys):
 
 def test_a_partly_outside_box_is_clipped_and_said_once(tmp_path, model, photo, capsys):
     assert main(["predict", str(photo), "--bbox", "10,10,200,50", "-o", str(tmp_path / "c.glb"), "--model",
-                 str(model)]) == 0
+                 str(model), "--no-refine"]) == 0
     err = _lines(capsys.readouterr().err)
     assert len(err) == 1 and "clipped to 10,10,63,50" in err[0], err
 
@@ -271,7 +271,8 @@ def test_folder_input_leaves_out_pictures_cmr_wrote(tmp_path, model, photo, caps
     assert main(["predict", str(photo), "-o", str(tmp_path / "x.glb"), "--preview",
                  str(tmp_path / "photo-preview.png"), "--model", str(model)]) == 0
     capsys.readouterr()
-    assert main(["predict", str(tmp_path), "-o", str(tmp_path / "out") + "/", "--model", str(model)]) == 0
+    assert main(["predict", str(tmp_path), "-o", str(tmp_path / "out") + "/", "--model", str(model),
+                 "--no-refine"]) == 0
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["photo.glb"]
     err = [ln for ln in _lines(capsys.readouterr().err) if not ln.startswith("predict ")]  # less the bar
     assert len(err) == 1 and err[0].startswith("note:") and "photo-preview.png" in err[0], err

@@ -194,6 +194,7 @@ def test_category_accepts_the_spec_key_and_its_name(tmp_path, assets, capsys):
     assert main(["texture-transfer", a, b, "--model", ck, "--category", "cub", "-o", str(tmp_path / "c.npz"),
                  "--device", "cpu"]) == 0
     assert load_prediction(tmp_path / "c.npz").category == "bird"
+    capsys.readouterr()  # what the first transfer said (e.g. that GrabCut found nothing in a noise image)
     pr = Predictor.load(assets["ckpt"], "cpu")
     for c in ("CUB", "bird", "Bird"):
         check_compatible(pr, pr, c)

@@ -265,7 +265,7 @@ def test_refine_writes_every_output_from_the_refined_mesh(photo, tmp_path, capsy
     assert doc["camera"]["quaternion_wxyz"] == pytest.approx(pred.cam[3:7].tolist(), abs=1e-6)
     # the one pass of the same image differs: the written files follow the fit
     rc = main(["predict", str(photo["img"]), "-o", str(tmp_path / "p.npz"), "--model", str(SYNTH_MODEL),
-               "--bbox", "28,30,132,94"])
+               "--bbox", "28,30,132,94", "--no-refine"])
     assert rc == 0
     one = load_prediction(tmp_path / "p.npz")
     assert one.refine == {} and not np.allclose(one.verts, pred.verts)
@@ -320,11 +320,11 @@ def test_bad_refine_inputs_get_one_line_and_write_nothing(photo, tmp_path, capsy
     _refused(capsys, tmp_path, base + ["--mask", str(off), "--bbox", "60,50,150,110"], "off.png", "outside the box")
     kp = tmp_path / "kp.json"
     kp.write_text(json.dumps({"wingtip": [10, 10]}))
-    _refused(capsys, tmp_path, base + ["--keypoints", str(kp)], "kp.json", "unknown keypoint 'wingtip'", "beak")
+    _refused(capsys, tmp_path, base + ["--keypoints", str(kp)], "kp.json", "unknown keypoint 'wingtip'", "Beak")
     kp.write_text(json.dumps({"beak": [500, 10]}))
     _refused(capsys, tmp_path, base + ["--keypoints", str(kp)], "kp.json", "outside the image")
     _refused(capsys, tmp_path, base + ["--keypoints", str(tmp_path / "none.json")], "none.json", "no such")
-    _refused(capsys, tmp_path, base[:-1] + ["--keypoints", str(kp)], "--keypoints is for --refine")
+    _refused(capsys, tmp_path, base[:-1] + ["--no-refine", "--keypoints", str(kp)], "--keypoints is for --refine")
     _refused(capsys, tmp_path, base + ["--refine-steps", "-3"], "--refine-steps")
 
 
@@ -337,7 +337,7 @@ def test_a_plain_image_falls_back_to_the_one_pass_with_one_warning(tmp_path, cap
     warn = [ln for ln in err.splitlines() if "GrabCut" in ln]
     assert len(warn) == 1 and warn[0].startswith("warning:")
     assert load_prediction(tmp_path / "p.npz").refine == {}
-    rc = main(["predict", str(plain), "-o", str(tmp_path / "q.npz"), "--model", str(SYNTH_MODEL)])
+    rc = main(["predict", str(plain), "-o", str(tmp_path / "q.npz"), "--model", str(SYNTH_MODEL), "--no-refine"])
     assert rc == 0
     assert np.array_equal(load_prediction(tmp_path / "p.npz").verts, load_prediction(tmp_path / "q.npz").verts)
 

@@ -66,21 +66,22 @@ def predict(
     preview_size: int = typer.Option(256, "--preview-size", help="Panel size of --preview and --turntable."),
     force: bool = typer.Option(False, "--force", help="Replace an existing .mtl / .png beside an OBJ output that cmr "
                                                       "did not write (never an input)."),
-    refine: bool = typer.Option(False, "--refine/--no-refine",
-                                help="Fit the mesh and camera to the photo: a few dozen steps on the silhouette "
-                                     "of a target mask (--mask, else GrabCut from the box, as cmr masks makes "
-                                     "them), with the training priors; the texture is taken again after."),
+    refine: bool = typer.Option(True, "--refine/--no-refine",
+                                help="Fit the mesh and camera to the photo (about a second an image on a CPU): "
+                                     "a few dozen steps on the silhouette of a target mask (--mask, else GrabCut "
+                                     "from the box, as cmr masks makes them), with the training priors; the "
+                                     "texture is taken again after. --no-refine: the network's one pass."),
     refine_steps: int = typer.Option(40, "--refine-steps", help="Optimiser steps of --refine (more: a closer "
                                                                 "fit, slower)."),
     keypoints: Optional[Path] = typer.Option(None, "--keypoints", help="With --refine (one image): a JSON "
                                                                        "object of named 2D keypoints in the "
-                                                                       "image's 0-indexed pixels, e.g. "
-                                                                       "{\"beak\": [120, 80]}; they also pick "
+                                                                       "image's 0-indexed pixels (a name such "
+                                                                       "as beak with [x, y]); they also pick "
                                                                        "the camera's hypothesis."),
     mirror_scores: Optional[bool] = typer.Option(None, "--mirror-scores/--no-mirror-scores",
                                                  help="Choose the camera's anchor by the scores of the image "
                                                       "and its mirror averaged (one more encoder pass; "
-                                                      "anchors camera head only)."),
+                                                      "anchors camera head only; default: with --refine)."),
 ):
     """Predict a textured 3D mesh and a camera for each image.
 
@@ -110,7 +111,7 @@ def predict(
         raise CmrError("give --bbox or --mask, not both (with --refine, --bbox cuts the crop and --mask is the "
                        "target)")
     if keypoints is not None and not refine:
-        raise CmrError("--keypoints is for --refine: add --refine")
+        raise CmrError("--keypoints is for --refine: drop --no-refine")
     settings = None
     if refine:
         from ..predict.refine import RefineSettings
@@ -178,8 +179,7 @@ def predict(
         raise CmrError("no such keypoints file" if not keypoints.is_dir() else "--keypoints names a folder",
                        keypoints)
     pr = Predictor.load(model, device)
-    if mirror_scores is not None:
-        pr.mirror_scores = mirror_scores
+    pr.mirror_scores = refine if mirror_scores is None else mirror_scores
     atlas_size = atlas_size or pr.auto_atlas_size
     res = run_predictions(pr, jobs, box=box, mask=mask, texture_mode=texture_mode, batch_size=batch_size,
                           atlas_size=atlas_size, markers=markers, preview_size=preview_size, show_progress=many,

@@ -32,6 +32,9 @@ def texture_transfer(
     preview_size: int = typer.Option(256, "--preview-size", help="Panel size of the preview, 32..2048 pixels."),
     force: bool = typer.Option(False, "--force", help="Replace existing files that cmr did not write: an OBJ's "
                                                       ".mtl / .png, the default-named preview (never A or B)."),
+    refine: bool = typer.Option(True, "--refine/--no-refine", help="Fit each prediction to its image first (as "
+                                                                   "cmr predict --refine)."),
+    refine_steps: int = typer.Option(40, "--refine-steps", help="Optimiser steps of --refine."),
 ):
     """Put A's predicted texture on B's predicted shape, seen from B's predicted camera."""
     from .. import ui
@@ -42,6 +45,11 @@ def texture_transfer(
 
     # Every argument is checked here, before a model is loaded or a file written.
     check_sizes(atlas_size, preview_size)
+    settings = None
+    if refine:
+        from ..predict.refine import RefineSettings
+
+        settings = RefineSettings(steps=refine_steps).validate()
     stem = f"{image_a.stem}_on_{image_b.stem}"
     default_preview = False
     if output is None:
@@ -76,7 +84,9 @@ def texture_transfer(
     pb = pa if model_b is None else Predictor.load(model_b, device)
     check_compatible(pa, pb, category)
     atlas_size = atlas_size or pb.auto_atlas_size
-    r = transfer_texture(pa, pb, image_a, image_b, view_size=preview_size if preview else None)
+    for p_ in {id(pa): pa, id(pb): pb}.values():
+        p_.mirror_scores = refine  # with --refine the anchor comes from the mirrored scores (as cmr predict)
+    r = transfer_texture(pa, pb, image_a, image_b, view_size=preview_size if preview else None, refine=settings)
     panel = None
     report_messages(r.messages)
     if preview is not None:  # rendered before any file is written

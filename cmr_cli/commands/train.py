@@ -124,6 +124,11 @@ def train_command(
     color: Optional[float] = typer.Option(None, "--color", help="Scale each training crop's brightness, contrast "
                                           "and saturation by up to 1 +- this (not in the release; 0 to below 1) "
                                           "(default: 0)."),
+    trunk_lr_mult: Optional[float] = typer.Option(None, "--trunk-lr-mult",
+                                                  help="The ResNet trunk learns at this multiple of --lr (0: "
+                                                       "frozen; for fine-tuning a model on few images with "
+                                                       "--init) (default: 1)."),
+    weight_decay: Optional[float] = typer.Option(None, "--weight-decay", help="Adam's L2 weight decay (default: 0)."),
     no_texture: bool = typer.Option(False, "--no-texture", help="Train shape and camera only."),
     weight: list[str] = typer.Option([], "--weight", help="Loss weight TERM=VALUE (kp, mask, mask_chamfer, cam, "
                                                           "deform, smooth, vert2kp, tex, tex_dt, normal); repeatable."),

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import CmrError
 from .preprocess import prepare_image
-from .refine import fit_target, silhouette_box
+from .refine import prepare_fits
 from .result import write_prediction_json
 from .run import write_prediction
 
@@ -150,21 +150,15 @@ def _run_batch(predictor, chunk: Sequence[PredictJob], res: BatchResult, stop: b
                 bar.advance(task)
     fits: list = []
     if refine is not None and crops:
-        # A whole image has no box to seed GrabCut with: the one pass's silhouette gives one.
-        whole = [i for i, c in enumerate(crops) if c.box.source == "image" and mask is None]
-        seed_box = {}
-        if whole:
-            firsts = predictor.predict([crops[i] for i in whole], [str(ok[i].image) for i in whole], errors="keep")
-            seed_box = {i: silhouette_box(p) for i, p in zip(whole, firsts) if not isinstance(p, CmrError)}
         keep = []
-        for i, (crop, job) in enumerate(zip(crops, ok)):
-            try:
-                fit = fit_target(job.image, crop, mask, keypoints, predictor.keypoint_names, refine.iou_size,
-                                 preview_size if job.preview is not None else None, box=seed_box.get(i))
-            except CmrError as e:
+        made = prepare_fits(predictor, crops, [j.image for j in ok], mask=mask, keypoints=keypoints,
+                            size=refine.iou_size, view_sizes=[preview_size if j.preview is not None else None
+                                                              for j in ok])
+        for i, (job, fit) in enumerate(zip(ok, made)):
+            if isinstance(fit, CmrError):
                 if stop:
-                    raise
-                res.failed.append((job.image, str(e)))
+                    raise fit
+                res.failed.append((job.image, str(fit)))
                 if bar:
                     bar.advance(task)
                 continue

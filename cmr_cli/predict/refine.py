@@ -47,7 +47,7 @@ from ..errors import CmrError
 
 __all__ = ["RefineSettings", "RefineResult", "refine", "keypoint_hypothesis", "fit_scale_translation",
            "mask_iou_t", "target_mask", "crop_mask", "read_keypoints_json", "TargetMask", "FitTarget",
-           "fit_target", "MIN_INSIDE", "silhouette_box"]
+           "fit_target", "MIN_INSIDE", "silhouette_box", "prepare_fits"]
 
 
 @dataclass(frozen=True)
@@ -544,3 +544,33 @@ def fit_target(image_path, crop, mask=None, keypoints_file=None, names: list[str
         kp = np.concatenate([xy, kp_pix[:, 2:]], 1).astype(np.float32)
     view = crop_mask(m, crop.box, view_size) if view_size else None
     return FitTarget(target.astype(np.float32), kp, view, src, tuple(warnings), time.perf_counter() - t0)
+
+
+def prepare_fits(predictor, crops, images, *, mask=None, keypoints=None, size: int = 128,
+                 view_sizes=None) -> list:
+    """:func:`fit_target` for each crop of a batch: a :class:`FitTarget`, or the
+    :class:`~cmr_cli.errors.CmrError` that image's target raised (so a batch can skip it).
+
+    A crop of a whole image (no box, no mask) is predicted once first, and GrabCut is
+    seeded with that one pass's :func:`silhouette_box`: the whole image as the box gives
+    GrabCut no background to learn from.
+
+    Args:
+        predictor: the :class:`~cmr_cli.predict.predictor.Predictor`.
+        crops: the :class:`~cmr_cli.predict.preprocess.InputCrop` s; ``images`` their files.
+        mask, keypoints: ``--mask`` / ``--keypoints`` (one image).
+        size: the target's side; ``view_sizes`` per crop, the preview's side or None.
+    """
+    whole = [i for i, c in enumerate(crops) if c.box.source == "image" and mask is None]
+    seed = {}
+    if whole:
+        firsts = predictor.predict([crops[i] for i in whole], [str(images[i]) for i in whole], errors="keep")
+        seed = {i: silhouette_box(p) for i, p in zip(whole, firsts) if not isinstance(p, CmrError)}
+    out: list = []
+    for i, (crop, image) in enumerate(zip(crops, images)):
+        try:
+            out.append(fit_target(image, crop, mask, keypoints, predictor.keypoint_names, size,
+                                  None if view_sizes is None else view_sizes[i], box=seed.get(i)))
+        except CmrError as e:
+            out.append(e)
+    return out

@@ -80,15 +80,39 @@ def combine(a: Prediction, b: Prediction) -> Prediction:
 
 
 def transfer_texture(pa, pb, image_a: str | os.PathLike, image_b: str | os.PathLike,
-                     view_size: int | None = None) -> TransferResult:
+                     view_size: int | None = None, refine=None) -> TransferResult:
     """Predict A with ``pa`` and B with ``pb`` (two :class:`Predictor` s, or one twice;
-    whole images as boxes) and combine them."""
-    ca = prepare_image(image_a, pa.crop_size, view_size=view_size)
-    cb = prepare_image(image_b, pb.crop_size, view_size=view_size)
+    whole images as boxes) and combine them. ``refine`` (a
+    :class:`~cmr_cli.predict.refine.RefineSettings`, or None) fits each prediction to its
+    image first (``--refine``), so B's shape and camera and A's texture are the fitted ones."""
+    from .predictor import SAMPLED_DETAIL_SIZE
+
+    detail = SAMPLED_DETAIL_SIZE if refine is not None else None
+    ca = prepare_image(image_a, pa.crop_size, view_size=view_size, detail_size=detail)
+    cb = prepare_image(image_b, pb.crop_size, view_size=view_size, detail_size=detail)
+    warned: list = []
+
+    def run(pr, crops, images):
+        if refine is None:
+            return pr.predict(crops, [str(i) for i in images])
+        from .refine import prepare_fits
+
+        fits = prepare_fits(pr, crops, images, size=refine.iou_size)
+        for img, f in zip(images, fits):
+            if isinstance(f, Exception):
+                raise f
+            warned.extend((img, "warning", t) for t in f.warnings)
+        preds = pr.predict(crops, [str(i) for i in images], targets=[f.target for f in fits],
+                           keypoints=[None] * len(crops), refine=refine)
+        for p, f in zip(preds, fits):
+            if p.refine:
+                p.refine.update(mask_source=f.source, mask_seconds=round(f.seconds, 4))
+        return preds
+
     if pa is pb:
-        a, b = pa.predict([ca, cb], [str(image_a), str(image_b)])
+        a, b = run(pa, [ca, cb], [image_a, image_b])
     else:
-        [a], [b] = pa.predict([ca], [str(image_a)]), pb.predict([cb], [str(image_b)])
+        [a], [b] = run(pa, [ca], [image_a]), run(pb, [cb], [image_b])
     msgs = tuple((img, kind, t) for img, c in ((image_a, ca), (image_b, cb))
-                 for kind, ts in (("note", c.notes), ("warning", c.warnings)) for t in ts)
+                 for kind, ts in (("note", c.notes), ("warning", c.warnings)) for t in ts) + tuple(warned)
     return TransferResult(a, b, combine(a, b), ca.view, cb.view, msgs)

@@ -82,6 +82,7 @@ class TrainOptions:
     warmup: float = 0.03
     lr_final: float = 0.02
     vert2kp_lr_mult: float = 30.0
+    trunk_lr_mult: float = 1.0
     beta1: float = 0.9
     weight_decay: float = 0.0
     uv_height: int = 32
@@ -141,6 +142,10 @@ class TrainOptions:
              f"--lr-schedule must be {' or '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
         need(0 <= self.warmup < 1 and 0 <= self.lr_final <= 1, "warmup must be in [0, 1) and lr_final in [0, 1]")
         need(math.isfinite(self.vert2kp_lr_mult) and self.vert2kp_lr_mult > 0, "vert2kp_lr_mult must be positive")
+        need(math.isfinite(self.trunk_lr_mult) and self.trunk_lr_mult >= 0,
+             f"--trunk-lr-mult must be 0 or more, got {self.trunk_lr_mult}")
+        need(math.isfinite(self.weight_decay) and self.weight_decay >= 0,
+             f"--weight-decay must be 0 or more, got {self.weight_decay}")
         need(self.render_camera in ("sfm", "pred", "both"),
              f"--render-camera must be sfm, pred or both, got {self.render_camera!r}")
         from ..model.camera_head import CAMERA_HEADS

@@ -193,7 +193,9 @@ def fit_camera_anchors(net: CMRNet, sfm_rot, seed: int = 0):
 
 
 def make_optimizer(net: CMRNet, opts: TrainOptions, fused: bool | None = None) -> torch.optim.Optimizer:
-    """Adam over the network; the keypoint-assignment logits at ``lr * vert2kp_lr_mult``.
+    """Adam over the network; the keypoint-assignment logits at ``lr * vert2kp_lr_mult``,
+    and, when ``trunk_lr_mult`` is not 1, the ResNet trunk (``encoder.resnet``) in a group of
+    its own at ``lr * trunk_lr_mult`` (0: the trunk is left out, frozen).
 
     ``fused`` None: the fused implementation where the parameters and this torch allow it
     (CPU or CUDA floating point; torch >= 2.4 on the CPU), several times faster than the
@@ -201,10 +203,16 @@ def make_optimizer(net: CMRNet, opts: TrainOptions, fused: bool | None = None) -
     run and its state (and a GradScaler) matches the implementation.
     """
     v2k = [net.vert2kp_logits]
-    rest = [p for n, p in net.named_parameters() if n != "vert2kp_logits"]
+    mult = float(getattr(opts, "trunk_lr_mult", 1.0))
+    own_trunk = mult != 1.0
+    trunk = [p for n, p in net.named_parameters() if n.startswith("encoder.resnet.")] if own_trunk else []
+    rest = [p for n, p in net.named_parameters()
+            if n != "vert2kp_logits" and not (own_trunk and n.startswith("encoder.resnet."))]
     if fused is None:
-        fused = all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in rest + v2k)
+        fused = all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in rest + v2k + trunk)
     groups = [{"params": rest}, {"params": v2k, "lr": opts.lr * opts.vert2kp_lr_mult}]
+    if own_trunk and mult > 0:
+        groups.append({"params": trunk, "lr": opts.lr * mult})
     kw = dict(lr=opts.lr, betas=(opts.beta1, 0.999), weight_decay=opts.weight_decay)
     if fused:
         try:
