@@ -213,6 +213,30 @@ def _rotate_left(w: Tensor, q0: Tensor) -> Tensor:
     return quat_mul(dq, q0)
 
 
+class _Adam:
+    """Adam (Kingma and Ba 2015; betas 0.9 / 0.999, eps 1e-8) on a few tensors, in place.
+
+    ``torch.optim`` would do the same, but its first use imports ``torch._dynamo``, which
+    costs a fresh ``cmr predict`` process about 1.8 s on a 2-core CPU, longer than the fit.
+    """
+
+    def __init__(self, params: list[Tensor], lrs: list[float], betas=(0.9, 0.999), eps: float = 1e-8):
+        self.params, self.lrs, self.betas, self.eps = params, lrs, betas, eps
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+        self.t = 0
+
+    @torch.no_grad()
+    def step(self, grads) -> None:
+        self.t += 1
+        b1, b2 = self.betas
+        c1, c2 = 1.0 - b1 ** self.t, 1.0 - b2 ** self.t
+        for p, g, m, v, lr in zip(self.params, grads, self.m, self.v, self.lrs):
+            m.mul_(b1).add_(g, alpha=1.0 - b1)
+            v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
+            p.sub_(lr * (m / c1) / ((v / c2).sqrt() + self.eps))
+
+
 # --------------------------------------------------------------------------- the fit
 
 def refine(net, out, target: Tensor, keypoints: Tensor | None = None,
@@ -313,14 +337,10 @@ def refine(net, out, target: Tensor, keypoints: Tensor | None = None,
         cam = torch.cat([cam0[:, :1] * log_s.exp(), cam0[:, 1:3] + dt, _rotate_left(w, cam0[:, 3:7])], dim=-1)
         return verts, cam, off
 
-    groups = [{"params": [log_s, dt], "lr": st.lr}]
-    if st.lr_rotation > 0:
-        groups.append({"params": [w], "lr": st.lr_rotation})
-    if st.lr_shape > 0:
-        groups.append({"params": [u], "lr": st.lr_shape})
-    opt = torch.optim.Adam(groups)
+    params = [(log_s, st.lr), (dt, st.lr), (w, st.lr_rotation), (u, st.lr_shape)]
+    params = [(p, lr) for p, lr in params if lr > 0]
+    adam = _Adam([p for p, _ in params], [lr for _, lr in params])
     for _ in range(st.steps):
-        opt.zero_grad(set_to_none=True)
         verts, cam, off = current()
         sil = renderer.silhouette(to_render_ndc(verts, cam, st.render_size), faces, st.render_size)
         loss = st.mask * mask_loss(sil, tgt_r) * B  # per-image terms summed: images do not share a scale
@@ -338,8 +358,7 @@ def refine(net, out, target: Tensor, keypoints: Tensor | None = None,
             loss = loss + st.smooth * smoothness_loss(lap, verts) * B
         if st.normal > 0:
             loss = loss + st.normal * normal_consistency_loss(verts, faces, pairs) * B
-        loss.backward()
-        opt.step()
+        adam.step(torch.autograd.grad(loss, adam.params))
     with torch.no_grad():
         verts, cam, _ = current()
         iou_after = mask_iou_t(coverage(verts, cam), tgt_iou)
