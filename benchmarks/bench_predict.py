@@ -102,7 +102,7 @@ def main() -> None:
         for _ in range(args.runs):
             t = time.perf_counter()
             subprocess.run([sys.executable, "-m", "cmr_cli", "predict", str(img), "-o", str(tmp / "x.glb"),
-                            "--model", str(model), "--device", "cpu"], check=True, capture_output=True, env=env)
+                            "--model", str(model), "--device", "cpu", "--no-refine"], check=True, capture_output=True, env=env)
             walls.append(time.perf_counter() - t)
 
         # 2. Stages, each in a fresh process (imports counted from the interpreter start).

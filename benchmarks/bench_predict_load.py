@@ -224,7 +224,7 @@ def load_table(args, model: Path, tmp: Path, env: dict) -> None:
                 out = tmp / f"out-{n}-{fmt}"
                 shutil.rmtree(out, ignore_errors=True)
                 cmd = [sys.executable, "-m", "cmr_cli", "predict", str(folder), "-o", str(out), "--model", str(model),
-                       "--device", "cpu", "--format", fmt]
+                       "--device", "cpu", "--format", fmt, "--no-refine"]
                 d = _measure(cmd, tmp / f"log-{n}-{fmt}-{r}", env)
                 d["problems"] = check_run(d, out, good, fmt)
                 runs.append(d)
@@ -270,8 +270,10 @@ def startup_table(args, model: Path, tmp: Path, env: dict) -> None:
                            text=True, env=env, cwd=tmp).stdout.strip()
     print(f"cmr_cli from {Path(where).parent}; image {img}")
     cases = {"cmr --help": ["--help"],
-             "cmr predict x.jpg -o x.glb": ["predict", str(img), "-o", str(tmp / "x.glb"), "--model", str(model),
-                                            "--device", "cpu"]}
+             "cmr predict x.jpg -o x.glb --no-refine": ["predict", str(img), "-o", str(tmp / "x.glb"), "--model",
+                                                        str(model), "--device", "cpu", "--no-refine"],
+             "cmr predict x.jpg -o x.glb (the fit)": ["predict", str(img), "-o", str(tmp / "x.glb"), "--model",
+                                                     str(model), "--device", "cpu"]}
     print(f"\n{'command':<30} {'wall s':>8} {'CPU s':>7} {'peak RSS MiB':>13}  heavy modules imported (cumulative "
           "import s, -X importtime)")
     for label, a in cases.items():

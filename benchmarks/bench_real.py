@@ -124,7 +124,7 @@ def contact_sheet(model: Path, sample: Path, split: str, out: Path, n: int = 16)
             x1, y1, x2, y2 = (float(v) - 1 for v in r.bbox)  # the files' boxes are 1-indexed
             p = Path(tmp) / f"{k:02d}.png"
             cmr("predict", str(images / r.rel_path), "--model", str(model), "--bbox", f"{x1:g},{y1:g},{x2:g},{y2:g}",
-                "--preview", str(p), "-o", str(Path(tmp) / f"{k:02d}.npz"))
+                "--preview", str(p), "-o", str(Path(tmp) / f"{k:02d}.npz"), "--no-refine")
             rows.append(Image.open(p).convert("RGB"))
     w = max(im.width for im in rows)
     sheet = Image.new("RGB", (w, sum(im.height for im in rows)), "white")

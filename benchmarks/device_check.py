@@ -491,7 +491,7 @@ def part_predict(p: Part, plan: Plan, ctx: dict) -> None:
     ckpt = ctx["fp32"]["run"] / "latest.pt" if "fp32" in ctx else ROOT / "models" / "synth-birds-cpu.pt"
     p.row("model", f"{ckpt.parent.name}/{ckpt.name}" + ("" if "fp32" in ctx else " (no float32 run: the shipped one)"))
     out = run_cmd(["-m", "cmr_cli", "predict", folder, "-o", ctx["work"] / "predict_out", "--format", "npz",
-                   "--model", ckpt, "--device", plan.device], ctx["logs"] / "predict.log", 600)
+                   "--model", ckpt, "--device", plan.device, "--no-refine"], ctx["logs"] / "predict.log", 600)
     m = re.search(r"([\d.]+) s, ([\d.]+) images/s", " ".join(out.split()))
     if not m:
         raise Failure(f"cmr predict printed no images/s: {_last_line(out)}")
