@@ -238,11 +238,26 @@ def free_smoothing_operators(mesh: "MeshTopology", lam: float) -> np.ndarray:
     (``nf = num_free``, ``[independent | left]``) of a mirror-symmetric mesh, for the x
     coordinate (``[0]``) and for y and z (``[1]``): mirroring the free vertices to all of
     them, smoothing, and keeping the free rows is one linear map per coordinate, since the
-    mirror flips x (and zeroes the independent vertices' x) and keeps y and z."""
-    S = smoothing_operator(mesh.faces, mesh.num_verts, lam).astype(np.float64)
-    ni, nf = mesh.num_indep, mesh.num_free
+    mirror flips x (and zeroes the independent vertices' x) and keeps y and z.
+
+    Only the free rows of ``(I + lam L)^-1`` are needed, and since the matrix is symmetric
+    they are its free columns transposed: one sparse LU factorisation of ``I + lam L`` and
+    ``nf`` solves (scipy's ``splu``), not a dense ``V x V`` inverse (at 642 vertices
+    about 10 ms against 70 ms; at 2,562, about 0.1 s against 1.8 s)."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    f = np.asarray(mesh.faces, np.int64)
+    V, ni, nf = mesh.num_verts, mesh.num_indep, mesh.num_free
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(V, V)).tocsr()
+    A.data[:] = 1.0  # an edge listed twice still counts once
+    M = (sp.identity(V, format="csc") + lam * (sp.diags(np.asarray(A.sum(1)).ravel()) - A)).tocsc()
+    rhs = np.zeros((V, nf))
+    rhs[np.arange(nf), np.arange(nf)] = 1.0
+    top = splu(M).solve(rhs).T  # (nf, V): the free rows of the inverse
     ns = nf - ni
-    top = S[:nf]
     left, right = top[:, ni:nf], top[:, nf:nf + ns]
     Px = np.concatenate([np.zeros((nf, ni)), left - right], axis=1)
     Pyz = np.concatenate([top[:, :ni], left + right], axis=1)
