@@ -9,6 +9,9 @@
 - :mod:`cmr_cli.predict.predictor` -- :class:`Predictor`: a checkpoint loaded for
   inference (half-precision checkpoints cast to float32), batched prediction, the
   texture modes.
+- :mod:`cmr_cli.predict.refine` -- ``--refine``: the prediction fitted to the photo (a
+  target mask from ``--mask`` or GrabCut, optional user keypoints, a few dozen Adam steps
+  on the camera and a smooth shape offset).
 - :mod:`cmr_cli.predict.views` -- the ``--preview`` PNG and the ``--turntable`` GIF.
 - :mod:`cmr_cli.predict.run`, :mod:`cmr_cli.predict.batch` -- the commands' input lists,
   output names and checks, and batched runs over :class:`~cmr_cli.predict.batch.PredictJob`.

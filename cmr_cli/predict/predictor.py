@@ -7,7 +7,16 @@ Typical use::
 
     pr = Predictor.load("models/cub-photos-cpu.pt", device="auto")
     crop = prepare_image("bird.jpg", pr.crop_size)
-    [pred] = pr.predict([crop], ["bird.jpg"])          # list of Prediction
+    [pred] = pr.predict([crop], ["bird.jpg"])          # list of Prediction: the one pass
+
+    # fitted to the photo, as cmr predict does by default (cmr_cli.predict.refine)
+    from cmr_cli.predict.refine import RefineSettings, prepare_fits
+
+    crop = prepare_image("bird.jpg", pr.crop_size, detail_size=256)
+    pr.mirror_scores = True
+    [fit] = prepare_fits(pr, [crop], ["bird.jpg"])      # GrabCut's mask (or a CmrError)
+    [pred] = pr.predict([crop], ["bird.jpg"], targets=[fit.target], keypoints=[fit.keypoints],
+                        refine=RefineSettings())
 
 Texture modes (``texture_mode``):
 
