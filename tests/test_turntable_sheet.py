@@ -32,3 +32,10 @@ def test_sheet_has_a_row_per_image_and_a_shape_in_every_view(folder, tmp_path, c
             assert (panel.min(axis=2) < 200).mean() > 0.02, (row, c)
     assert turntable_sheet.main([str(run / "latest.pt"), str(tmp_path), "-o", str(tmp_path / "x.png")]) == 1
     assert "no test split" in capsys.readouterr().err
+    # an annotation file and its images, each prediction fitted to its image first
+    fitted = tmp_path / "fitted.png"
+    assert turntable_sheet.main([str(run / "latest.pt"), "--annotations", str(folder / "test.mat"), "--images",
+                                 str(folder / "images"), "-o", str(fitted), "--size", "64", "--n", "2",
+                                 "--refine"]) == 0
+    assert "2 held-out images" in capsys.readouterr().out
+    assert np.asarray(Image.open(fitted)).shape[:2] == (top + 2 * (P + gap), cols * (P + gap) - gap)
