@@ -76,7 +76,7 @@ def predict(
     keypoints: Optional[Path] = typer.Option(None, "--keypoints", help="With --refine (one image): a JSON "
                                                                        "object of named 2D keypoints in the "
                                                                        "image's 0-indexed pixels (a name such "
-                                                                       "as beak with [x, y]); they also pick "
+                                                                       "as beak with its x and y); they also pick "
                                                                        "the camera's hypothesis."),
     mirror_scores: Optional[bool] = typer.Option(None, "--mirror-scores/--no-mirror-scores",
                                                  help="Choose the camera's anchor by the scores of the image "
@@ -85,7 +85,7 @@ def predict(
 ):
     """Predict a textured 3D mesh and a camera for each image.
 
-    Without --bbox or --mask the whole image is the object's box (padded white to a square), as in the release's demo. The mesh gets an xatlas UV atlas with the predicted texture baked into it; glTF is +Y up with the object's head towards +Z. With several images (or a folder) -o, --preview, --json and --turntable are folders; images that cannot be read are skipped and listed at the end, and the exit status is then 1.
+    Without --bbox or --mask the whole image is the object's box (padded white to a square), as in the release's demo. By default the prediction is then fitted to the photo (--refine; --no-refine for the network's one pass). The mesh gets an xatlas UV atlas with the predicted texture baked into it; glTF is +Y up with the object's head towards +Z. With several images (or a folder) -o, --preview, --json and --turntable are folders; images that cannot be read are skipped and listed at the end, and the exit status is then 1.
     """
     import os
 
