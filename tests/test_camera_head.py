@@ -122,3 +122,24 @@ def test_flip_camera_matches_quat_flip_for_every_head_output():
     out = head(torch.randn(4, 8, dtype=torch.float64))
     f = flip_camera(out.cam)
     assert torch.allclose(quat_to_rotmat(f[:, 3:]), D @ quat_to_rotmat(out.cam[:, 3:]) @ D, atol=1e-10)
+
+
+def test_a_wider_anchor_target_is_the_gaussian_of_a_wider_sigma():
+    """``target_width`` w: the soft target is softmax(-(angle / (w sigma))^2 / 2); scores equal
+    to its log make the classification term 0 at that width only."""
+    torch.manual_seed(0)
+    anchors = fit_anchors(rotmat_to_quat(random_rotations(300)), 8, seed=0)
+    q_gt = rotmat_to_quat(random_rotations(4)).float()
+    hyp = anchors.quats[None].expand(4, 8, 4)
+    ang = 2.0 * torch.acos((q_gt @ anchors.quats.T).abs().clamp(max=1.0))
+    sigma = torch.tensor(anchors.sigma)
+    for w in (1.0, 2.5):
+        logits = -(ang / (sigma * w)) ** 2 / 2.0
+        from cmr_cli.model.camera_head import CameraHeadOutput
+
+        out = CameraHeadOutput("anchors", torch.cat([torch.ones(4, 3), q_gt], -1), None, logits, hyp,
+                               anchors.quats, sigma)
+        gt = torch.cat([torch.ones(4, 3), q_gt], -1)
+        assert float(camera_head_loss(out, gt, target_width=w).cls) == pytest.approx(0.0, abs=1e-6)
+        other = 1.0 if w != 1.0 else 2.5
+        assert float(camera_head_loss(out, gt, target_width=other).cls) > 1e-3

@@ -456,6 +456,27 @@ def test_make_optimizer_follows_the_checkpoint_implementation(collection):
     assert [g["lr"] for g in fused.param_groups] == [opts.lr, opts.lr * opts.vert2kp_lr_mult]
 
 
+def test_the_trunk_learns_at_its_own_rate_or_not_at_all(collection):
+    """--trunk-lr-mult: the ResNet trunk in a group of its own at lr * mult; 0 leaves it out."""
+    from dataclasses import replace
+
+    from cmr_cli.train.data import load_meanshape_topology
+    from cmr_cli.train.loop import build_model, make_optimizer
+
+    topo, _ = load_meanshape_topology(_files(collection).meanshape)
+    net = build_model(_opts(), topo, 15)
+    trunk = {id(p) for n, p in net.named_parameters() if n.startswith("encoder.resnet.")}
+    everything = {id(p) for p in net.parameters()}
+    slow = make_optimizer(net, replace(_opts(), trunk_lr_mult=0.1))
+    assert len(slow.param_groups) == 3
+    assert {id(p) for p in slow.param_groups[2]["params"]} == trunk
+    assert slow.param_groups[2]["lr"] == pytest.approx(_opts().lr * 0.1)
+    assert {id(p) for g in slow.param_groups for p in g["params"]} == everything
+    frozen = make_optimizer(net, replace(_opts(), trunk_lr_mult=0.0))
+    held = {id(p) for g in frozen.param_groups for p in g["params"]}
+    assert held == everything - trunk and len(frozen.param_groups) == 2
+
+
 def test_resumed_horizon_follows_a_changed_budget():
     """The schedule's horizon on entry: a new run's last step; a resume under the same
     --max-minutes keeps the saved horizon; a larger budget re-estimates it from the saved

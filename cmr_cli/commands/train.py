@@ -124,6 +124,10 @@ def train_command(
     color: Optional[float] = typer.Option(None, "--color", help="Scale each training crop's brightness, contrast "
                                           "and saturation by up to 1 +- this (not in the release; 0 to below 1) "
                                           "(default: 0)."),
+    anchor_target_width: Optional[float] = typer.Option(None, "--anchor-target-width",
+                                                        help="The anchors camera head's soft target over the "
+                                                             "anchors, as a multiple of their spacing (above 1: "
+                                                             "a smoother label) (default: 1)."),
     trunk_lr_mult: Optional[float] = typer.Option(None, "--trunk-lr-mult",
                                                   help="The ResNet trunk learns at this multiple of --lr (0: "
                                                        "frozen; for fine-tuning a model on few images with "

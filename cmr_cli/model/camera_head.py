@@ -297,8 +297,12 @@ class CameraLoss(NamedTuple):
     st: Tensor
 
 
-def camera_head_loss(out: CameraHeadOutput, cam_gt: Tensor) -> CameraLoss:
-    """The camera term of the objective for a head's output against ``cam_gt (B, 7)``."""
+def camera_head_loss(out: CameraHeadOutput, cam_gt: Tensor, target_width: float = 1.0) -> CameraLoss:
+    """The camera term of the objective for a head's output against ``cam_gt (B, 7)``.
+
+    ``target_width`` scales the width of the ``anchors`` head's soft target (its
+    ``anchor_sigma``): above 1 the target spreads over more neighbouring anchors, a
+    smoother label for scores that must carry over to new images."""
     st = ((out.cam[:, :3] - cam_gt[:, :3]) ** 2).mean()
     q_gt = cam_gt[:, 3:7]
     zero = st.new_zeros(())
@@ -312,7 +316,7 @@ def camera_head_loss(out: CameraHeadOutput, cam_gt: Tensor) -> CameraLoss:
     else:
         anchors = out.anchor_quats.to(q_gt.dtype)
         ang = 2.0 * torch.acos((q_gt.detach() @ anchors.T).abs().clamp(max=1.0))  # (B, K)
-        sigma = out.anchor_sigma.to(q_gt.dtype)
+        sigma = out.anchor_sigma.to(q_gt.dtype) * float(target_width)
         target = torch.softmax(-(ang / sigma) ** 2 / 2.0, dim=1)
         # KL(target || softmax): the cross-entropy less the target's own entropy, so 0 when
         # the scores match the target (same gradient as the cross-entropy)

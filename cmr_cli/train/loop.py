@@ -275,7 +275,8 @@ class Trainer:
         self.scaler = torch.amp.GradScaler("cuda") if (opts.amp and dev.type == "cuda") else None
         self.rend = self.renderer or RasterRenderer(opts.faces_per_pixel, opts.sigma)
         self.objective = Objective(self.topo, opts.loss_weights, opts.texture_loss, opts.render_camera,
-                                   opts.mask_size, opts.tex_render_size, self.rend).to(dev)
+                                   opts.mask_size, opts.tex_render_size, self.rend,
+                                   anchor_target_width=opts.anchor_target_width).to(dev)
         say(f"texture loss: {opts.texture_loss}; render camera: {opts.render_camera}; preset {opts.preset}: "
             f"{opts.image_size} px, batch {opts.batch_size}, lr {opts.lr:g}, {opts.epochs} epochs")
 

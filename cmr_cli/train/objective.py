@@ -68,11 +68,13 @@ class Objective(nn.Module):
         render_camera: ``sfm``, ``pred`` or ``both`` (see the module doc).
         mask_size, tex_render_size: render sizes of the mask and texture terms.
         renderer: a :class:`Renderer` (default :class:`RasterRenderer`).
+        anchor_target_width: the ``anchors`` camera head's soft-target width, as a multiple
+            of its anchors' spacing (:func:`~cmr_cli.model.camera_head.camera_head_loss`).
     """
 
     def __init__(self, mesh: MeshTopology, weights: LossWeights | None = None, texture_loss: str = "l1-ssim",
                  render_camera: str = "sfm", mask_size: int = 64, tex_render_size: int = 64,
-                 renderer: Renderer | None = None):
+                 renderer: Renderer | None = None, anchor_target_width: float = 1.0):
         super().__init__()
         self.weights = weights or LossWeights()
         self.laplacian = Laplacian(mesh.verts, mesh.faces)
@@ -85,6 +87,7 @@ class Objective(nn.Module):
         self.mask_size = int(mask_size)
         self.tex_render_size = int(tex_render_size)
         self.renderer = renderer or RasterRenderer()
+        self.anchor_target_width = float(anchor_target_width)
         need_tex = self.weights.tex > 0
         self.texture_fn: Callable | None = make_texture_loss(texture_loss) if need_tex else None
 
@@ -132,7 +135,7 @@ class Objective(nn.Module):
             terms["mask"] = terms["mask"] + mask_loss(cam_sil, mask_true)
         head = out.cam_head
         terms["cam"] = (camera_loss(out.cam, sfm_cam) if head is None or head.kind == "quat"
-                        else camera_head_loss(head, sfm_cam).total)
+                        else camera_head_loss(head, sfm_cam, self.anchor_target_width).total)
         terms["deform"] = deform_loss(out.delta)
         terms["smooth"] = smoothness_loss(self.laplacian, out.verts)
         if w.normal > 0:

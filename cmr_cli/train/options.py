@@ -100,6 +100,7 @@ class TrainOptions:
     render_camera: str = "pred"
     camera_head: str = "anchors"
     num_anchors: int = 32
+    anchor_target_width: float = 1.0
     shape_smoothing: float = 2.0
     texture_loss: str = "l1-ssim"
     texture: bool = True
@@ -142,6 +143,8 @@ class TrainOptions:
              f"--lr-schedule must be {' or '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
         need(0 <= self.warmup < 1 and 0 <= self.lr_final <= 1, "warmup must be in [0, 1) and lr_final in [0, 1]")
         need(math.isfinite(self.vert2kp_lr_mult) and self.vert2kp_lr_mult > 0, "vert2kp_lr_mult must be positive")
+        need(math.isfinite(self.anchor_target_width) and self.anchor_target_width > 0,
+             f"--anchor-target-width must be positive, got {self.anchor_target_width}")
         need(math.isfinite(self.trunk_lr_mult) and self.trunk_lr_mult >= 0,
              f"--trunk-lr-mult must be 0 or more, got {self.trunk_lr_mult}")
         need(math.isfinite(self.weight_decay) and self.weight_decay >= 0,
