@@ -30,5 +30,5 @@ def test_the_photo_model_scores_its_card_on_the_val_photos(tmp_path):
                             "--work", str(tmp_path), "--json", str(js)]) == 0
     row = json.loads(js.read_text())
     assert row["images"] == 114
-    assert row["pck@0.1"] == pytest.approx(0.569, abs=0.005)
-    assert row["rot_median_deg"] == pytest.approx(43.0, abs=0.5)
+    assert row["pck@0.1"] == pytest.approx(0.562, abs=0.005)
+    assert row["rot_median_deg"] == pytest.approx(42.2, abs=0.5)

@@ -59,6 +59,8 @@ class RefineSettings:
             (the hypothesis choice and the IoU report still run).
         lr: Adam's learning rate of the camera's scale and translation.
         lr_rotation: of the camera's rotation (0: the rotation is kept).
+        lr_rotation_keypoints: of the rotation of an image with user keypoints, which, unlike
+            an outline, tell the rotation well.
         lr_shape: of the shape offset (0: the shape is kept).
         render_size: side of the soft silhouette the mask term compares, pixels.
         iou_size: side at which the reported IoUs are measured (hard silhouettes).
@@ -79,6 +81,7 @@ class RefineSettings:
     steps: int = 40
     lr: float = 0.02
     lr_rotation: float = 0.005
+    lr_rotation_keypoints: float = 0.02
     lr_shape: float = 0.02
     render_size: int = 64
     iou_size: int = 128
@@ -97,7 +100,7 @@ class RefineSettings:
     def validate(self) -> "RefineSettings":
         if not (isinstance(self.steps, int) and 0 <= self.steps <= 10000):
             raise CmrError(f"--refine-steps must be a whole number from 0 to 10000, got {self.steps}")
-        for k in ("lr", "lr_rotation", "lr_shape", "sigma", "shape_smoothing", "mask", "mask_chamfer", "kp", "hold_kp", "deform", "smooth", "normal"):
+        for k in ("lr", "lr_rotation", "lr_rotation_keypoints", "lr_shape", "sigma", "shape_smoothing", "mask", "mask_chamfer", "kp", "hold_kp", "deform", "smooth", "normal"):
             v = getattr(self, k)
             if not (math.isfinite(v) and v >= 0):
                 raise CmrError(f"refine setting {k} must be a finite number >= 0, got {v}")
@@ -220,7 +223,8 @@ class _Adam:
     costs a fresh ``cmr predict`` process about 1.8 s on a 2-core CPU, longer than the fit.
     """
 
-    def __init__(self, params: list[Tensor], lrs: list[float], betas=(0.9, 0.999), eps: float = 1e-8):
+    def __init__(self, params: list[Tensor], lrs: list, betas=(0.9, 0.999), eps: float = 1e-8):
+        """``lrs``: one rate per tensor, a number or a tensor broadcast against it (per image)."""
         self.params, self.lrs, self.betas, self.eps = params, lrs, betas, eps
         self.m = [torch.zeros_like(p) for p in params]
         self.v = [torch.zeros_like(p) for p in params]
@@ -337,8 +341,11 @@ def refine(net, out, target: Tensor, keypoints: Tensor | None = None,
         cam = torch.cat([cam0[:, :1] * log_s.exp(), cam0[:, 1:3] + dt, _rotate_left(w, cam0[:, 3:7])], dim=-1)
         return verts, cam, off
 
-    params = [(log_s, st.lr), (dt, st.lr), (w, st.lr_rotation), (u, st.lr_shape)]
-    params = [(p, lr) for p, lr in params if lr > 0]
+    lr_w = torch.full((B, 1), st.lr_rotation, device=dev)
+    if kp is not None:
+        lr_w = torch.where(has_kp[:, None], torch.full_like(lr_w, st.lr_rotation_keypoints), lr_w)
+    params = [(log_s, st.lr), (dt, st.lr), (w, lr_w), (u, st.lr_shape)]
+    params = [(p, lr) for p, lr in params if (float(lr.max()) if isinstance(lr, Tensor) else lr) > 0]
     adam = _Adam([p for p, _ in params], [lr for _, lr in params])
     for _ in range(st.steps):
         verts, cam, off = current()
