@@ -354,3 +354,16 @@ def test_fit_target_uses_the_users_keypoints_in_crop_coordinates(photo):
     body = crop_mask(photo["body"].astype(np.uint8), crop.box, 64) > 0.5
     t = ft.target > 0.5
     assert (t & body).sum() / (t | body).sum() > 0.8  # GrabCut finds the ellipse
+
+
+def test_a_mask_filling_its_box_is_no_target(photo):
+    """For a whole image GrabCut's box is the one pass's silhouette's; a mask that fills
+    more than MAX_FILL of it is refused with one warning (the one pass is kept)."""
+    from cmr_cli.predict.refine import MAX_FILL
+
+    crop = prepare_image(photo["img"], 64)
+    box = np.array([28.0, 30.0, 132.0, 94.0])
+    ok = fit_target(photo["img"], crop, None, None, [], 64, box=box, max_fill=MAX_FILL)
+    assert ok.target is not None and ok.warnings == ()  # the ellipse fills about 0.7 of that box
+    refused = fit_target(photo["img"], crop, None, None, [], 64, box=box, max_fill=0.3)
+    assert refused.target is None and len(refused.warnings) == 1 and "fills" in refused.warnings[0]

@@ -47,7 +47,7 @@ from ..errors import CmrError
 
 __all__ = ["RefineSettings", "RefineResult", "refine", "keypoint_hypothesis", "fit_scale_translation",
            "mask_iou_t", "target_mask", "crop_mask", "read_keypoints_json", "TargetMask", "FitTarget",
-           "fit_target", "MIN_INSIDE", "silhouette_box", "prepare_fits"]
+           "fit_target", "MIN_INSIDE", "MAX_FILL", "silhouette_box", "prepare_fits"]
 
 
 @dataclass(frozen=True)
@@ -490,6 +490,12 @@ class FitTarget(NamedTuple):
 MIN_INSIDE = 0.5
 """A ``--mask`` given with ``--bbox`` must have at least this share of its pixels inside the box."""
 
+MAX_FILL = 0.8
+"""For a whole image, a GrabCut mask filling more than this share of its box (the one pass's
+silhouette's) has not told the object from the background: the fit is skipped. (On the
+example and demo images the masks fill 0.18-0.50 of that box; on ``bird-1.jpg``, a bird
+that fills its frame against a blurred background of its own colours, 0.88.)"""
+
 
 def silhouette_box(pred, margin: float = 0.1) -> np.ndarray:
     """``(4,)`` the box of a prediction's projected vertices in its image's 0-indexed pixels,
@@ -507,7 +513,8 @@ def silhouette_box(pred, margin: float = 0.1) -> np.ndarray:
 
 
 def fit_target(image_path, crop, mask=None, keypoints_file=None, names: list[str] | None = None, size: int = 128,
-               view_size: int | None = None, box: np.ndarray | None = None) -> FitTarget:
+               view_size: int | None = None, box: np.ndarray | None = None,
+               max_fill: float | None = None) -> FitTarget:
     """The target mask (and keypoints) :func:`refine` fits one image's prediction to.
 
     Args:
@@ -523,6 +530,8 @@ def fit_target(image_path, crop, mask=None, keypoints_file=None, names: list[str
         view_size: also crop the target at this size (the preview's outline).
         box: the box GrabCut is seeded with, 0-indexed inclusive (None: the object's box of
             the crop; for a whole image, :func:`silhouette_box` of the one pass is better).
+        max_fill: a GrabCut mask filling more than this share of ``box`` is no target (the
+            one pass is kept, with a warning); None: no limit.
 
     Raises:
         CmrError naming the file: a mask of the wrong size, empty, or (with ``--bbox``)
@@ -562,6 +571,13 @@ def fit_target(image_path, crop, mask=None, keypoints_file=None, names: list[str
             return FitTarget(None, None, None, src, ("GrabCut found no object in the box, so this is the one-pass "
                                                      "prediction (give --mask to refine it)",),
                              time.perf_counter() - t0)
+        x1, y1, x2, y2 = (float(v) for v in box)
+        fill = float(tm.full.sum()) / max(1.0, (x2 - x1 + 1) * (y2 - y1 + 1))
+        if max_fill is not None and fill > max_fill:
+            return FitTarget(None, None, None, src, (f"GrabCut's mask fills {100 * fill:.0f}% of the object's box, so "
+                                                     "it did not tell the object from the background and this is "
+                                                     "the one-pass prediction (give --bbox or --mask to refine it)",),
+                             time.perf_counter() - t0)
         m = tm.full
     target = crop_mask(m, crop.box, size)
     kp = None
@@ -579,7 +595,8 @@ def prepare_fits(predictor, crops, images, *, mask=None, keypoints=None, size: i
 
     A crop of a whole image (no box, no mask) is predicted once first, and GrabCut is
     seeded with that one pass's :func:`silhouette_box`: the whole image as the box gives
-    GrabCut no background to learn from.
+    GrabCut no background to learn from; a mask that fills more than :data:`MAX_FILL`
+    of that box is refused (the one pass is kept, with a warning).
 
     Args:
         predictor: the :class:`~cmr_cli.predict.predictor.Predictor`.
@@ -596,7 +613,8 @@ def prepare_fits(predictor, crops, images, *, mask=None, keypoints=None, size: i
     for i, (crop, image) in enumerate(zip(crops, images)):
         try:
             out.append(fit_target(image, crop, mask, keypoints, predictor.keypoint_names, size,
-                                  None if view_sizes is None else view_sizes[i], box=seed.get(i)))
+                                  None if view_sizes is None else view_sizes[i], box=seed.get(i),
+                                  max_fill=MAX_FILL if i in seed else None))
         except CmrError as e:
             out.append(e)
     return out
