@@ -71,7 +71,7 @@ def sample_files(sample: Path, split: str) -> tuple[Path, Path, Path]:
 def score(model: Path, sample: Path, split: str, work: Path) -> dict:
     """``cmr evaluate`` on the split with the release's SfM cameras: the row's figures."""
     ann, sfm, images = sample_files(sample, split)
-    js = work / f"eval_{split}.json"
+    js = work / f"eval_{split}_{os.getpid()}.json"  # two runs may share a --work folder
     cmr("evaluate", str(model), "--annotations", str(ann), "--images", str(images), "--sfm", str(sfm),
         "--json", str(js), "--max-3d", "0")
     res = json.loads(js.read_text())
