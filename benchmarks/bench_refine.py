@@ -84,7 +84,7 @@ def run(sample: Path, split: str, model: Path | None, limit: int | None, steps: 
     from cmr_cli.evaluate import align_rotations, pck, rotation_errors, share_under, spike_share
     from cmr_cli.predict.predictor import Predictor
     from cmr_cli.predict.preprocess import prepare_image
-    from cmr_cli.predict.refine import RefineSettings, crop_mask, fit_target
+    from cmr_cli.predict.refine import RefineSettings, crop_mask, fit_target, predict_fitted
     from cmr_cli.predict.result import image_to_crop
     from cmr_cli.render.renderer import RasterRenderer, to_render_ndc
 
@@ -116,8 +116,7 @@ def run(sample: Path, split: str, model: Path | None, limit: int | None, steps: 
                 kf = keypoints_json(r, pr.keypoint_names, work / "kp.json") if "keypoints" in row else None
                 fit = fit_target(path, crop, None, kf, pr.keypoint_names, settings.iou_size,
                                  256 if n in sheet_pick else None)
-                [pred] = pr.predict([crop], [str(path)], targets=[fit.target], keypoints=[fit.keypoints],
-                                    refine=settings)
+                [pred] = predict_fitted(pr, [crop], [str(path)], [fit], settings)
             else:
                 fit = None
                 [pred] = pr.predict([crop], [str(path)])

@@ -75,11 +75,11 @@ def main(argv: list[str] | None = None) -> int:
                              detail_size=256 if a.refine else None)
         view = crop.view
         if settings is not None:
-            from cmr_cli.predict.refine import prepare_fits
+            from cmr_cli.predict.refine import predict_fitted, prepare_fits
             from cmr_cli.predict.views import draw_outline
 
             [fit] = prepare_fits(pr, [crop], [path], size=settings.iou_size, view_sizes=[a.size])
-            pred = pr.predict([crop], [r.rel_path], targets=[fit.target], keypoints=[None], refine=settings)[0]
+            [pred] = predict_fitted(pr, [crop], [r.rel_path], [fit], settings)
             if fit.view_mask is not None:
                 view = draw_outline(view, fit.view_mask)
         else:

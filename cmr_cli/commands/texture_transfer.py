@@ -84,8 +84,7 @@ def texture_transfer(
     pb = pa if model_b is None else Predictor.load(model_b, device)
     check_compatible(pa, pb, category)
     atlas_size = atlas_size or pb.auto_atlas_size
-    for p_ in {id(pa): pa, id(pb): pb}.values():
-        p_.mirror_scores = refine  # with --refine the anchor comes from the mirrored scores (as cmr predict)
+    pa.mirror_scores = pb.mirror_scores = refine  # with the fit, the anchor from the mirrored scores (as cmr predict)
     r = transfer_texture(pa, pb, image_a, image_b, view_size=preview_size if preview else None, refine=settings)
     panel = None
     report_messages(r.messages)

@@ -41,7 +41,7 @@ from .conv import Conv2d
 from .resnet import IMAGENET_MEAN, IMAGENET_STD, ResNet18Trunk, is_meta_module, trunk_output_size
 
 __all__ = ["MeshTopology", "ModelConfig", "ModelOutput", "Encoder", "ShapePredictor",
-           "TextureFlowPredictor", "CMRNet", "mirror_uv_half",
+           "TextureFlowPredictor", "CMRNet", "mirror_uv_half", "apply_free_smoothing",
            "sample_texture_from_flow"]
 
 
@@ -264,6 +264,19 @@ def free_smoothing_operators(mesh: "MeshTopology", lam: float) -> np.ndarray:
     return np.stack([Px, Pyz]).astype(np.float32)
 
 
+def apply_free_smoothing(P: Tensor, free: Tensor) -> Tensor:
+    """``free (..., num_free, 3)`` through the operators ``P (2, nf, nf)`` of
+    :func:`free_smoothing_operators` (``P[0]`` on x, ``P[1]`` on y and z): one product per
+    operator for the whole batch."""
+    P = P.to(free.dtype)
+    nf = free.shape[-2]
+    cols = free.movedim(-2, 0).reshape(nf, -1, 3)  # (nf, N, 3)
+    x = P[0] @ cols[..., 0]
+    yz = (P[1] @ cols[..., 1:].reshape(nf, -1)).reshape(nf, -1, 2)
+    out = torch.cat([x[..., None], yz], dim=-1)  # (nf, N, 3)
+    return out.reshape(nf, *free.shape[:-2], 3).movedim(0, -2)
+
+
 class ModelOutput(NamedTuple):
     """What :meth:`CMRNet.forward` returns (B images, V vertices, K keypoints).
 
@@ -469,15 +482,7 @@ class CMRNet(nn.Module):
         """``free (..., num_free, 3)`` through the smooth shape basis (unchanged without one):
         mirrored to all vertices, smoothed, and the free vertices taken back, so the result
         stays exactly symmetric."""
-        if self.smoother is None:
-            return free
-        P = self.smoother.to(free.dtype)  # (2, nf, nf): the x operator, the y / z operator
-        nf = free.shape[-2]
-        cols = free.movedim(-2, 0).reshape(nf, -1, 3)  # (nf, N, 3)
-        x = P[0] @ cols[..., 0]
-        yz = (P[1] @ cols[..., 1:].reshape(nf, -1)).reshape(nf, -1, 2)
-        out = torch.cat([x[..., None], yz], dim=-1)  # (nf, N, 3)
-        return out.reshape(nf, *free.shape[:-2], 3).movedim(0, -2)
+        return free if self.smoother is None else apply_free_smoothing(self.smoother, free)
 
     def mean_shape(self) -> Tensor:
         """``(V, 3)`` the learned mean shape, symmetric."""

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import CmrError
 from .preprocess import prepare_image
-from .refine import prepare_fits
+from .refine import predict_fitted, prepare_fits
 from .result import write_prediction_json
 from .run import write_prediction
 
@@ -166,13 +166,15 @@ def _run_batch(predictor, chunk: Sequence[PredictJob], res: BatchResult, stop: b
             fits.append(fit)
             keep.append(i)
         crops, ok = [crops[i] for i in keep], [ok[i] for i in keep]
-    targets = [f.target for f in fits]
-    kps = [f.keypoints for f in fits]
     t1 = time.perf_counter()
     tm["decode"] += t1 - t0
-    preds = predictor.predict(crops, [str(j.image) for j in ok], texture_mode, errors="keep",
-                              targets=targets if refine is not None else None,
-                              keypoints=kps if refine is not None else None, refine=refine) if crops else []
+    sources = [str(j.image) for j in ok]
+    if not crops:
+        preds = []
+    elif refine is None:
+        preds = predictor.predict(crops, sources, texture_mode, errors="keep")
+    else:
+        preds = predict_fitted(predictor, crops, sources, fits, refine, texture_mode, errors="keep")
     tm["network"] += time.perf_counter() - t1
     for k, (crop, job, pred) in enumerate(zip(crops, ok, preds)):
         image, out, pv, tt, js = job
@@ -180,8 +182,6 @@ def _run_batch(predictor, chunk: Sequence[PredictJob], res: BatchResult, stop: b
         try:
             if isinstance(pred, CmrError):  # no valid prediction for this image
                 raise pred
-            if fit is not None and pred.refine:
-                pred.refine.update(mask_source=fit.source, mask_seconds=round(fit.seconds, 4))
             files = {}
             t2 = time.perf_counter()
             written = write_prediction(pred, Path(out), atlas_size, atlas=shared_atlas, markers=markers)

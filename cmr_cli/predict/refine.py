@@ -47,7 +47,7 @@ from ..errors import CmrError
 
 __all__ = ["RefineSettings", "RefineResult", "refine", "keypoint_hypothesis", "fit_scale_translation",
            "mask_iou_t", "target_mask", "crop_mask", "read_keypoints_json", "TargetMask", "FitTarget",
-           "fit_target", "MIN_INSIDE", "MAX_FILL", "silhouette_box", "prepare_fits"]
+           "fit_target", "MIN_INSIDE", "MAX_FILL", "silhouette_box", "prepare_fits", "predict_fitted"]
 
 
 @dataclass(frozen=True)
@@ -100,7 +100,8 @@ class RefineSettings:
     def validate(self) -> "RefineSettings":
         if not (isinstance(self.steps, int) and 0 <= self.steps <= 10000):
             raise CmrError(f"--refine-steps must be a whole number from 0 to 10000, got {self.steps}")
-        for k in ("lr", "lr_rotation", "lr_rotation_keypoints", "lr_shape", "sigma", "shape_smoothing", "mask", "mask_chamfer", "kp", "hold_kp", "deform", "smooth", "normal"):
+        for k in ("lr", "lr_rotation", "lr_rotation_keypoints", "lr_shape", "sigma", "shape_smoothing", "mask",
+                  "mask_chamfer", "kp", "hold_kp", "deform", "smooth", "normal"):
             v = getattr(self, k)
             if not (math.isfinite(v) and v >= 0):
                 raise CmrError(f"refine setting {k} must be a finite number >= 0, got {v}")
@@ -203,12 +204,6 @@ def mask_iou_t(a: Tensor, b: Tensor) -> Tensor:
     return torch.where(union > 0, inter / union.clamp_min(1), torch.ones_like(union))
 
 
-def _resize(mask: Tensor, size: int) -> Tensor:
-    from ..render.renderer import resize_masks
-
-    return resize_masks(mask, size)
-
-
 def _rotate_left(w: Tensor, q0: Tensor) -> Tensor:
     """``normalize([1, w]) * q0``: a rotation ``w`` (half-angle axis vector, camera frame)
     applied after ``q0``."""
@@ -264,8 +259,8 @@ def refine(net, out, target: Tensor, keypoints: Tensor | None = None,
     from ..losses import face_adjacency, keypoint_loss, mask_chamfer_loss, mask_loss, mask_outline
     from ..losses import normal_consistency_loss, smoothness_loss
     from ..mesh import Laplacian, expand_free
-    from ..model.net import free_smoothing_operators
-    from ..render.renderer import RasterRenderer, to_render_ndc
+    from ..model.net import apply_free_smoothing, free_smoothing_operators
+    from ..render.renderer import RasterRenderer, resize_masks, to_render_ndc
 
     st = settings.validate()
     t_start = time.perf_counter()
@@ -276,13 +271,12 @@ def refine(net, out, target: Tensor, keypoints: Tensor | None = None,
     target = target.to(dev, torch.float32)
     if target.dim() != 3 or target.shape[0] != B:
         raise ValueError(f"target must be (B, M, M) with B = {B}, got {tuple(target.shape)}")
-    tgt_r = _resize(target, st.render_size)
-    tgt_iou = _resize(target, st.iou_size)
-    tgt_crop = _resize(target, int(net.cfg.image_size))
+    tgt_r = resize_masks(target, st.render_size)
+    tgt_iou = resize_masks(target, st.iou_size)
+    tgt_crop = resize_masks(target, int(net.cfg.image_size))
     outline = mask_outline(tgt_crop)
     renderer = RasterRenderer(faces_per_pixel=st.faces_per_pixel, sigma=st.sigma)
     A = net.vert2kp().detach()
-    S = int(net.cfg.image_size)
 
     def coverage(verts: Tensor, cam: Tensor) -> Tensor:
         return renderer.coverage(to_render_ndc(verts, cam, st.iou_size), faces, st.iou_size)
@@ -293,24 +287,21 @@ def refine(net, out, target: Tensor, keypoints: Tensor | None = None,
         iou_before = mask_iou_t(coverage(verts0, cam0), tgt_iou)
         head = out.cam_head
         anchors = head is not None and head.kind == "anchors" and head.hyp_quats is not None
-        net_hyp = (head.logits.argmax(1) if anchors else torch.full((B,), -1, dtype=torch.long, device=dev))
-        hyp = net_hyp.clone()
+        none = torch.full((B,), -1, dtype=torch.long, device=dev)
+        net_hyp = head.logits.argmax(1) if anchors else none
         kp = None
         if keypoints is not None:
             kp = keypoints.to(dev, torch.float32)
             has_kp = (kp[..., 2] > 0).sum(1) >= 2
             if anchors and st.hypotheses > 0 and bool(has_kp.any()):
                 kp3d0 = torch.einsum("kv,bvc->bkc", A, verts0)
-                idx, cam_kp = keypoint_hypothesis(head.hyp_quats.detach().float(), kp3d0, kp,
-                                                  head.logits.detach().float(), st.hypotheses)
+                _, cam_kp = keypoint_hypothesis(head.hyp_quats.detach().float(), kp3d0, kp,
+                                                head.logits.detach().float(), st.hypotheses)
                 cam0 = torch.where(has_kp[:, None], cam_kp, cam0)
-                hyp = torch.where(has_kp, idx, hyp)
-            # the mirror-score camera's anchor is what out.cam holds; report the one it is
-    if anchors and keypoints is None:
-        with torch.no_grad():  # out.cam may come from another score (mirrored): report its anchor
-            q = out.cam[:, 3:7].detach().float()
-            d = (head.hyp_quats.detach().float() * q[:, None]).sum(-1).abs()
-            hyp = d.argmax(1)
+        # the anchor whose hypothesis the fit starts from (out.cam may come from mirrored
+        # scores, cam0 from the keypoints): the one nearest the starting rotation
+        hyp = ((head.hyp_quats.detach().float() * cam0[:, None, 3:7]).sum(-1).abs().argmax(1) if anchors
+               else none)
 
     with torch.no_grad():  # the network's own 2D keypoints, all visible, where no user keypoint is
         own = project(torch.einsum("kv,bvc->bkc", A, verts0), out.cam.detach().float())
@@ -327,16 +318,8 @@ def refine(net, out, target: Tensor, keypoints: Tensor | None = None,
     lap = Laplacian(mesh.verts, mesh.faces).to(dev)
     pairs = face_adjacency(mesh.faces).to(dev)
 
-    def smooth(x: Tensor) -> Tensor:  # (B, nf, 3) through the basis, as CMRNet.smooth_free
-        if P is None:
-            return x
-        cols = x.permute(1, 0, 2)  # (nf, B, 3)
-        xs = P[0] @ cols[..., 0]
-        yz = (P[1] @ cols[..., 1:].reshape(nf, -1)).reshape(nf, B, 2)
-        return torch.cat([xs[..., None], yz], -1).permute(1, 0, 2)
-
     def current() -> tuple[Tensor, Tensor, Tensor]:
-        off = expand_free(smooth(u), ni)
+        off = expand_free(u if P is None else apply_free_smoothing(P, u), ni)
         verts = verts0 + off
         cam = torch.cat([cam0[:, :1] * log_s.exp(), cam0[:, 1:3] + dt, _rotate_left(w, cam0[:, 3:7])], dim=-1)
         return verts, cam, off
@@ -353,12 +336,12 @@ def refine(net, out, target: Tensor, keypoints: Tensor | None = None,
         loss = st.mask * mask_loss(sil, tgt_r) * B  # per-image terms summed: images do not share a scale
         if st.mask_chamfer > 0:
             loss = loss + st.mask_chamfer * mask_chamfer_loss(project(verts, cam), outline) * B
-        if kp is not None and st.kp > 0:
-            kp3d = torch.einsum("kv,bvc->bkc", A, verts)
-            loss = loss + st.kp * keypoint_loss(project(kp3d, cam), kp) * B
-        if st.hold_kp > 0:
-            kp3d = torch.einsum("kv,bvc->bkc", A, verts)
-            loss = loss + st.hold_kp * keypoint_loss(project(kp3d, cam), hold) * B
+        if (kp is not None and st.kp > 0) or st.hold_kp > 0:
+            kp2d = project(torch.einsum("kv,bvc->bkc", A, verts), cam)
+            if kp is not None and st.kp > 0:
+                loss = loss + st.kp * keypoint_loss(kp2d, kp) * B
+            if st.hold_kp > 0:
+                loss = loss + st.hold_kp * keypoint_loss(kp2d, hold) * B
         if st.deform > 0:
             loss = loss + st.deform * off.norm(dim=-1).mean() * B
         if st.smooth > 0:
@@ -618,3 +601,17 @@ def prepare_fits(predictor, crops, images, *, mask=None, keypoints=None, size: i
         except CmrError as e:
             out.append(e)
     return out
+
+
+def predict_fitted(predictor, crops, sources, fits, settings: RefineSettings, texture_mode: str = "predicted",
+                   errors: str = "raise") -> list:
+    """:meth:`~cmr_cli.predict.predictor.Predictor.predict` of ``crops`` fitted to their
+    :class:`FitTarget` s ``fits`` (one each, from :func:`prepare_fits`); each fitted
+    Prediction's :attr:`~cmr_cli.predict.result.Prediction.refine` also gets the target's
+    ``mask_source`` and ``mask_seconds``."""
+    preds = predictor.predict(crops, sources, texture_mode, errors=errors, targets=[f.target for f in fits],
+                              keypoints=[f.keypoints for f in fits], refine=settings)
+    for p, f in zip(preds, fits):
+        if not isinstance(p, CmrError) and p.refine:
+            p.refine.update(mask_source=f.source, mask_seconds=round(f.seconds, 4))
+    return preds

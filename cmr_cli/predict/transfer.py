@@ -95,19 +95,14 @@ def transfer_texture(pa, pb, image_a: str | os.PathLike, image_b: str | os.PathL
     def run(pr, crops, images):
         if refine is None:
             return pr.predict(crops, [str(i) for i in images])
-        from .refine import prepare_fits
+        from .refine import predict_fitted, prepare_fits
 
         fits = prepare_fits(pr, crops, images, size=refine.iou_size)
         for img, f in zip(images, fits):
             if isinstance(f, Exception):
                 raise f
             warned.extend((img, "warning", t) for t in f.warnings)
-        preds = pr.predict(crops, [str(i) for i in images], targets=[f.target for f in fits],
-                           keypoints=[None] * len(crops), refine=refine)
-        for p, f in zip(preds, fits):
-            if p.refine:
-                p.refine.update(mask_source=f.source, mask_seconds=round(f.seconds, 4))
-        return preds
+        return predict_fitted(pr, crops, [str(i) for i in images], fits, refine)
 
     if pa is pb:
         a, b = run(pa, [ca, cb], [image_a, image_b])
