@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .mesh import cotangent_laplacian
+from .mesh import cotangent_entries
 
 
 def expand_free(free: Tensor, num_indep: int) -> Tensor:
@@ -46,10 +46,16 @@ class Laplacian(torch.nn.Module):
 
     def __init__(self, verts: np.ndarray, faces: np.ndarray):
         super().__init__()
-        L = cotangent_laplacian(verts, faces).tocoo()
-        idx = torch.from_numpy(np.vstack([L.row, L.col]).astype(np.int64))
-        self.register_buffer("L", torch.sparse_coo_tensor(idx, torch.from_numpy(L.data).float(),
-                                                           L.shape, check_invariants=False).coalesce())
+        # :func:`cotangent_laplacian` ``I - D^-1 W`` from the weights' triplets (duplicates
+        # summed by ``coalesce``), without SciPy's import (0.2-0.4 s of a fresh process).
+        rows, cols, vals = cotangent_entries(verts, faces)
+        n = len(verts)
+        d = np.bincount(rows, weights=vals, minlength=n)
+        d = np.where(np.abs(d) < 1e-12, 1.0, d)
+        diag = np.arange(n)
+        idx = torch.from_numpy(np.stack([np.r_[diag, rows], np.r_[diag, cols]]).astype(np.int64))
+        data = torch.from_numpy(np.r_[np.ones(n), -vals / d[rows]]).float()
+        self.register_buffer("L", torch.sparse_coo_tensor(idx, data, (n, n), check_invariants=False).coalesce())
 
     def forward(self, verts: Tensor) -> Tensor:
         squeeze = verts.dim() == 2

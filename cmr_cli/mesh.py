@@ -34,7 +34,7 @@ import numpy as np
 
 __all__ = [
     "icosphere", "SymmetricMesh", "symmetric_icosphere", "symmetric_mesh", "expand_free",
-    "to_free", "cotangent_weights", "cotangent_laplacian", "Laplacian", "smoothness_energy",
+    "to_free", "cotangent_entries", "cotangent_weights", "cotangent_laplacian", "Laplacian", "smoothness_energy",
     "sphere_uv", "face_uvs_from_sphere", "sample_uv_texture", "face_normals", "vertex_normals",
 ]
 
@@ -213,10 +213,11 @@ def symmetric_icosphere(level: int = 3) -> SymmetricMesh:
 
 # --------------------------------------------------------------------------- Laplacian
 
-def cotangent_weights(verts: np.ndarray, faces: np.ndarray) -> "sp.csr_matrix":
-    """Symmetric ``(V, V)`` matrix of cotangent weights ``w_ij = (cot a + cot b) / 2``."""
-    import scipy.sparse as sp
-
+def cotangent_entries(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cotangent weights as ``(rows, cols, vals)`` triplets, one pair per face corner
+    (an edge's two faces give it two entries each way, to be summed): ``vals`` are
+    ``cot / 2`` of the angle opposite the edge. NumPy only, so a caller that does not need a
+    SciPy matrix (:class:`Laplacian`) does not pay SciPy's import."""
     v = np.asarray(verts, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     rows, cols, vals = [], [], []
@@ -229,9 +230,16 @@ def cotangent_weights(verts: np.ndarray, faces: np.ndarray) -> "sp.csr_matrix":
         rows += [i, j]
         cols += [j, i]
         vals += [cot / 2, cot / 2]
-    n = len(v)
-    W = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
-    return W.tocsr()
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+
+
+def cotangent_weights(verts: np.ndarray, faces: np.ndarray) -> "sp.csr_matrix":
+    """Symmetric ``(V, V)`` matrix of cotangent weights ``w_ij = (cot a + cot b) / 2``."""
+    import scipy.sparse as sp
+
+    rows, cols, vals = cotangent_entries(verts, faces)
+    n = len(verts)
+    return sp.coo_matrix((vals, (rows, cols)), shape=(n, n)).tocsr()
 
 
 def cotangent_laplacian(verts: np.ndarray, faces: np.ndarray) -> "sp.csr_matrix":

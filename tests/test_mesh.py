@@ -110,6 +110,17 @@ def test_laplacian_zero_on_plane_patch_and_rows_sum_to_zero():
     assert np.all(cos > 0.99)
 
 
+def test_torch_laplacian_equals_the_scipy_matrix():
+    """Laplacian builds its tensor from the weights' triplets without SciPy: the same matrix
+    as cotangent_laplacian, on a jittered mesh (unequal weights) and a plane patch with a
+    boundary."""
+    m = symmetric_icosphere(2)
+    jit = m.verts + 0.05 * np.random.default_rng(0).standard_normal(m.verts.shape)
+    for verts, faces in ((jit, m.faces), _plane_patch()[:2]):
+        dense = Laplacian(verts, faces).L.to_dense().double().numpy()
+        np.testing.assert_allclose(dense, cotangent_laplacian(verts, faces).toarray(), atol=1e-6)
+
+
 def test_laplacian_gradients():
     m = symmetric_icosphere(3)
     lap = m.laplacian()

@@ -80,6 +80,9 @@ def test_init_starts_from_a_checkpoint_and_refuses_a_mismatched_one(folder, tmp_
     assert "weights: from" in out and "fresh optimiser" in out
     ca, cb = load_checkpoint(a / "latest.pt"), load_checkpoint(b / "latest.pt")
     assert cb.train_state["step"] == 1 and ca.train_state["step"] >= 2
+    # With the smooth shape basis (the default), the run stores its operators for the loader.
+    lam = ca.model_config["shape_smoothing"]
+    assert lam > 0 and ca.mesh["smoothing_lam"] == lam and ca.mesh["smoothing_operators"].shape[0] == 2
     assert json.loads((b / "options.json").read_text())["train"]["init"] == str(a)
     opt_steps = {int(s["step"]) for s in cb.optimizer["state"].values()}
     assert opt_steps == {1}  # fresh: one step, not the first run's count plus one

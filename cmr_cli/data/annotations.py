@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import scipy.io
 
 from ..errors import CmrError, DataError
 from ..utils import atomic_path
@@ -133,6 +132,8 @@ def load_mat(path: str | os.PathLike, what: str = "MATLAB file") -> dict:
     if size > MAX_MAT_BYTES:
         raise CmrError(f"{what} is {size / 2**30:.1f} GiB, larger than the {MAX_MAT_BYTES >> 30} GiB limit", p)
     check_mat_structure(p, what, MAX_MAT_BYTES)
+    import scipy.io  # here, not at the top: 0.3 s of a `cmr predict` that reads no .mat file
+
     try:
         with warnings.catch_warnings():  # scipy warns about odd headers; the errors below say what is wrong
             warnings.simplefilter("ignore")
@@ -282,6 +283,8 @@ def write_annotations(path: str | os.PathLike, records: list[ImageAnnotation]) -
             "width": float(r.width), "height": float(r.height),
             "train": float(r.train), "test": float(r.test),
         })
+    import scipy.io
+
     with atomic_path(path) as tmp:
         scipy.io.savemat(str(tmp), {"images": _struct_array(rows, fields)}, do_compression=True,
                          oned_as="column")
@@ -355,5 +358,7 @@ def write_sfm(path: str | os.PathLike, sfm: SfmAnnotations) -> None:
     if sfm.conv_tri is not None:
         out["conv_tri"] = np.asarray(sfm.conv_tri, dtype=np.float64) + 1
     out.update(sfm.extra)
+    import scipy.io
+
     with atomic_path(path) as tmp:
         scipy.io.savemat(str(tmp), out, do_compression=True, oned_as="column")

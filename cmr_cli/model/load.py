@@ -25,7 +25,7 @@ from torch import Tensor
 
 from ..checkpoint import Checkpoint, load_checkpoint
 from ..errors import CmrError
-from .net import CMRNet, MeshTopology, ModelConfig
+from .net import CMRNet, MeshTopology, ModelConfig, check_free_smoothing_operators
 
 __all__ = ["LoadedModel", "load_model", "first_non_finite", "checkpoint_file", "not_a_checkpoint"]
 
@@ -144,6 +144,35 @@ def _float32(tensors: dict) -> dict:
     return {k: (v.float() if isinstance(v, Tensor) and v.is_floating_point() else v) for k, v in tensors.items()}
 
 
+def _stored_smoother(cfg: ModelConfig, topo: MeshTopology, mesh: dict, path: Path) -> Tensor | None:
+    """The smooth shape basis's operators a checkpoint's ``mesh`` stores
+    (:meth:`CMRNet.checkpoint_mesh`), checked against its mesh and ``shape_smoothing``;
+    None when it stores none (older checkpoints: :class:`CMRNet` builds them).
+
+    Raises:
+        CmrError: operators that are not the mesh's at the model's ``shape_smoothing`` (one
+            line saying how), or operators in a model without a smooth basis.
+    """
+    ops = mesh.get("smoothing_operators")
+    if ops is None:
+        return None
+    lam = float(cfg.shape_smoothing)
+    if lam <= 0:
+        raise CmrError("checkpoint stores smoothing operators for a model without a smooth shape basis "
+                       "(shape_smoothing 0)", path)
+    stored = mesh.get("smoothing_lam")
+    if not isinstance(stored, (int, float)) or float(stored) != lam:
+        raise CmrError(f"checkpoint's smoothing operators are for shape_smoothing {stored!r}, its model's is "
+                       f"{lam:g}", path)
+    if not isinstance(ops, Tensor):
+        raise CmrError(f"checkpoint's smoothing operators are a {type(ops).__name__}, not a tensor", path)
+    why = check_free_smoothing_operators(topo, lam, ops)
+    if why is not None:
+        raise CmrError(f"checkpoint's smoothing operators do not match its mesh ({topo.num_verts} vertices, "
+                       f"shape_smoothing {lam:g}): {why}", path)
+    return ops
+
+
 def load_model(path: str | os.PathLike, device: torch.device | str = "auto") -> LoadedModel:
     """The network of the checkpoint ``path`` on ``device`` (a ``torch.device``, or
     ``auto`` | ``cpu`` | ``cuda``). Floating-point weights of any precision are cast to
@@ -171,8 +200,10 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "auto") -> 
         bad = first_non_finite(mesh)
         if bad is not None:
             raise CmrError(f"checkpoint's mesh holds NaN/inf values: {bad}", path)
+        topo = MeshTopology.from_dict(mesh)
+        smoother = _stored_smoother(cfg, topo, mesh, path)
         with torch.device("meta"):
-            net = CMRNet(cfg, MeshTopology.from_dict(mesh))
+            net = CMRNet(cfg, topo, smoother=smoother)
         net.load_state_dict(state, strict=True, assign=True)
     except (KeyError, RuntimeError, TypeError, ValueError) as e:
         raise CmrError(f"checkpoint does not describe a model this cmr can build ({type(e).__name__}: "

@@ -41,7 +41,8 @@ from .conv import Conv2d
 from .resnet import IMAGENET_MEAN, IMAGENET_STD, ResNet18Trunk, is_meta_module, trunk_output_size
 
 __all__ = ["MeshTopology", "ModelConfig", "ModelOutput", "Encoder", "ShapePredictor",
-           "TextureFlowPredictor", "CMRNet", "mirror_uv_half", "apply_free_smoothing",
+           "TextureFlowPredictor", "CMRNet", "mirror_uv_half", "apply_free_smoothing", "free_smoothing_operators",
+           "check_free_smoothing_operators",
            "sample_texture_from_flow"]
 
 
@@ -224,13 +225,18 @@ def smoothing_operator(faces, num_verts: int, lam: float) -> np.ndarray:
     mesh's edges (``faces (F, 3)``, 0-based; topology only, so the operator does not
     depend on the mesh's size or pose). Rows sum to 1, so it keeps a constant offset; it
     is symmetric and commutes with any symmetry of the mesh's graph, the mirror included."""
-    f = np.asarray(faces, np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
+    e = _edges(faces)
     A = np.zeros((num_verts, num_verts))
     A[e[:, 0], e[:, 1]] = A[e[:, 1], e[:, 0]] = 1.0
     L = np.diag(A.sum(1)) - A
     return np.linalg.inv(np.eye(num_verts) + lam * L).astype(np.float32)
+
+
+def _edges(faces) -> np.ndarray:
+    """``(E, 2)`` int64 unique undirected edges ``a < b`` of ``faces (F, 3)``."""
+    f = np.asarray(faces, np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0)
 
 
 def free_smoothing_operators(mesh: "MeshTopology", lam: float) -> np.ndarray:
@@ -240,28 +246,64 @@ def free_smoothing_operators(mesh: "MeshTopology", lam: float) -> np.ndarray:
     them, smoothing, and keeping the free rows is one linear map per coordinate, since the
     mirror flips x (and zeroes the independent vertices' x) and keeps y and z.
 
-    Only the free rows of ``(I + lam L)^-1`` are needed, and since the matrix is symmetric
-    they are its free columns transposed: one sparse LU factorisation of ``I + lam L`` and
-    ``nf`` solves (scipy's ``splu``), not a dense ``V x V`` inverse (at 642 vertices
-    about 10 ms against 70 ms; at 2,562, about 0.1 s against 1.8 s)."""
-    import scipy.sparse as sp
-    from scipy.sparse.linalg import splu
-
-    f = np.asarray(mesh.faces, np.int64)
+    Solved on the free vertices alone. With ``M = I + lam L`` and the layout of
+    :class:`MeshTopology` (vertex ``nf + j`` mirrors vertex ``num_indep + j``), a symmetric
+    field ``[s_i, s_l, s_l]`` solves ``M s = [u_i, u_l, u_l]`` exactly when its free part
+    solves ``R s_f = u`` with ``R = M[:nf, :nf] + [0 | M[:nf, nf:]]``; an antisymmetric one
+    ``[0, s_l, -s_l]`` when ``(M[l, l] - M[l, r]) s_l = u_l``. So ``[1]`` is ``R^-1`` and
+    ``[0]`` holds the inverse of the second, two dense ``nf``-sized inverses with NumPy (at
+    642 vertices about 5 ms, and no SciPy import, which costs a fresh process 0.3-0.5 s).
+    A checkpoint stores the result (:meth:`CMRNet.checkpoint_mesh`), checked at load by
+    :func:`check_free_smoothing_operators`."""
     V, ni, nf = mesh.num_verts, mesh.num_indep, mesh.num_free
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
-    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(V, V)).tocsr()
-    A.data[:] = 1.0  # an edge listed twice still counts once
-    M = (sp.identity(V, format="csc") + lam * (sp.diags(np.asarray(A.sum(1)).ravel()) - A)).tocsc()
-    rhs = np.zeros((V, nf))
-    rhs[np.arange(nf), np.arange(nf)] = 1.0
-    top = splu(M).solve(rhs).T  # (nf, V): the free rows of the inverse
     ns = nf - ni
-    left, right = top[:, ni:nf], top[:, nf:nf + ns]
-    Px = np.concatenate([np.zeros((nf, ni)), left - right], axis=1)
-    Pyz = np.concatenate([top[:, :ni], left + right], axis=1)
-    return np.stack([Px, Pyz]).astype(np.float32)
+    if V != nf + ns:
+        raise CmrError(f"mesh of {V} vertices is not {ni} on the plane and {ns} mirror pairs")
+    e = _edges(mesh.faces)
+    M = np.eye(V)
+    np.add.at(M, (e[:, 0], e[:, 1]), -lam)
+    np.add.at(M, (e[:, 1], e[:, 0]), -lam)
+    M[np.diag_indices(V)] -= M.sum(1) - 1.0  # the degree: rows of I + lam L sum to 1
+    R = M[:nf, :nf].copy()
+    R[:, ni:] += M[:nf, nf:]
+    Px = np.zeros((nf, nf))
+    Px[ni:, ni:] = np.linalg.inv(M[ni:nf, ni:nf] - M[ni:nf, nf:])
+    return np.stack([Px, np.linalg.inv(R)]).astype(np.float32)
+
+
+def check_free_smoothing_operators(mesh: "MeshTopology", lam: float, P) -> str | None:
+    """None when ``P (2, nf, nf)`` are :func:`free_smoothing_operators` of ``mesh`` at
+    ``lam`` (to float32 precision), else what is wrong, in a few words.
+
+    Checked without building them: for four fixed random fields on the free vertices, the
+    operators' results, mirrored to all vertices, must satisfy ``(I + lam L) s = u`` (the
+    mirrored input) to a relative residual of 1e-4; a sparse product over the edges, well
+    under a millisecond at 642 vertices. Another mesh, another ``lam`` or damaged values
+    leave residuals of order 0.1."""
+    P = np.asarray(P.detach().cpu().numpy() if isinstance(P, Tensor) else P, np.float64)
+    ni, nf = mesh.num_indep, mesh.num_free
+    if P.shape != (2, nf, nf):
+        return f"shape {tuple(P.shape)}, not (2, {nf}, {nf}) for the mesh's {nf} free vertices"
+    if not np.isfinite(P).all():
+        return "NaN/inf values"
+    e = _edges(mesh.faces)
+    deg = np.bincount(e.ravel(), minlength=mesh.num_verts).astype(np.float64)
+    u = np.random.default_rng(0).standard_normal((nf, 4))
+    worst = 0.0
+    for k, sign in ((0, -1.0), (1, 1.0)):  # x: antisymmetric, the plane's x is 0; y, z: symmetric
+        uk = u.copy()
+        if sign < 0:
+            uk[:ni] = 0.0
+        s_f = P[k] @ u
+        s, full_u = (np.concatenate([a, sign * a[ni:]]) for a in (s_f, uk))
+        As = np.zeros_like(s)
+        np.add.at(As, e[:, 0], s[e[:, 1]])
+        np.add.at(As, e[:, 1], s[e[:, 0]])
+        r = s + lam * (deg[:, None] * s - As) - full_u
+        worst = max(worst, float(np.abs(r).max() / np.abs(full_u).max()))
+    if worst > 1e-4:
+        return f"they are not (I + {lam:g} L)^-1 of the mesh's edges (relative residual {worst:.2g})"
+    return None
 
 
 def apply_free_smoothing(P: Tensor, free: Tensor) -> Tensor:
@@ -446,7 +488,7 @@ class CMRNet(nn.Module):
     ``face_uvs`` ``(F, 3, 2)`` travel with ``.to(device)``.
     """
 
-    def __init__(self, cfg: ModelConfig, mesh: MeshTopology):
+    def __init__(self, cfg: ModelConfig, mesh: MeshTopology, smoother: Tensor | None = None):
         super().__init__()
         self.cfg = cfg.validate()
         self.mesh = mesh
@@ -461,14 +503,28 @@ class CMRNet(nn.Module):
         self.register_buffer("faces", torch.from_numpy(np.asarray(mesh.faces, np.int64)).clone(), persistent=False)
         self.register_buffer("face_uvs", torch.from_numpy(np.asarray(mesh.face_uvs, np.float32)).clone(),
                              persistent=False)
-        self.register_buffer("smoother", torch.from_numpy(free_smoothing_operators(mesh, cfg.shape_smoothing))
-                             if cfg.shape_smoothing > 0 else None, persistent=False)
+        if cfg.shape_smoothing > 0 and smoother is None:
+            smoother = torch.from_numpy(free_smoothing_operators(mesh, cfg.shape_smoothing))
+        elif cfg.shape_smoothing > 0:  # a checkpoint's, checked by the loader
+            smoother = smoother.detach().to("cpu", torch.float32).clone()
+        self.register_buffer("smoother", smoother if cfg.shape_smoothing > 0 else None, persistent=False)
         self.register_buffer("pix_mean", torch.tensor(IMAGENET_MEAN, device="cpu").view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pix_std", torch.tensor(IMAGENET_STD, device="cpu").view(1, 3, 1, 1), persistent=False)
 
     @property
     def num_indep(self) -> int:
         return self.mesh.num_indep
+
+    def checkpoint_mesh(self) -> dict:
+        """The checkpoint's ``mesh`` entry: :meth:`MeshTopology.to_dict`, plus, with a smooth
+        shape basis, its operators (``smoothing_operators`` ``(2, nf, nf)`` float32 and
+        ``smoothing_lam``), so loading builds none (:func:`cmr_cli.model.load.load_model`
+        checks them against the mesh). Readers that do not know the two keys ignore them."""
+        d = self.mesh.to_dict()
+        if self.smoother is not None:
+            d.update(smoothing_operators=self.smoother.detach().cpu().clone(),
+                     smoothing_lam=float(self.cfg.shape_smoothing))
+        return d
 
     @torch.no_grad()
     def smooth_mean_update(self, before: Tensor) -> None:

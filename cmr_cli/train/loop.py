@@ -397,7 +397,7 @@ class Trainer:
             ts["scaler"] = self.scaler.state_dict()
         net = self.net
         save_checkpoint(self.run_dir / "latest.pt",
-                        Checkpoint(model_config=net.cfg.to_dict(), mesh=self.topo.to_dict(),
+                        Checkpoint(model_config=net.cfg.to_dict(), mesh=net.checkpoint_mesh(),
                                    category=self.spec.to_json(), options=self.meta_opts, model=net.state_dict(),
                                    optimizer=self.optimizer.state_dict(), train_state=ts))
         self.last_save = time.monotonic()
