@@ -477,6 +477,38 @@ def test_the_trunk_learns_at_its_own_rate_or_not_at_all(collection):
     assert held == everything - trunk and len(frozen.param_groups) == 2
 
 
+def test_weight_decay_shrinks_the_layers_weights_only(collection):
+    """--weight-decay: decoupled (a step of zero gradient multiplies a decayed weight by
+    1 - lr * wd exactly) and only on the conv and linear weights; the mean shape, the
+    keypoint assignment and biases are unchanged by such a step."""
+    from dataclasses import replace
+
+    from cmr_cli.train.data import load_meanshape_topology
+    from cmr_cli.train.loop import build_model, make_optimizer
+
+    topo, _ = load_meanshape_topology(_files(collection).meanshape)
+    net = build_model(_opts(), topo, 15)
+    names = {id(p): n for n, p in net.named_parameters()}
+    for trunk_mult in (1.0, 0.1):
+        opts = replace(_opts(), weight_decay=0.01, trunk_lr_mult=trunk_mult, lr=1e-3)
+        opt = make_optimizer(net, opts)
+        decayed = {names[id(p)] for g in opt.param_groups if g["weight_decay"] > 0 for p in g["params"]}
+        assert "encoder.enc_fc.0.weight" in decayed and "shape_predictor.pred_layer.weight" in decayed
+        assert "encoder.resnet.conv1.weight" in decayed
+        assert not decayed & {"mean_free", "vert2kp_logits", "shape_predictor.pred_layer.bias"}
+        assert all(n.endswith(".weight") for n in decayed)
+        before = {n: p.detach().clone() for n, p in net.named_parameters()}
+        for p in net.parameters():
+            p.grad = torch.zeros_like(p)
+        opt.step()
+        lrs = {id(p): g["lr"] for g in opt.param_groups for p in g["params"]}
+        for n, p in net.named_parameters():
+            want = before[n] * (1 - lrs[id(p)] * 0.01) if n in decayed else before[n]
+            torch.testing.assert_close(p.detach(), want, atol=1e-7, rtol=1e-6, msg=n)
+    plain = make_optimizer(net, _opts())  # no decay: the groups of before, none decaying
+    assert len(plain.param_groups) == 2 and all(g["weight_decay"] == 0 for g in plain.param_groups)
+
+
 def test_resumed_horizon_follows_a_changed_budget():
     """The schedule's horizon on entry: a new run's last step; a resume under the same
     --max-minutes keeps the saved horizon; a larger budget re-estimates it from the saved

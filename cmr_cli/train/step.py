@@ -197,23 +197,38 @@ def make_optimizer(net: CMRNet, opts: TrainOptions, fused: bool | None = None) -
     and, when ``trunk_lr_mult`` is not 1, the ResNet trunk (``encoder.resnet``) in a group of
     its own at ``lr * trunk_lr_mult`` (0: the trunk is left out, frozen).
 
+    ``weight_decay`` above 0 is decoupled (AdamW's: each step multiplies a weight by
+    ``1 - lr * weight_decay``), and only on the layers' weights (the ``.weight`` of each
+    convolution and linear layer); the mean shape, the keypoint assignment, biases and
+    normalisation parameters keep their values, since shrinking them towards 0 means
+    nothing (a mean shape shrunk to a point, keypoints spread over the whole mesh). Each
+    group is then split into the weights that decay and the rest.
+
     ``fused`` None: the fused implementation where the parameters and this torch allow it
     (CPU or CUDA floating point; torch >= 2.4 on the CPU), several times faster than the
     per-tensor loop (benchmarks/README.md). A resumed run passes its checkpoint's choice, so that it equals an uninterrupted
     run and its state (and a GradScaler) matches the implementation.
     """
-    v2k = [net.vert2kp_logits]
     mult = float(getattr(opts, "trunk_lr_mult", 1.0))
     own_trunk = mult != 1.0
-    trunk = [p for n, p in net.named_parameters() if n.startswith("encoder.resnet.")] if own_trunk else []
-    rest = [p for n, p in net.named_parameters()
-            if n != "vert2kp_logits" and not (own_trunk and n.startswith("encoder.resnet."))]
+    named = list(net.named_parameters())
+    trunk = [(n, p) for n, p in named if own_trunk and n.startswith("encoder.resnet.")]
+    rest = [(n, p) for n, p in named if n != "vert2kp_logits" and not (own_trunk and n.startswith("encoder.resnet."))]
+    v2k = [("vert2kp_logits", net.vert2kp_logits)]
+    wd = float(opts.weight_decay)
     if fused is None:
-        fused = all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in rest + v2k + trunk)
-    groups = [{"params": rest}, {"params": v2k, "lr": opts.lr * opts.vert2kp_lr_mult}]
+        fused = all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for _, p in rest + v2k + trunk)
+    parts = [(rest, {}), (v2k, {"lr": opts.lr * opts.vert2kp_lr_mult})]
     if own_trunk and mult > 0:
-        groups.append({"params": trunk, "lr": opts.lr * mult})
-    kw = dict(lr=opts.lr, betas=(opts.beta1, 0.999), weight_decay=opts.weight_decay)
+        parts.append((trunk, {"lr": opts.lr * mult}))
+    groups = []
+    for params, extra in parts:
+        decays = [p for n, p in params if wd > 0 and n.endswith(".weight") and p.dim() >= 2]
+        keep = {id(p) for p in decays}
+        groups.append({"params": [p for _, p in params if id(p) not in keep], "weight_decay": 0.0, **extra})
+        if decays:
+            groups.append({"params": decays, "weight_decay": wd, **extra})
+    kw = dict(lr=opts.lr, betas=(opts.beta1, 0.999), decoupled_weight_decay=True)
     if fused:
         try:
             return torch.optim.Adam(groups, fused=True, **kw)
