@@ -259,3 +259,32 @@ def test_smooth_shape_basis_keeps_symmetry_and_smooths_updates():
     assert torch.equal(plain.mean_free, p0)
     with pytest.raises(CmrError, match="shape smoothing"):
         ModelConfig(**kw, shape_smoothing=-1.0).validate()
+
+
+def test_latent_dropout_acts_in_training_only():
+    """--latent-dropout: with p 0.5 two training-mode forwards differ, and about half the
+    latent's entries reach the heads as 0; in eval mode the model predicts exactly as the
+    same weights without dropout."""
+    topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(2), 2)
+    kw = dict(image_size=48, uv_height=8, uv_width=16, num_keypoints=3, tex_upconv=1, tex_channels=8,
+              tex_fc_layers=1, tex_convs=1)
+    torch.manual_seed(0)
+    plain = CMRNet(ModelConfig(**kw), topo)
+    drop = CMRNet(ModelConfig(**kw, latent_dropout=0.5), topo)
+    drop.load_state_dict(plain.state_dict())
+    img = torch.rand(4, 3, 48, 48, generator=torch.Generator().manual_seed(1))
+    plain.eval(), drop.eval()
+    with torch.no_grad():
+        a, b = plain(img), drop(img)
+    for x, y in ((a.verts, b.verts), (a.cam, b.cam), (a.uv_image, b.uv_image)):
+        assert torch.equal(x, y)
+    drop.train()
+    seen = []
+    drop.shape_predictor.register_forward_pre_hook(lambda m, inp: seen.append(inp[0].detach()))
+    with torch.no_grad():
+        c, d = drop(img), drop(img)
+    assert not torch.allclose(c.verts, d.verts)
+    zeros = torch.cat(seen).eq(0).float().mean().item()
+    assert 0.4 < zeros < 0.6, zeros
+    with pytest.raises(CmrError, match="latent dropout"):
+        ModelConfig(**kw, latent_dropout=1.0).validate()

@@ -128,6 +128,10 @@ def train_command(
                                                         help="The anchors camera head's soft target over the "
                                                              "anchors, as a multiple of their spacing (above 1: "
                                                              "a smoother label) (default: 1)."),
+    latent_dropout: Optional[float] = typer.Option(None, "--latent-dropout", metavar="P",
+                                                   help="Dropout on the image's latent before the shape, camera "
+                                                        "and texture heads, in training only (not in the release; "
+                                                        "0 to below 1) (default: 0)."),
     trunk_lr_mult: Optional[float] = typer.Option(None, "--trunk-lr-mult",
                                                   help="The ResNet trunk learns at this multiple of --lr (0: "
                                                        "frozen; for fine-tuning a model on few images with "

@@ -175,6 +175,9 @@ class ModelConfig:
             neighbours (at ``lam`` 2 a one-vertex push keeps 13% of its height at that
             vertex, a sphere's smoothest fields over half) (the preconditioning of Nicolet et al., "Large Steps in Inverse Rendering of
             Geometry", SIGGRAPH Asia 2021). Not a loss: it changes what one step can do.
+        latent_dropout: dropout probability on the latent before the shape, camera and
+            texture heads, in training only (0: none, the release). No weights: a model with
+            it predicts as one without.
     """
 
     image_size: int = 256
@@ -191,6 +194,7 @@ class ModelConfig:
     camera_head: str = "quat"
     num_anchors: int = 32
     shape_smoothing: float = 0.0
+    latent_dropout: float = 0.0
 
     def validate(self) -> "ModelConfig":
         if self.image_size < 48:
@@ -201,6 +205,8 @@ class ModelConfig:
             raise CmrError(f"unknown camera head {self.camera_head!r} (heads: {', '.join(CAMERA_HEADS)})")
         if not (math.isfinite(self.shape_smoothing) and self.shape_smoothing >= 0):
             raise CmrError(f"shape smoothing must be 0 or more, got {self.shape_smoothing}")
+        if not (math.isfinite(self.latent_dropout) and 0 <= self.latent_dropout < 1):
+            raise CmrError(f"latent dropout must be in [0, 1), got {self.latent_dropout}")
         if self.camera_head == "anchors" and (self.num_anchors < 2 or self.num_anchors % 2):
             raise CmrError(f"the number of camera anchors must be even and at least 2, got {self.num_anchors}")
         if self.texture:
@@ -558,6 +564,8 @@ class CMRNet(nn.Module):
         """Predict for ``image (B, 3, S, S)`` in [0, 1]; ``texture=False`` skips the
         texture head (its outputs are None)."""
         feat = self.encode(image)
+        if self.training and self.cfg.latent_dropout > 0:
+            feat = F.dropout(feat, self.cfg.latent_dropout, training=True)
         delta = expand_free(self.smooth_free(self.shape_predictor(feat)), self.mesh.num_indep)
         mean = self.mean_shape()
         verts = mean[None] + delta

@@ -221,8 +221,9 @@ class Trainer:
                            f"is not this run's (subdivision {topo.subdivisions}, {topo.num_faces} faces)", src)
         want = self.opts.model_config(spec.num_keypoints).to_dict()
         have = dict(ck.model_config)
-        # The smooth shape basis has no weights: a run may start from a model without one.
-        diff = [k for k in want if k in have and want[k] != have[k] and k != "shape_smoothing"]
+        # The smooth shape basis and the latent dropout have no weights: a run may start from a
+        # model with other values of them.
+        diff = [k for k in want if k in have and want[k] != have[k] and k not in ("shape_smoothing", "latent_dropout")]
         if diff:
             k = diff[0]
             raise CmrError(f"--init: the checkpoint's network differs from this run's ({k} {have[k]!r} there, "

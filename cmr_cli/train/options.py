@@ -101,6 +101,7 @@ class TrainOptions:
     camera_head: str = "anchors"
     num_anchors: int = 32
     anchor_target_width: float = 1.0
+    latent_dropout: float = 0.0
     shape_smoothing: float = 2.0
     texture_loss: str = "l1-ssim"
     texture: bool = True
@@ -145,6 +146,8 @@ class TrainOptions:
         need(math.isfinite(self.vert2kp_lr_mult) and self.vert2kp_lr_mult > 0, "vert2kp_lr_mult must be positive")
         need(math.isfinite(self.anchor_target_width) and self.anchor_target_width > 0,
              f"--anchor-target-width must be positive, got {self.anchor_target_width}")
+        need(math.isfinite(self.latent_dropout) and 0 <= self.latent_dropout < 1,
+             f"--latent-dropout must be in [0, 1), got {self.latent_dropout}")
         need(math.isfinite(self.trunk_lr_mult) and self.trunk_lr_mult >= 0,
              f"--trunk-lr-mult must be 0 or more, got {self.trunk_lr_mult}")
         need(math.isfinite(self.weight_decay) and self.weight_decay >= 0,
@@ -223,7 +226,8 @@ class TrainOptions:
                            tex_upconv=self.tex_upconv, tex_channels=self.tex_channels,
                            tex_min_channels=self.tex_min_channels, tex_fc_layers=self.tex_fc_layers,
                            tex_convs=self.tex_convs, camera_head=self.camera_head,
-                           num_anchors=self.num_anchors, shape_smoothing=self.shape_smoothing).validate()
+                           num_anchors=self.num_anchors, shape_smoothing=self.shape_smoothing,
+                           latent_dropout=self.latent_dropout).validate()
 
 
 LR_SCHEDULES = ("constant", "cosine")
