@@ -51,7 +51,7 @@ __all__ = ["LossWeights", "TERMS", "keypoint_loss", "mask_loss", "camera_loss", 
            "make_texture_loss", "texture_loss", "dt_barrier", "dt_barrier_batch", "texture_dt_loss",
            "weighted_total", "TEXTURE_LOSSES", "mask_outline", "mask_chamfer_loss"]
 
-TERMS = ("kp", "mask", "cam", "deform", "smooth", "vert2kp", "tex", "tex_dt", "mask_chamfer", "normal")
+TERMS = ("kp", "mask", "cam", "deform", "smooth", "vert2kp", "tex", "tex_dt", "mask_chamfer", "normal", "kp2d")
 TEXTURE_LOSSES = ("perceptual", "l1-ssim")
 
 
@@ -71,6 +71,7 @@ class LossWeights:
     tex_dt: float = 0.5
     mask_chamfer: float = 0.0
     normal: float = 0.0
+    kp2d: float = 30.0  # the 2D keypoint head's MSE (a model with ModelConfig.kp2d_head only)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -288,3 +288,37 @@ def test_latent_dropout_acts_in_training_only():
     assert 0.4 < zeros < 0.6, zeros
     with pytest.raises(CmrError, match="latent dropout"):
         ModelConfig(**kw, latent_dropout=1.0).validate()
+
+
+def test_kp2d_head_gives_the_evaluating_model_its_camera():
+    """ModelConfig.kp2d_head: a (B, K, 2) output; in training the camera is the anchors
+    head's; in eval mode it is the hypothesis keypoint_camera picks from the head's top
+    kp2d_top, which, for keypoints made by projecting the 3D keypoints through one
+    hypothesis, is that hypothesis with its scale and translation."""
+    from cmr_cli.camera import project
+    from cmr_cli.model.camera_head import keypoint_camera
+
+    topo = MeshTopology.from_symmetric_mesh(symmetric_icosphere(2), 2)
+    kw = dict(image_size=48, uv_height=8, uv_width=16, num_keypoints=6, tex_upconv=1, tex_channels=8,
+              tex_fc_layers=1, tex_convs=1, camera_head="anchors", num_anchors=8)
+    torch.manual_seed(0)
+    net = CMRNet(ModelConfig(**kw, kp2d_head=True, kp2d_top=0), topo)
+    with torch.no_grad():
+        net.vert2kp_logits.normal_(0, 5)
+    img = torch.rand(3, 3, 48, 48, generator=torch.Generator().manual_seed(1))
+    net.train()
+    tr = net(img, texture=False)
+    assert tr.kp2d.shape == (3, 6, 2) and torch.equal(tr.cam, tr.cam_head.cam)
+    net.eval()
+    with torch.no_grad():
+        ev = net(img, texture=False)
+        assert torch.allclose(ev.cam, keypoint_camera(ev.cam_head, ev.kp3d, ev.kp2d, 0))
+        # Keypoints made by one hypothesis (scale 0.8, a shift): that camera comes back.
+        j = torch.tensor([5, 2, 7])
+        q = ev.cam_head.hyp_quats[torch.arange(3), j]
+        cam = torch.cat([torch.full((3, 1), 0.8), torch.tensor([[0.1, -0.2]]).repeat(3, 1), q], dim=-1)
+        got = keypoint_camera(ev.cam_head, ev.kp3d, project(ev.kp3d, cam), 0)
+    torch.testing.assert_close(got[:, :3], cam[:, :3], atol=1e-4, rtol=0)
+    assert torch.allclose(got[:, 3:].abs(), q.abs(), atol=1e-6)
+    plain = CMRNet(ModelConfig(**kw), topo)
+    assert plain.kp2d_predictor is None and plain(img, texture=False).kp2d is None

@@ -89,6 +89,14 @@ def test_init_starts_from_a_checkpoint_and_refuses_a_mismatched_one(folder, tmp_
     moved = [k for k in ca.model if ca.model[k].is_floating_point() and "running" not in k
              and not torch.allclose(ca.model[k], cb.model[k], atol=1e-8, rtol=0)]
     assert moved == [], moved[:3]
+    # A 2D keypoint head the checkpoint lacks starts fresh; every other weight is the checkpoint's.
+    assert main(["train", str(folder), "--out", str(tmp_path / "k"), "--init", str(a), "--max-steps", "1",
+                 "--lr", "1e-12", "--kp2d-head"] + SMALL) == 0
+    ck = load_checkpoint(tmp_path / "k" / "latest.pt")
+    assert ck.model_config["kp2d_head"] and tuple(ck.model["kp2d_predictor.weight"].shape)[0] == 2 * 15
+    moved = [k for k in ca.model if ca.model[k].is_floating_point() and "running" not in k
+             and not torch.allclose(ca.model[k], ck.model[k], atol=1e-8, rtol=0)]
+    assert moved == [], moved[:3]
     # The smooth shape basis has no weights: a run without it may start from one with it.
     assert main(["train", str(folder), "--out", str(tmp_path / "c"), "--init", str(a), "--max-steps", "1",
                  "--shape-smoothing", "0"] + SMALL) == 0

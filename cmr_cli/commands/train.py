@@ -132,6 +132,11 @@ def train_command(
                                                    help="Dropout on the image's latent before the shape, camera "
                                                         "and texture heads, in training only (not in the release; "
                                                         "0 to below 1) (default: 0)."),
+    kp2d_head: Optional[bool] = typer.Option(None, "--kp2d-head/--no-kp2d-head",
+                                             help="A head that regresses the 2D keypoints (loss term kp2d); "
+                                                  "with the anchors camera head the model's camera at "
+                                                  "prediction is the anchor hypothesis that fits them (not in "
+                                                  "the release) (default: off)."),
     trunk_lr_mult: Optional[float] = typer.Option(None, "--trunk-lr-mult",
                                                   help="The ResNet trunk learns at this multiple of --lr (0: "
                                                        "frozen; for fine-tuning a model on few images with "

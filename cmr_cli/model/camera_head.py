@@ -44,7 +44,8 @@ from ..camera import quat_canonical, quat_conj, quat_flip, quat_mul, quat_to_rot
 from .resnet import is_meta_module
 
 __all__ = [
-    "CAMERA_HEADS", "CameraHeadOutput", "CameraHead", "CameraLoss", "AnchorSet", "rot6d_to_rotmat",
+    "CAMERA_HEADS", "CameraHeadOutput", "fit_scale_translation", "keypoint_hypothesis",
+    "keypoint_camera", "CameraHead", "CameraLoss", "AnchorSet", "rot6d_to_rotmat",
     "rotmat_to_rot6d", "rot6d_flip", "quat_angle", "geodesic_loss", "fit_anchors", "camera_head_loss",
     "mirror_averaged",
 ]
@@ -358,3 +359,68 @@ def mirror_averaged(out: CameraHeadOutput, flipped: CameraHeadOutput) -> CameraH
     q = out.hyp_quats[torch.arange(B, device=out.cam.device), best]
     cam = torch.cat([out.cam[:, :3], q], dim=-1)
     return out._replace(cam=cam, logits=avg)
+
+
+def fit_scale_translation(p: Tensor, x: Tensor, vis: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Least-squares ``s > 0`` and ``t`` of ``x ~ s p + t`` over the visible points.
+
+    Args:
+        p: ``(..., K, 2)`` rotated, orthographically projected 3D points ``(R X)[:2]``.
+        x: ``(..., K, 2)`` target 2D points.
+        vis: ``(..., K)`` bool.
+
+    Returns:
+        ``(s (...), t (..., 2), rms (...))``: the scale (at least 1e-3), the translation and
+        the root-mean-square residual over the visible points (inf with fewer than two).
+    """
+    w = vis.to(p.dtype)[..., None]
+    n = w.sum(-2).clamp_min(1.0)  # (..., 1)
+    pm = (p * w).sum(-2) / n
+    xm = (x * w).sum(-2) / n
+    pc, xc = (p - pm[..., None, :]) * w, (x - xm[..., None, :]) * w
+    s = ((pc * xc).sum((-1, -2)) / (pc * pc).sum((-1, -2)).clamp_min(1e-12)).clamp_min(1e-3)
+    t = xm - s[..., None] * pm
+    r2 = (((s[..., None, None] * p + t[..., None, :] - x) ** 2).sum(-1) * w[..., 0]).sum(-1) / n[..., 0]
+    rms = torch.where(vis.sum(-1) >= 2, r2.sqrt(), torch.full_like(r2, float("inf")))
+    return s, t, rms
+
+
+def keypoint_hypothesis(hyp_quats: Tensor, kp3d: Tensor, kp2d: Tensor, logits: Tensor | None = None,
+                        top: int = 0) -> tuple[Tensor, Tensor]:
+    """The anchors head's hypothesis that best reprojects the 3D keypoints onto the user's.
+
+    Args:
+        hyp_quats: ``(B, A, 4)`` every anchor's rotation hypothesis.
+        kp3d: ``(B, K, 3)`` the predicted 3D keypoints.
+        kp2d: ``(B, K, 3)`` target keypoints, normalised crop coordinates and visibility.
+        logits: ``(B, A)`` the anchor scores; with ``top`` > 0 only the ``top`` best-scored
+            hypotheses are candidates (0: all).
+
+    Returns:
+        ``(index (B,) long, cam (B, 7))``: the chosen anchor and its camera with the
+        closed-form scale and translation (:func:`fit_scale_translation`).
+    """
+    B, A, _ = hyp_quats.shape
+    R = quat_to_rotmat(hyp_quats)  # (B, A, 3, 3)
+    p = torch.einsum("baij,bkj->baki", R, kp3d)[..., :2]  # (B, A, K, 2)
+    x = kp2d[:, None, :, :2].expand(B, A, -1, -1)
+    vis = (kp2d[:, None, :, 2] > 0).expand(B, A, -1)
+    s, t, rms = fit_scale_translation(p, x, vis)
+    if logits is not None and 0 < top < A:
+        keep = torch.zeros_like(rms, dtype=torch.bool)
+        keep.scatter_(1, logits.topk(top, dim=1).indices, True)
+        rms = torch.where(keep, rms, torch.full_like(rms, float("inf")))
+    idx = rms.argmin(1)
+    ar = torch.arange(B, device=hyp_quats.device)
+    cam = torch.cat([s[ar, idx][:, None], t[ar, idx], hyp_quats[ar, idx]], dim=-1)
+    return idx, cam
+
+
+def keypoint_camera(head: CameraHeadOutput, kp3d: Tensor, kp2d: Tensor, top: int = 5) -> Tensor:
+    """``(B, 7)`` the camera an ``anchors`` head's hypotheses give with 2D keypoints the
+    network predicts (:attr:`cmr_cli.model.net.ModelConfig.kp2d_head`): of the ``top``
+    best-scored hypotheses (0: all), the one whose rotated ``kp3d (B, K, 3)`` fit
+    ``kp2d (B, K, 2)`` (every keypoint, normalised crop coordinates) best, with the
+    closed-form scale and translation (:func:`keypoint_hypothesis`)."""
+    vis = torch.ones_like(kp2d[..., :1])
+    return keypoint_hypothesis(head.hyp_quats, kp3d, torch.cat([kp2d, vis], dim=-1), head.logits, top=top)[1]

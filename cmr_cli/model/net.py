@@ -36,7 +36,7 @@ from torch import Tensor, nn
 
 from ..errors import CmrError
 from ..mesh import SymmetricMesh, expand_free
-from .camera_head import CAMERA_HEADS, CameraHead, CameraHeadOutput
+from .camera_head import CAMERA_HEADS, CameraHead, CameraHeadOutput, keypoint_camera
 from .conv import Conv2d
 from .resnet import IMAGENET_MEAN, IMAGENET_STD, ResNet18Trunk, is_meta_module, trunk_output_size
 
@@ -178,6 +178,13 @@ class ModelConfig:
         latent_dropout: dropout probability on the latent before the shape, camera and
             texture heads, in training only (0: none, the release). No weights: a model with
             it predicts as one without.
+        kp2d_head: a head of its own that regresses the ``K`` keypoints' 2D positions in the
+            crop from the latent (not in the release). With the ``anchors`` camera head, an
+            evaluating model then takes its camera from these keypoints
+            (:func:`cmr_cli.model.camera_head.keypoint_hypothesis`: of the ``kp2d_top``
+            best-scored anchors' hypotheses, the one whose rotated 3D keypoints fit them best,
+            with the closed-form scale and translation); in training ``cam`` stays the head's.
+        kp2d_top: the candidates of that choice (0: every anchor).
     """
 
     image_size: int = 256
@@ -195,6 +202,8 @@ class ModelConfig:
     num_anchors: int = 32
     shape_smoothing: float = 0.0
     latent_dropout: float = 0.0
+    kp2d_head: bool = False
+    kp2d_top: int = 5
 
     def validate(self) -> "ModelConfig":
         if self.image_size < 48:
@@ -207,6 +216,8 @@ class ModelConfig:
             raise CmrError(f"shape smoothing must be 0 or more, got {self.shape_smoothing}")
         if not (math.isfinite(self.latent_dropout) and 0 <= self.latent_dropout < 1):
             raise CmrError(f"latent dropout must be in [0, 1), got {self.latent_dropout}")
+        if self.kp2d_top < 0:
+            raise CmrError(f"kp2d_top must be 0 or more, got {self.kp2d_top}")
         if self.camera_head == "anchors" and (self.num_anchors < 2 or self.num_anchors % 2):
             raise CmrError(f"the number of camera anchors must be even and at least 2, got {self.num_anchors}")
         if self.texture:
@@ -339,7 +350,12 @@ class ModelOutput(NamedTuple):
         tex_flow: ``(B, Huv, Wuv, 2)`` texture flow in [-1, 1] (full, mirrored), or None.
         uv_image: ``(B, 3, Huv, Wuv)`` the input image sampled at the flow, or None.
         cam_head: the camera head's whole output (anchor scores and hypotheses for the
-            ``anchors`` head), which its loss needs; ``cam`` is its ``cam``.
+            ``anchors`` head), which its loss needs; ``cam`` is its ``cam`` (but see
+            ``kp2d``).
+        kp2d: ``(B, K, 2)`` the 2D keypoint head's positions, normalised crop coordinates
+            (``x, y`` in [-1, 1] across the crop), or None without one
+            (:attr:`ModelConfig.kp2d_head`); an evaluating model's ``cam`` is then the
+            anchor hypothesis that fits them.
     """
 
     latent: Tensor
@@ -352,6 +368,7 @@ class ModelOutput(NamedTuple):
     tex_flow: Tensor | None
     uv_image: Tensor | None
     cam_head: CameraHeadOutput | None = None
+    kp2d: Tensor | None = None
 
     def select(self, keep: Tensor) -> "ModelOutput":
         """The outputs of the images ``keep`` (``(B,)`` bool or indices) picks; the shared
@@ -361,7 +378,7 @@ class ModelOutput(NamedTuple):
 
         return self._replace(latent=self.latent[keep], delta=self.delta[keep], verts=self.verts[keep],
                              cam=self.cam[keep], kp3d=self.kp3d[keep], tex_flow=pick(self.tex_flow),
-                             uv_image=pick(self.uv_image), cam_head=None)
+                             uv_image=pick(self.uv_image), cam_head=None, kp2d=pick(self.kp2d))
 
 
 # --------------------------------------------------------------------------- blocks
@@ -502,6 +519,10 @@ class CMRNet(nn.Module):
         self.shape_predictor = ShapePredictor(cfg.nz_feat, mesh.num_free)
         self.cam_predictor = CameraHead(cfg.nz_feat, cfg.camera_head, cfg.num_anchors)
         self.texture_predictor = TextureFlowPredictor(cfg) if cfg.texture else None
+        self.kp2d_predictor = nn.Linear(cfg.nz_feat, 2 * cfg.num_keypoints) if cfg.kp2d_head else None
+        if self.kp2d_predictor is not None and not is_meta_module(self.kp2d_predictor):
+            nn.init.normal_(self.kp2d_predictor.weight, 0.0, 1e-3)  # starts near the crop's centre
+            nn.init.zeros_(self.kp2d_predictor.bias)
         self.mean_free = nn.Parameter(torch.from_numpy(np.asarray(mesh.verts[:mesh.num_free], np.float32)).clone())
         self.vert2kp_logits = nn.Parameter(torch.zeros(cfg.num_keypoints, mesh.num_verts))
         # Not in the state dict: made on the CPU from the mesh, also when the module is built
@@ -573,8 +594,13 @@ class CMRNet(nn.Module):
         cam = head.cam
         A = self.vert2kp()
         kp3d = torch.einsum("kv,bvc->bkc", A, verts)
+        kp2d = None
+        if self.kp2d_predictor is not None:
+            kp2d = self.kp2d_predictor(feat).view(feat.shape[0], -1, 2)
+            if not self.training and head.hyp_quats is not None:
+                cam = keypoint_camera(head, kp3d, kp2d, self.cfg.kp2d_top)
         flow = uv = None
         if texture and self.texture_predictor is not None:
             flow = self.texture_predictor(feat)
             uv = sample_texture_from_flow(image, flow)
-        return ModelOutput(feat, delta, verts, mean, cam, A, kp3d, flow, uv, head)
+        return ModelOutput(feat, delta, verts, mean, cam, A, kp3d, flow, uv, head, kp2d)

@@ -221,9 +221,10 @@ class Trainer:
                            f"is not this run's (subdivision {topo.subdivisions}, {topo.num_faces} faces)", src)
         want = self.opts.model_config(spec.num_keypoints).to_dict()
         have = dict(ck.model_config)
-        # The smooth shape basis and the latent dropout have no weights: a run may start from a
-        # model with other values of them.
-        diff = [k for k in want if k in have and want[k] != have[k] and k not in ("shape_smoothing", "latent_dropout")]
+        # The smooth shape basis and the latent dropout have no weights, and a 2D keypoint head
+        # the checkpoint lacks starts fresh: a run may start from a model with other values.
+        diff = [k for k in want if k in have and want[k] != have[k]
+                and k not in ("shape_smoothing", "latent_dropout", "kp2d_head", "kp2d_top")]
         if diff:
             k = diff[0]
             raise CmrError(f"--init: the checkpoint's network differs from this run's ({k} {have[k]!r} there, "
@@ -249,7 +250,11 @@ class Trainer:
         if self.init_ckpt is not None:
             # Every weight and buffer of the checkpoint (its mean shape and camera anchors too);
             # the optimiser and the schedule are this run's own.
-            net.load_state_dict({k: v.to(dev) for k, v in self.init_ckpt.model.items()}, strict=True)
+            res = net.load_state_dict({k: v.to(dev) for k, v in self.init_ckpt.model.items()}, strict=False)
+            # A head the checkpoint lacks (the 2D keypoint head) starts fresh; nothing else may.
+            bad = [k for k in res.missing_keys if not k.startswith("kp2d_predictor.")] + list(res.unexpected_keys)
+            if bad:
+                raise CmrError(f"--init: the checkpoint's weights do not fit this network ({bad[0]})", opts.init)
             self.backbone = f"init:{opts.init}"
             say(f"weights: from {opts.init} ({self.init_ckpt.train_state.get('step', 0)} steps there); "
                 "fresh optimiser, this run's schedule")

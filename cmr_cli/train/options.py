@@ -102,6 +102,7 @@ class TrainOptions:
     num_anchors: int = 32
     anchor_target_width: float = 1.0
     latent_dropout: float = 0.0
+    kp2d_head: bool = False
     shape_smoothing: float = 2.0
     texture_loss: str = "l1-ssim"
     texture: bool = True
@@ -227,7 +228,7 @@ class TrainOptions:
                            tex_min_channels=self.tex_min_channels, tex_fc_layers=self.tex_fc_layers,
                            tex_convs=self.tex_convs, camera_head=self.camera_head,
                            num_anchors=self.num_anchors, shape_smoothing=self.shape_smoothing,
-                           latent_dropout=self.latent_dropout).validate()
+                           latent_dropout=self.latent_dropout, kp2d_head=self.kp2d_head).validate()
 
 
 LR_SCHEDULES = ("constant", "cosine")
