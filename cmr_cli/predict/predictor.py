@@ -296,11 +296,13 @@ class Predictor:
         out = self.net(image, texture=texture_mode == "predicted")
         use_mirror = self.mirror_scores if mirror is None else bool(mirror)
         if use_mirror and out.cam_head is not None and out.cam_head.kind == "anchors":
-            from ..model.camera_head import mirror_averaged
+            from ..model.camera_head import keypoint_camera, mirror_averaged
 
             flipped = self.net.cam_predictor(self.net.encode(image.flip(-1)))
             head = mirror_averaged(out.cam_head, flipped)
-            out = out._replace(cam=head.cam, cam_head=head)
+            # A model with a 2D keypoint head picks among the averaged scores' best by its keypoints.
+            cam = head.cam if out.kp2d is None else keypoint_camera(head, out.kp3d, out.kp2d, self.net.cfg.kp2d_top)
+            out = out._replace(cam=cam, cam_head=head)
         if texture_mode == "predicted":
             uv = out.uv_image
         else:
