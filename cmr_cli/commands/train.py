@@ -145,7 +145,7 @@ def train_command(
                                       "keypoint assignment, biases or norms (default: 0)."),
     no_texture: bool = typer.Option(False, "--no-texture", help="Train shape and camera only."),
     weight: list[str] = typer.Option([], "--weight", help="Loss weight TERM=VALUE (kp, mask, mask_chamfer, cam, "
-                                                          "deform, smooth, vert2kp, tex, tex_dt, normal); repeatable."),
+                                                          "deform, smooth, vert2kp, tex, tex_dt, normal, kp2d); repeatable."),
     mask_chamfer_from: Optional[float] = typer.Option(None, "--mask-chamfer-from",
                                                       help="Share of the run, 0 to 1, before which the "
                                                            "mask_chamfer term is off; it then ramps up to its "
