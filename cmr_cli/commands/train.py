@@ -141,8 +141,10 @@ def train_command(
                                                   help="The ResNet trunk learns at this multiple of --lr (0: "
                                                        "frozen; for fine-tuning a model on few images with "
                                                        "--init) (default: 1)."),
-    weight_decay: Optional[float] = typer.Option(None, "--weight-decay", help="Decoupled (AdamW) weight decay of the conv and linear layers' weights; not the mean shape, "
-                                      "keypoint assignment, biases or norms (default: 0)."),
+    weight_decay: Optional[float] = typer.Option(None, "--weight-decay",
+                                                 help="Decoupled (AdamW) weight decay of the conv and linear "
+                                                      "layers' weights; not the mean shape, keypoint "
+                                                      "assignment, biases or norms (default: 0)."),
     no_texture: bool = typer.Option(False, "--no-texture", help="Train shape and camera only."),
     weight: list[str] = typer.Option([], "--weight", help="Loss weight TERM=VALUE (kp, mask, mask_chamfer, cam, "
                                                           "deform, smooth, vert2kp, tex, tex_dt, normal, kp2d); repeatable."),
