@@ -137,23 +137,53 @@ def contact_sheet(model: Path, sample: Path, split: str, out: Path, n: int = 16)
     print(f"wrote {out} ({len(rows)} previews of the {split} split)")
 
 
+def merged_split(sample: Path, work: Path) -> tuple[Path, Path]:
+    """``work/trainval_cub.mat`` and ``work/release_sfm_trainval.mat``: the train records
+    and then the val records, with their SfM cameras in the same order (the release's two
+    SfM files share one mean shape ``S``, so one frame), for a model trained on both."""
+    import numpy as np
+
+    from cmr_cli.data.annotations import SfmAnnotations, read_annotations, read_sfm, write_annotations, write_sfm
+
+    ann, sfm = work / "trainval_cub.mat", work / "release_sfm_trainval.mat"
+    if not (ann.is_file() and sfm.is_file()):
+        (a_t, s_t, _), (a_v, s_v, _) = sample_files(sample, "train"), sample_files(sample, "val")
+        st, sv = read_sfm(s_t), read_sfm(s_v)
+        if st.S is not None and sv.S is not None and not np.allclose(st.S, sv.S):
+            sys.exit(f"{s_t} and {s_v} have different mean shapes S: their cameras are in other frames")
+
+        def cat(name):
+            a, b = getattr(st, name), getattr(sv, name)
+            return None if a is None or b is None else np.concatenate([a, b])
+
+        write_annotations(ann, read_annotations(a_t) + read_annotations(a_v))
+        write_sfm(sfm, SfmAnnotations(rot=cat("rot"), scale=cat("scale"), trans=cat("trans"), S=st.S,
+                                      conv_tri=st.conv_tri, error=cat("error"), valid=cat("valid")))
+    return ann, sfm
+
+
 def train(sample: Path, init: Path, work: Path, minutes: float, seed: int, threads: int | None,
-          extra: list[str]) -> tuple[Path, float]:
-    """The photo model's recipe: masks, the topology's mean shape, ``cmr train --init``."""
+          extra: list[str], train_on: str = "train") -> tuple[Path, float]:
+    """The photo model's recipe: masks, the topology's mean shape, ``cmr train --init``;
+    ``train_on`` ``train+val`` trains on both splits (:func:`merged_split`)."""
     ann, sfm, images = sample_files(sample, "train")
     work.mkdir(parents=True, exist_ok=True)
-    masks = work / "train_masks.mat"
-    if not masks.is_file():
-        cmr("masks", str(ann), "--images", str(images), "-o", str(masks), "--preview", str(work / "masks.png"))
     ms = work / "meanshape.npz"
-    if not ms.is_file():
+    if not ms.is_file():  # the train split's SfM mean shape, for either choice
         cmr("init-meanshape", str(sfm), "-o", str(ms))
-    run = work / f"run_s{seed}"
+    tag = "train"
+    if train_on == "train+val":
+        ann, sfm = merged_split(sample, work)
+        tag = "trainval"
+    masks = work / f"{tag}_masks.mat"
+    if not masks.is_file():
+        cmr("masks", str(ann), "--images", str(images), "-o", str(masks), "--preview", str(work / f"{tag}_masks.png"))
+    run = work / f"run_s{seed}" if tag == "train" else work / f"run_{tag}_s{seed}"
     t0 = time.time()
     if not (run / "latest.pt").is_file():
         cmr("train", "--out", str(run), "--annotations", str(masks), "--images", str(images), "--sfm", str(sfm),
             "--meanshape", str(ms), "--category", "cub", "--init", str(init), "--max-minutes", f"{minutes:g}",
-            "--seed", str(seed), *extra, threads=threads, log=work / f"train_s{seed}.log")
+            "--seed", str(seed), *extra, threads=threads, log=work / f"{run.name}.log")
     return run / "latest.pt", (time.time() - t0) / 60
 
 
@@ -169,6 +199,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, help="OMP threads of the training (default: all)")
     ap.add_argument("--work", type=Path, help="folder for the recipe's files (default: a temporary one)")
+    ap.add_argument("--train-on", choices=("train", "train+val"), default="train",
+                    help="the splits --train trains on (train+val: a final model; its val scores are then "
+                         "scores on its own training photos)")
     ap.add_argument("--json", type=Path)
     argv = list(sys.argv[1:] if argv is None else argv)
     extra = argv[argv.index("--") + 1:] if "--" in argv else []  # more `cmr train` options, after --
@@ -183,7 +216,9 @@ def main(argv: list[str] | None = None) -> int:
         work = a.work or Path(tmp)
         minutes = None
         if a.train:
-            model, minutes = train(a.sample, a.init, work, a.minutes, a.seed, a.threads, a.extra)
+            model, minutes = train(a.sample, a.init, work, a.minutes, a.seed, a.threads, a.extra, a.train_on)
+            if a.train_on != "train" and a.split == "val":
+                print("note: the model was trained on the val photos too: its val scores are training scores")
         elif a.model is None:
             ap.error("give --model CKPT, or --train")
         else:
@@ -192,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         row = {"model": str(model), "split": a.split, **score(model, a.sample, a.split, work),
                "spike": predicted_spike(model, a.sample, a.split)}
         if minutes is not None:
-            row.update(seed=a.seed, minutes=round(minutes, 1), init=str(a.init))
+            row.update(seed=a.seed, minutes=round(minutes, 1), init=str(a.init), train_on=a.train_on)
         print("| model | split | images | PCK@0.1 | PCK@0.15 | rotation median | under 30 deg | spike | steps |")
         print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
         rot, under = row["rot_median_deg"], row["rot_under_30"]

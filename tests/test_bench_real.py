@@ -32,3 +32,35 @@ def test_the_photo_model_scores_its_card_on_the_val_photos(tmp_path):
     assert row["images"] == 114
     assert row["pck@0.1"] == pytest.approx(0.562, abs=0.005)
     assert row["rot_median_deg"] == pytest.approx(42.2, abs=0.5)
+
+
+def test_train_and_val_merge_in_order_in_one_frame(folder, tmp_path):
+    """``--train-on train+val``: one annotation file of the train records then the val
+    records, and one SfM file of their cameras in the same order and the shared mean shape;
+    SfM files of other mean shapes (other frames) are refused."""
+    import shutil
+
+    import numpy as np
+
+    from cmr_cli.cli import main
+    from cmr_cli.data.annotations import read_annotations, read_sfm, write_sfm
+
+    sample = tmp_path / "sample"
+    sample.mkdir()
+    shutil.copy(folder / "train.mat", sample / "train_cub_cleaned.mat")
+    shutil.copy(folder / "test.mat", sample / "val_cub_cleaned.mat")
+    shutil.copy(folder / "sfm_train.mat", sample / "release_sfm_train.mat")
+    assert main(["sfm", str(folder / "test.mat"), "--shape", str(folder / "sfm_train.mat"),
+                 "-o", str(sample / "release_sfm_val.mat")]) == 0
+    ann, sfm = bench_real.merged_split(sample, tmp_path / "work")
+    t, v = read_annotations(sample / "train_cub_cleaned.mat"), read_annotations(sample / "val_cub_cleaned.mat")
+    both = read_annotations(ann)
+    assert [r.rel_path for r in both] == [r.rel_path for r in t] + [r.rel_path for r in v]
+    st, sv, sb = read_sfm(sample / "release_sfm_train.mat"), read_sfm(sample / "release_sfm_val.mat"), read_sfm(sfm)
+    assert np.array_equal(sb.rot, np.concatenate([st.rot, sv.rot])) and np.array_equal(sb.S, st.S)
+    assert np.array_equal(sb.trans, np.concatenate([st.trans, sv.trans]))
+    other = read_sfm(sample / "release_sfm_val.mat")
+    other.S = other.S * 1.1
+    write_sfm(sample / "release_sfm_val.mat", other)
+    with pytest.raises(SystemExit, match="different mean shapes"):
+        bench_real.merged_split(sample, tmp_path / "work2")
