@@ -16,7 +16,8 @@ from cmr_cli.mesh import Laplacian, symmetric_icosphere
 
 def test_release_weights():
     w = LossWeights()
-    assert [w.to_dict()[k] for k in TERMS] == [30, 2, 2, 10, 30, 0.16, 0.5, 0.5, 0, 0]  # mask_chamfer, normal: not in the release
+    # mask_chamfer, normal: not in the release; kp2d only counts for a model with the 2D keypoint head
+    assert [w.to_dict()[k] for k in TERMS] == [30, 2, 2, 10, 30, 0.16, 0.5, 0.5, 0, 0, 30]
     assert LossWeights.from_dict({"kp": 3}).kp == 3.0
     with pytest.raises(CmrError, match="unknown loss term"):
         LossWeights.from_dict({"beak": 1})
