@@ -115,8 +115,9 @@ class Objective(nn.Module):
         terms: dict[str, Tensor] = {}
         kp2d = project(out.kp3d, cam)
         terms["kp"] = keypoint_loss(kp2d, keypoints)
-        if out.kp2d is not None:  # the 2D keypoint head, against the same keypoints
-            terms["kp2d"] = keypoint_loss(out.kp2d, keypoints)
+        head_kp = getattr(out, "kp2d", None)  # the 2D keypoint head, against the same keypoints
+        if head_kp is not None:
+            terms["kp2d"] = keypoint_loss(head_kp, keypoints)
         verts_ndc = to_render_ndc(out.verts, cam, S)
         # The textured render below draws these vertices (detached) at the mask's size when
         # tex_render_size == mask_size: one pass then gives the mask and its front fragments.
