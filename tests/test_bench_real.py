@@ -30,8 +30,9 @@ def test_the_photo_model_scores_its_card_on_the_val_photos(tmp_path):
                             "--work", str(tmp_path), "--json", str(js)]) == 0
     row = json.loads(js.read_text())
     assert row["images"] == 114
-    assert row["pck@0.1"] == pytest.approx(0.562, abs=0.005)
-    assert row["rot_median_deg"] == pytest.approx(42.2, abs=0.5)
+    # The shipped model trained on the val photos too (its card): these are training scores.
+    assert row["pck@0.1"] == pytest.approx(0.880, abs=0.005)
+    assert row["rot_median_deg"] == pytest.approx(3.7, abs=0.5)
 
 
 def test_train_and_val_merge_in_order_in_one_frame(folder, tmp_path):
