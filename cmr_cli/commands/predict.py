@@ -32,16 +32,13 @@ def _targets(flag: Optional[Path], stem: str, ext: str, many: bool) -> Optional[
     return flag / f"{stem}{ext}" if many else flag
 
 
-def _keep_slash(text: str) -> str:
-    """``-o`` as typed: a trailing ``/`` says "a folder", which ``Path`` would drop."""
-    return text
-
-
 def predict(
     images: List[Path] = typer.Argument(..., metavar="IMAGE...", help="Image files or folders of images."),
-    output: Path = typer.Option(..., "-o", "--output", parser=_keep_slash, metavar="PATH",
-                                help="Output file (.glb, .obj with .mtl and .png, .ply, or .npz: the prediction); "
-                                     "with several images, a folder (with one, end it with / for a folder)."),
+    # A str, not a Path: a trailing "/" says "a folder", which Path drops (typer 0.28 made a
+    # Path of a custom parser's result too).
+    output: str = typer.Option(..., "-o", "--output", metavar="PATH",
+                               help="Output file (.glb, .obj with .mtl and .png, .ply, or .npz: the prediction); "
+                                    "with several images, a folder (with one, end it with / for a folder)."),
     model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint, or a run folder (its latest.pt) "
                                                                "(default: $CMR_MODEL, else "
                                                                "models/cub-photos-cpu.pt)."),
