@@ -2,7 +2,9 @@
 (``CropSettings.roll``): the SfM camera follows the image exactly, the keypoints and the
 image agree, the turned corners come from the image (not the white fill), and roll 0
 leaves the release's pipeline and its random draws as they were. The colour jitter
-(``CropSettings.color``): known factors by hand, only the image changes."""
+(``CropSettings.color``): known factors by hand, only the image changes. The occluder
+(``CropSettings.occlude``): one rectangle of one colour within its size bounds, at its
+probability; keypoints, mask and camera stay, and still project onto each other."""
 
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ from PIL import Image
 from cmr_cli.camera import project, quat_to_rotmat, rotmat_to_quat
 from cmr_cli.data.annotations import ImageAnnotation, SfmAnnotations
 from cmr_cli.data.category import load_category
-from cmr_cli.data.dataset import CropDataset, _color_jitter, _roll_quat
+from cmr_cli.data.dataset import CropDataset, _color_jitter, _occluder_box, _roll_quat
 from cmr_cli.errors import CmrError
 
 PERM = load_category("cub").flip_permutation()
@@ -194,3 +196,52 @@ def test_color_jitter_changes_only_the_image(tmp_path):
     assert torch.equal(ev[0].image, CropDataset([rec], images, "cub", sfm=sfm, crop_size=48)[0].image)
     with pytest.raises(CmrError, match="color"):
         CropDataset([rec], images, "cub", crop_size=32, color=1.0)
+
+
+def test_occluder_box_bounds():
+    S = 50
+    assert _occluder_box(S, np.array([0.5, 0.5, 0.0, 1.0])) == (22, 15, 28, 35)  # 5 x 20 px about (25, 25)
+    assert _occluder_box(S, np.array([0.0, 0.999, 1.0, 0.0])) == (0, 47, 10, 50)  # cut by the border
+    rng = np.random.default_rng(1)
+    for u in rng.random((200, 4)):
+        x1, y1, x2, y2 = _occluder_box(S, u)
+        assert 0 <= x1 < x2 <= S and 0 <= y1 < y2 <= S
+        assert x2 - x1 <= round(0.4 * S) + 1 and y2 - y1 <= round(0.4 * S) + 1
+
+
+def test_occluder_changes_only_a_rectangle_of_the_image(tmp_path):
+    rng = np.random.default_rng(0)
+    X, R, rec, sfm, images = _scene(tmp_path, image=rng.integers(0, 255, (160, 200, 3), dtype=np.uint8))
+    S = 48
+    kw = dict(sfm=sfm, crop_size=S, train=True, seed=5, roll=10.0, color=0.2)
+    plain, occ = CropDataset([rec], images, "cub", **kw), CropDataset([rec], images, "cub", occlude=0.5, **kw)
+    hit = 0
+    for e in range(40):
+        plain.set_epoch(e)
+        occ.set_epoch(e)
+        a, b = plain[0], occ[0]
+        for f in ("mask", "keypoints", "camera", "box"):
+            assert torch.equal(getattr(a, f), getattr(b, f)), f  # the draws before the occluder's are the same
+        Xs = (X * MIRROR)[PERM] if b.flipped else X
+        p = project(torch.from_numpy(Xs)[None].float(), b.camera[None])[0]
+        torch.testing.assert_close(p, b.keypoints[:, :2], atol=1e-4, rtol=0)
+        changed = (a.image != b.image).any(0).numpy()
+        if not changed.any():
+            continue
+        hit += 1
+        ys, xs = np.nonzero(changed)
+        y1, y2, x1, x2 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+        patch = b.image[:, y1:y2, x1:x2].reshape(3, -1)
+        assert torch.equal(patch, patch[:, :1].expand_as(patch))  # one colour over the whole rectangle
+        assert max(y2 - y1, x2 - x1) <= round(0.4 * S) + 1
+        assert torch.equal(a.image[:, changed == 0], b.image[:, changed == 0])
+    assert 10 <= hit <= 30  # probability 0.5 over 40 draws
+    always = CropDataset([rec], images, "cub", occlude=1.0, **kw)
+    for e in range(5):
+        always.set_epoch(e)
+        plain.set_epoch(e)
+        assert not torch.equal(always[0].image, plain[0].image)
+    ev = CropDataset([rec], images, "cub", sfm=sfm, crop_size=S, occlude=1.0)  # evaluation: none
+    assert torch.equal(ev[0].image, CropDataset([rec], images, "cub", sfm=sfm, crop_size=S)[0].image)
+    with pytest.raises(CmrError, match="occlude"):
+        CropDataset([rec], images, "cub", crop_size=32, occlude=1.5)

@@ -11,11 +11,13 @@ from conftest import SMALL
 
 def test_train_then_evaluate(folder, tmp_path, capsys):
     run = tmp_path / "run"
-    assert main(["train", str(folder), "--out", str(run), "--epochs", "1", "--weight", "vert2kp=0.5"] + SMALL) == 0
+    assert main(["train", str(folder), "--out", str(run), "--epochs", "1", "--weight", "vert2kp=0.5",
+                 "--occlude", "0.5"] + SMALL) == 0
     out = capsys.readouterr()
     assert "random weights" in out.out + out.err and "texture loss: l1-ssim" in out.out + out.err
     opts = json.loads((run / "options.json").read_text())
     assert opts["train"]["weights"]["vert2kp"] == 0.5 and opts["train"]["image_size"] == 48
+    assert opts["train"]["occlude"] == 0.5
     assert opts["files"]["meanshape"].endswith("meanshape_train.npz")
     # Another run in the folder is refused; --resume extends it.
     assert main(["train", str(folder), "--out", str(run), "--epochs", "1"] + SMALL) == 1

@@ -88,6 +88,7 @@ def test_cpu_preset_has_the_sharper_silhouette_and_old_runs_keep_theirs():
 @pytest.mark.parametrize("kw", [dict(mask_chamfer_from=1.0), dict(mask_chamfer_from=-0.1),
                                 dict(roll=46.0), dict(roll=-1.0), dict(roll=math.nan),
                                 dict(color=1.0), dict(color=-0.1), dict(jitter=0.5),
+                                dict(occlude=1.5), dict(occlude=-0.1), dict(occlude=math.nan),
                                 dict(objective_threads=2), dict(sigma=0.0), dict(sigma=-1e-5),
                                 dict(sigma=math.nan), dict(sigma=0.05)])
 def test_bad_augmentation_and_ramp_options(kw):

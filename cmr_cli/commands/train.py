@@ -124,6 +124,10 @@ def train_command(
     color: Optional[float] = typer.Option(None, "--color", help="Scale each training crop's brightness, contrast "
                                           "and saturation by up to 1 +- this (not in the release; 0 to below 1) "
                                           "(default: 0)."),
+    occlude: Optional[float] = typer.Option(None, "--occlude", metavar="P",
+                                            help="With probability P, paint one rectangle of a random colour "
+                                                 "(sides 10-40% of the crop) over a training crop; its mask, "
+                                                 "keypoints and camera stay (not in the release) (default: 0)."),
     anchor_target_width: Optional[float] = typer.Option(None, "--anchor-target-width",
                                                         help="The anchors camera head's soft target over the "
                                                              "anchors, as a multiple of their spacing (above 1: "

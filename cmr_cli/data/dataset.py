@@ -31,7 +31,13 @@ Per image (the release's crop pipeline, step by step), at any crop size ``S``:
    brightness, contrast and saturation are each scaled by a factor ``U(1 - color,
    1 + color)`` (in that order; contrast about the crop's mean grey, saturation about each
    pixel's grey ``0.299 R + 0.587 G + 0.114 B``), then clipped to [0, 1]. Masks,
-   keypoints and cameras do not change.
+   keypoints and cameras do not change;
+11. when training with ``occlude`` > 0 (not in the release; off by default), with that
+   probability the crop gets one occluder: an axis-aligned rectangle of one random colour
+   (each channel ``U(0, 1)``), its sides ``U(0.1, 0.4) S`` each, its centre anywhere in the
+   crop (so it may be cut by the border), painted over the image after step 10. The mask,
+   the keypoints (visible ones stay visible) and the camera do not change: the object is
+   still there behind it, and the model is asked for all of it.
 
 **SfM convention.** An SfM file's ``trans`` and ``scale`` are in 0-indexed pixels of the
 original image: ``x_pix0 = scale * (rot @ X)[:2] + trans`` where ``x_pix0 = parts[:2] - 1``.
@@ -58,7 +64,7 @@ file with ``with_masks=True``). An image without one is an error unless
 ``require_masks=False``, in which case its sample has an all-zero mask and
 ``has_mask=False`` (losses must skip it).
 
-**Randomness.** Jitter, flip, roll and colour come from a generator seeded by ``(seed, epoch, index)``:
+**Randomness.** Jitter, flip, roll, colour and the occluder come from a generator seeded by ``(seed, epoch, index)``:
 the same seed and epoch give the same samples in any order and in any worker. Call
 :meth:`CropDataset.set_epoch` once per epoch to get new augmentations (as with
 ``DistributedSampler``). ``seed=None`` draws one from torch's generator at construction,
@@ -234,6 +240,17 @@ def _color_jitter(image: np.ndarray, factors: np.ndarray) -> None:
     np.clip(image, 0.0, 1.0, out=image)
 
 
+def _occluder_box(S: int, u: np.ndarray) -> tuple[int, int, int, int]:
+    """Pixel bounds ``[x1, x2) x [y1, y2)`` of step 11's occluder in an ``S x S`` crop, from
+    four uniforms in [0, 1): centre x, centre y, width, height (sides ``(0.1 + 0.3 u) S``),
+    clipped to the crop; at least one pixel."""
+    cx, cy = u[0] * S, u[1] * S
+    w, h = (0.1 + 0.3 * u[2]) * S, (0.1 + 0.3 * u[3]) * S
+    x1, y1 = max(0, int(round(cx - w / 2))), max(0, int(round(cy - h / 2)))
+    x2, y2 = min(S, max(x1 + 1, int(round(cx + w / 2)))), min(S, max(y1 + 1, int(round(cy + h / 2))))
+    return min(x1, S - 1), min(y1, S - 1), x2, y2
+
+
 def _roll_quat(q: np.ndarray, a: float) -> np.ndarray:
     """The quaternion ``[w, x, y, z]`` of ``Rz(a) R(q)``: a turn by ``a`` radians about the
     camera's z axis (x right, y down, so positive ``a`` turns the image clockwise on
@@ -258,6 +275,8 @@ class CropSettings:
             release's pipeline; at most 45).
         color: largest relative change of a training crop's brightness, contrast and
             saturation (step 10; 0: none, the release's pipeline; below 1).
+        occlude: probability that a training crop gets one occluding rectangle (step 11;
+            0: never, the release's pipeline; at most 1).
     """
 
     crop_size: int = 256
@@ -268,6 +287,7 @@ class CropSettings:
     seed: int | None = None
     roll: float = 0.0
     color: float = 0.0
+    occlude: float = 0.0
 
 
 _CROP_FIELDS = tuple(f.name for f in fields(CropSettings))
@@ -314,7 +334,8 @@ class CropDataset(torch.utils.data.Dataset):
                 raise TypeError("CropDataset() takes crop or its fields as keywords, not both")
             crop = CropSettings(**crop_fields)
         self.crop = crop = crop or CropSettings()
-        crop_size, train, padding, jitter, flip_prob, seed, roll, color = (getattr(crop, k) for k in _CROP_FIELDS)
+        crop_size, train, padding, jitter, flip_prob, seed, roll, color, occlude = (getattr(crop, k)
+                                                                                   for k in _CROP_FIELDS)
         self.records = records
         src = annotation_path
         self.images_dir = Path(images_dir)
@@ -324,11 +345,11 @@ class CropDataset(torch.utils.data.Dataset):
             raise CmrError(f"crop size must be at least 2 pixels, got {crop_size}")
         self.train = bool(train)
         self.padding, self.jitter, self.flip_prob = float(padding), float(jitter), float(flip_prob)
-        self.roll, self.color = float(roll), float(color)
+        self.roll, self.color, self.occlude = float(roll), float(color), float(occlude)
         if not (0 <= self.jitter < 0.5 and self.padding > -0.25 and 0 <= self.flip_prob <= 1
-                and 0 <= self.roll <= 45 and 0 <= self.color < 1):
+                and 0 <= self.roll <= 45 and 0 <= self.color < 1 and 0 <= self.occlude <= 1):
             raise CmrError(f"bad crop parameters: padding {padding}, jitter {jitter}, flip_prob {flip_prob}, "
-                           f"roll {roll} (0 to 45 degrees), color {color} (0 to below 1)")
+                           f"roll {roll} (0 to 45 degrees), color {color} (0 to below 1), occlude {occlude} (0 to 1)")
         self.seed = int(torch.randint(0, 2**31 - 1, (1,)).item()) if seed is None else int(seed)
         self.epoch = 0
         self.use_cache = bool(cache)
@@ -538,18 +559,21 @@ class CropDataset(torch.utils.data.Dataset):
             roll: the in-plane turn in degrees (step 8; None: ``U(-roll, roll)`` of the
                 settings when training, 0 otherwise).
 
-        The colour jitter (step 10) is drawn only when one of the three is left random:
-        a sample with all three given is fully determined by them.
+        The colour jitter and the occluder (steps 10 and 11) are drawn only when one of the
+        three is left random: a sample with all three given is fully determined by them.
         """
         i = int(index)
         S = self.crop_size
-        col = None
+        col = occ = None
         if flip is None or jitter is None or roll is None:
             rng = self._rng(i)
             u = rng.uniform(-1.0, 1.0, size=4)
             f = bool(rng.random() < self.flip_prob)
             r = float(rng.uniform(-1.0, 1.0)) * self.roll  # drawn after: the earlier draws are unchanged
             col = rng.uniform(1.0 - self.color, 1.0 + self.color, size=3) if (self.train and self.color > 0) else None
+            if self.train and self.occlude > 0:  # drawn last: the draws above are those without it
+                d = rng.random(8)
+                occ = _occluder_box(S, d[1:5]) + (d[5:8],) if d[0] < self.occlude else None
             if jitter is None:
                 jitter = u if self.train else None
             if flip is None:
@@ -593,6 +617,9 @@ class CropDataset(torch.utils.data.Dataset):
         np.divide(img.transpose(2, 0, 1), np.float32(255.0), out=image)
         if col is not None:
             _color_jitter(image, col)
+        if occ is not None:
+            x1, y1, x2, y2, rgb = occ
+            image[:, y1:y2, x1:x2] = rgb.astype(np.float32)[:, None, None]
         mask = np.zeros((S, S), np.float32)
         if e.mask is not None:
             m = cv2.warpAffine(e.mask, M, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,

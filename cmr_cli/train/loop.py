@@ -337,7 +337,7 @@ class Trainer:
         opts, data = self.opts, self.data
         train_crop = CropSettings(opts.image_size, train=True, padding=opts.padding, jitter=opts.jitter,
                                   flip_prob=opts.flip_prob, seed=opts.seed, roll=opts.roll,
-                                  color=opts.color)
+                                  color=opts.color, occlude=opts.occlude)
         # seed None: each evaluation-mode dataset draws one from torch's generator, in this order.
         view_crop = CropSettings(opts.image_size, padding=opts.padding)
         need = not opts.allow_missing_masks

@@ -114,6 +114,7 @@ class TrainOptions:
     flip_prob: float = 0.5
     roll: float = 0.0
     color: float = 0.0
+    occlude: float = 0.0
     num_workers: int = 0
     save_every: int = 0
     vis_every: int = 10
@@ -176,6 +177,8 @@ class TrainOptions:
         need(math.isfinite(self.roll) and 0 <= self.roll <= 45,
              f"--roll must be 0 to 45 degrees, got {self.roll}")
         need(math.isfinite(self.color) and 0 <= self.color < 1, f"--color must be 0 to below 1, got {self.color}")
+        need(math.isfinite(self.occlude) and 0 <= self.occlude <= 1,
+             f"--occlude must be a probability, 0 to 1, got {self.occlude}")
         need(self.objective_threads in (0, 1), f"objective_threads must be 0 (all) or 1, got {self.objective_threads}")
         need(self.num_workers >= 0, f"--num-workers must be 0 or more, got {self.num_workers}")
         need(self.max_minutes is None or (math.isfinite(self.max_minutes) and self.max_minutes > 0),
