@@ -79,6 +79,7 @@ def score(model: Path, sample: Path, split: str, work: Path) -> dict:
     rot = res.get("rotation_vs_sfm", {})
     return {"images": row["num_images"], "pck@0.1": row["pck@0.1"], "pck@0.15": row["pck@0.15"],
             "rot_median_deg": rot.get("median_deg"), "rot_under_30": rot.get("share_under_30deg"),
+            "rot_over_90": rot.get("share_over_90deg"),
             "train_steps": res.get("train_steps")}
 
 
@@ -228,13 +229,15 @@ def main(argv: list[str] | None = None) -> int:
                "spike": predicted_spike(model, a.sample, a.split)}
         if minutes is not None:
             row.update(seed=a.seed, minutes=round(minutes, 1), init=str(a.init), train_on=a.train_on)
-        print("| model | split | images | PCK@0.1 | PCK@0.15 | rotation median | under 30 deg | spike | steps |")
-        print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
-        rot, under = row["rot_median_deg"], row["rot_under_30"]
+        print("| model | split | images | PCK@0.1 | PCK@0.15 | rotation median | under 30 deg | over 90 deg | spike "
+              "| steps | minutes | seed |")
+        print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        rot = row["rot_median_deg"]
         rot_s = "-" if rot is None else f"{rot:.1f}"
-        under_s = "-" if under is None else f"{100 * under:.0f}%"
+        under_s, over_s = ("-" if v is None else f"{100 * v:.0f}%" for v in (row["rot_under_30"], row["rot_over_90"]))
         print(f"| {model} | {a.split} | {row['images']} | {row['pck@0.1']:.3f} | {row['pck@0.15']:.3f} | "
-              f"{rot_s} | {under_s} | {row['spike']:.3f} | {row['train_steps']} |")
+              f"{rot_s} | {under_s} | {over_s} | {row['spike']:.3f} | {row['train_steps']} | "
+              f"{row.get('minutes', '-')} | {row.get('seed', '-')} |")
         if a.json:
             a.json.write_text(json.dumps(row, indent=2) + "\n")
         if a.sheet:

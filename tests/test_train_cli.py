@@ -153,6 +153,7 @@ def test_evaluate_without_masks_gives_pck_and_the_camera_and_no_iou(folder, tmp_
     assert 0 <= row["pck@0.1"] <= 1 and row["num_images"] == 16
     r = res["rotation_vs_sfm"]
     assert r["num_images"] == 16 and 0 <= r["median_deg"] <= 180 and 0 <= r["share_under_30deg"] <= 1
+    assert r["share_under_30deg"] + r["share_over_90deg"] <= 1 and (16 * r["share_over_90deg"]).is_integer()
     js2 = tmp_path / "mask.json"
     assert main(["evaluate", str(run), "--annotations", str(folder / "train.mat"), "--json", str(js2)]
                 + common) == 0

@@ -294,7 +294,8 @@ def score(pred: Predictions, gt: GroundTruth | None = None, max_3d: int | None =
         a = align_rotations(R_p, R_s, "the SfM cameras")
         e = rotation_errors(R_p, R_s @ a.sim.R)
         res["rotation_vs_sfm"] = {"median_deg": float(np.median(e)), "mean_deg": float(e.mean()),
-                                  "share_under_30deg": share_under(e, 30.0), "num_images": int(pred.has_sfm.sum())}
+                                  "share_under_30deg": share_under(e, 30.0),
+                                  "share_over_90deg": float((e > 90.0).mean()), "num_images": int(pred.has_sfm.sum())}
     if gt is None:
         return res
     idx = pred.index
