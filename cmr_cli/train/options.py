@@ -43,7 +43,7 @@ either). Its shapes are kept from spikes by two things the release has not
 (docs/learning.md, "Shapes without spikes"): the smooth shape basis
 (``shape_smoothing`` 2: the deformation and the mean shape's steps through ``(I + 2 L)^-1``,
 :class:`cmr_cli.model.ModelConfig`) and the normal consistency of neighbouring faces
-(weight 10). The paper preset keeps the paper's quaternion head, the SfM camera, the
+(weight 3). The paper preset keeps the paper's quaternion head, the SfM camera, the
 release's weights and ``sigma`` 1e-4, with no outline chamfer, no smooth basis and no
 normal consistency.
 
@@ -62,11 +62,12 @@ from ..losses import TEXTURE_LOSSES, LossWeights
 
 __all__ = ["TrainOptions", "PRESETS", "preset_options", "LR_SCHEDULES", "lr_factor", "CPU_WEIGHTS"]
 
-CPU_WEIGHTS = LossWeights(deform=1.0, smooth=10.0, mask_chamfer=10.0, normal=10.0).to_dict()
+CPU_WEIGHTS = LossWeights(deform=1.0, smooth=10.0, mask_chamfer=10.0, normal=3.0).to_dict()
 """The cpu preset's loss weights: the release's, with the deformation term 10 and the
 smoothness term 3 times weaker (docs/learning.md, "The objective and its weights"), plus the outline chamfer
 (weight 10, ramped in from half-way: ``TrainOptions.mask_chamfer_from``, "The outline chamfer")
-and the normal consistency (weight 10: docs/learning.md, "Shapes without spikes")."""
+and the normal consistency (weight 3: docs/learning.md, "Shapes without spikes" and "The whole
+budget at normal consistency 3"; 10 until 2026-12-25)."""
 
 
 @dataclass
