@@ -96,9 +96,8 @@ def predict(
     if batch_size < 1:
         raise CmrError(f"--batch-size must be at least 1, got {batch_size}")
     check_sizes(atlas_size, preview_size)
-    raw = str(output)
+    folder = output.endswith(("/", os.sep))  # -o out/: a folder, also with one image
     output = Path(output)
-    folder = raw.endswith(("/", os.sep))  # -o out/: a folder, also with one image
     files, skipped = collect_images(images)
     many = len(files) > 1 or any(Path(p).is_dir() for p in images)
     box = parse_bbox(bbox) if bbox is not None else None
